@@ -1,0 +1,47 @@
+"""Key expressions of a run: the only place in the project that names them."""
+from __future__ import annotations
+
+import re
+
+ROOT = "props"
+_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_id(value: str, what: str) -> str:
+    """Run and worker ids become key chunks: no '/', '*', '$', '?' or '#' may slip into a key."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(f"{what} {value!r} is invalid: use 1-64 characters from A-Z a-z 0-9 _ -")
+    return value
+
+
+class RunKeys:
+    """The keys of one run, props/<run>/...; see docs/protocol.md."""
+
+    def __init__(self, run: str) -> None:
+        self.run = check_id(run, "run id")
+        base = f"{ROOT}/{run}"
+        self.policy = f"{base}/policy"
+        self.lease = f"{base}/lease"
+        self.submit = f"{base}/submit"
+        self.progress = f"{base}/progress"
+        self.events = f"{base}/events"
+        self.status = f"{base}/status"
+        self.alive_coordinator = f"{base}/alive/coordinator"
+        self.alive_workers = f"{base}/alive/worker/*"
+
+    def alive_worker(self, worker: str) -> str:
+        return f"{ROOT}/{self.run}/alive/worker/{check_id(worker, 'worker id')}"
+
+    def worker_of(self, alive_key: str) -> str | None:
+        prefix = f"{ROOT}/{self.run}/alive/worker/"
+        return alive_key[len(prefix):] if alive_key.startswith(prefix) else None
+
+
+ALL_COORDINATORS = f"{ROOT}/*/alive/coordinator"
+ALL_PROGRESS = f"{ROOT}/*/progress"
+ALL_STATUS = f"{ROOT}/*/status"
+
+
+def run_of(key: str) -> str | None:
+    parts = key.split("/")
+    return parts[1] if len(parts) >= 3 and parts[0] == ROOT else None

@@ -1,0 +1,59 @@
+"""Public records (progress, events, status): JSON with a versioned schema, for any tool to read.
+
+JSON rather than msgpack so that a zenoh command-line subscriber, a dashboard or a shell script can
+read progress without this project; an undefined bound is `null`, never a made-up number.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+from .codec import ProtocolError, from_json, to_json
+
+PROGRESS = "props.progress/1"
+EVENT = "props.event/1"
+STATUS = "props.status/1"
+SCHEMAS = (PROGRESS, EVENT, STATUS)
+ENCODING = "application/json"
+
+EVENT_KINDS = (
+    "run_started",
+    "worker_joined",
+    "worker_left",
+    "lease_expired",
+    "input_rejected",
+    "iteration_done",
+    "run_finished",
+)
+
+
+def _clean(value):
+    """Non-finite floats become null: JSON has no NaN, and 'undefined' must read as undefined."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if hasattr(value, "tolist"):  # numpy scalars and arrays
+        return _clean(value.tolist())
+    return value
+
+
+def encode_record(schema: str, run: str, iteration: int, body: dict) -> bytes:
+    if schema not in SCHEMAS:
+        raise ValueError(f"unknown record schema {schema!r}")
+    return to_json({"schema": schema, "run": run, "iteration": int(iteration), "time": time.time(), **_clean(body)})
+
+
+def event(run: str, iteration: int, kind: str, **detail) -> bytes:
+    if kind not in EVENT_KINDS:
+        raise ValueError(f"unknown event kind {kind!r}; known: {EVENT_KINDS}")
+    return encode_record(EVENT, run, iteration, {"event": kind, "detail": detail})
+
+
+def decode_record(raw, schema: str | None = None) -> dict:
+    obj = from_json(raw)
+    if obj.get("schema") not in SCHEMAS or (schema is not None and obj.get("schema") != schema):
+        raise ProtocolError("wrong_schema", f"record schema {obj.get('schema')!r} is not {schema or SCHEMAS}")
+    return obj
