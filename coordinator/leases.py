@@ -1,0 +1,143 @@
+"""The bookkeeping of one batch: which sample indices are in, which are leased, to whom, until when.
+
+Pure state, no bus: the coordinator calls it under its lock. Invariants: a sample index is filled
+at most once (the first valid result wins); an index is re-leased only when no live lease covers
+it; at the tail, idle workers get one backup copy of the oldest outstanding lease.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class LeaseRecord:
+    lease: int
+    worker: str
+    start: int
+    stop: int
+    issued: float
+    deadline: float
+    backup_of: int | None = None  # the lease this one duplicates (tail of a batch)
+    has_backup: bool = False
+    open: bool = True
+
+
+@dataclass(frozen=True)
+class LeasePolicy:
+    """How leases are sized and timed."""
+
+    target_s: float = 0.25  # a lease is about this many seconds of the worker's measured work
+    first_size: int = 4  # samples in a lease for a worker whose speed is not known yet
+    max_size: int = 1024  # message-size guard (results travel as one message)
+    min_deadline_s: float = 10.0  # never expire a lease sooner (first calls JIT-compile, machines stall)
+    deadline_factor: float = 4.0  # deadline = max(min_deadline_s, factor * expected duration)
+
+
+@dataclass
+class LeaseBook:
+    M: int
+    n: int
+    policy: LeasePolicy = field(default_factory=LeasePolicy)
+
+    def __post_init__(self) -> None:
+        self.xi = np.zeros((self.M, self.n))
+        self.costs = np.zeros(self.M)
+        self.collided = np.zeros(self.M, dtype=bool)
+        self.filled = np.zeros(self.M, dtype=bool)
+        self.cover = np.zeros(self.M, dtype=np.int64)  # live leases covering each index
+        self.leases: dict[int, LeaseRecord] = {}
+        self.next_id = 1
+        self.counts = {"issued": 0, "backup": 0, "expired": 0, "accepted": 0, "duplicates": 0}
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.filled.all())
+
+    @property
+    def n_filled(self) -> int:
+        return int(self.filled.sum())
+
+    def _size(self, rate: float, workers: int) -> int:
+        k = self.policy.first_size if rate <= 0 else max(1, round(rate * self.policy.target_s))
+        # Leave work for the others: at most an even share of what a batch has, so that a fast
+        # worker's single lease does not serialize the batch.
+        share = math.ceil(self.M / max(1, 2 * workers))
+        return int(min(k, share, self.policy.max_size))
+
+    def _deadline(self, k: int, rate: float) -> float:
+        expected = k / rate if rate > 0 else 0.0
+        return max(self.policy.min_deadline_s, self.policy.deadline_factor * expected)
+
+    def grant(self, worker: str, rate: float, workers: int, now: float) -> LeaseRecord | None:
+        """A new lease for `worker`, a backup of the oldest outstanding one, or None (nothing to do)."""
+        free = ~self.filled & (self.cover == 0)
+        if free.any():
+            start = int(np.argmax(free))
+            k = self._size(rate, workers)
+            # A contiguous run of free indices from `start`, at most k long.
+            run = free[start : start + k]
+            stop = start + (int(np.argmin(run)) if not run.all() else len(run))
+            return self._issue(worker, start, stop, rate, now)
+        for rec in sorted(self.leases.values(), key=lambda r: r.issued):
+            if rec.open and rec.backup_of is None and not rec.has_backup and rec.worker != worker:
+                todo = np.flatnonzero(~self.filled[rec.start : rec.stop])
+                if todo.size:
+                    rec.has_backup = True
+                    return self._issue(worker, rec.start + int(todo[0]), rec.start + int(todo[-1]) + 1, rate, now, backup_of=rec.lease)
+        return None
+
+    def _issue(self, worker, start, stop, rate, now, backup_of=None) -> LeaseRecord:
+        rec = LeaseRecord(self.next_id, worker, start, stop, now, now + self._deadline(stop - start, rate), backup_of=backup_of)
+        self.next_id += 1
+        self.leases[rec.lease] = rec
+        self.cover[start:stop] += 1
+        self.counts["issued"] += 1
+        self.counts["backup"] += int(backup_of is not None)
+        return rec
+
+    def _close(self, rec: LeaseRecord) -> None:
+        if rec.open:
+            rec.open = False
+            self.cover[rec.start : rec.stop] -= 1
+            if rec.backup_of is not None:  # a lost backup may be replaced by another
+                self.leases[rec.backup_of].has_backup = False
+
+    def known(self, lease: int) -> LeaseRecord | None:
+        return self.leases.get(lease)
+
+    def accept(self, rec: LeaseRecord, start: int, xi: np.ndarray, costs: np.ndarray, collided: np.ndarray) -> tuple[int, int]:
+        """Store results for indices start.. not yet filled; return (accepted, duplicates)."""
+        idx = np.arange(start, start + costs.shape[0])
+        new = ~self.filled[idx]
+        take = idx[new]
+        self.xi[take] = xi[new]
+        self.costs[take] = costs[new]
+        self.collided[take] = collided[new]
+        self.filled[take] = True
+        self._close(rec)
+        accepted, dup = int(new.sum()), int((~new).sum())
+        self.counts["accepted"] += accepted
+        self.counts["duplicates"] += dup
+        return accepted, dup
+
+    def expire(self, now: float) -> list[LeaseRecord]:
+        """Close leases past their deadline; their unfilled indices become free again."""
+        out = [r for r in self.leases.values() if r.open and now > r.deadline]
+        for rec in out:
+            self._close(rec)
+            self.counts["expired"] += 1
+        return out
+
+    def drop_worker(self, worker: str) -> list[LeaseRecord]:
+        """The worker's liveliness token went away: its open leases are void now."""
+        out = [r for r in self.leases.values() if r.open and r.worker == worker]
+        for rec in out:
+            self._close(rec)
+            self.counts["expired"] += 1
+        return out
+
+    def outstanding(self) -> int:
+        return sum(1 for r in self.leases.values() if r.open)

@@ -1,0 +1,104 @@
+"""The batch's bookkeeping: every index filled exactly once, leases reissued, backups at the tail."""
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from coordinator.leases import LeaseBook, LeasePolicy
+
+POLICY = LeasePolicy(target_s=0.25, first_size=4, max_size=64, min_deadline_s=1.0, deadline_factor=4.0)
+
+
+def results(rec, value=1.0, n=2):
+    k = rec.stop - rec.start
+    return np.full((k, n), value), np.full(k, value), np.zeros(k, bool)
+
+
+def test_leases_partition_the_batch_then_backups_duplicate_the_oldest():
+    book = LeaseBook(M=12, n=2, policy=POLICY)  # 2 workers: at most ceil(12 / 4) = 3 per lease
+    a = book.grant("w1", 0.0, 2, now=0.0)
+    b = book.grant("w2", 0.0, 2, now=0.0)
+    c = book.grant("w1", 0.0, 2, now=0.0)
+    d = book.grant("w1", 0.0, 2, now=0.0)
+    assert [(r.start, r.stop) for r in (a, b, c, d)] == [(0, 3), (3, 6), (6, 9), (9, 12)]
+    # Nothing free: w2 gets a backup of the oldest lease not its own.
+    backup = book.grant("w2", 0.0, 2, now=0.1)
+    assert backup.backup_of == a.lease and (backup.start, backup.stop) == (0, 3)
+    # Only one backup per lease: w3 now backs up c, the oldest with no backup that is not its own.
+    other = book.grant("w3", 0.0, 2, now=0.1)
+    assert other.backup_of in (b.lease, c.lease)
+
+
+def test_first_valid_result_wins_and_duplicates_are_counted():
+    book = LeaseBook(M=8, n=2, policy=POLICY)
+    a = book.grant("w1", 0.0, 1, now=0.0)
+    rest = book.grant("w1", 0.0, 1, now=0.0)
+    backup = book.grant("w2", 0.0, 1, now=0.0)
+    assert backup.backup_of == a.lease
+    assert book.accept(backup, backup.start, *results(backup, 2.0)) == (4, 0)
+    assert book.accept(a, a.start, *results(a, 1.0)) == (0, 4)
+    book.accept(rest, rest.start, *results(rest, 5.0))
+    assert book.complete and np.all(book.costs[:4] == 2.0) and np.all(book.costs[4:] == 5.0)
+    assert book.counts["duplicates"] == 4
+
+
+def test_expired_lease_is_reissued_and_late_result_is_a_duplicate():
+    book = LeaseBook(M=4, n=2, policy=LeasePolicy(first_size=4, min_deadline_s=1.0, max_size=4))
+    a = book.grant("w1", 0.0, 1, now=0.0)
+    assert (a.start, a.stop) == (0, 2)
+    b = book.grant("w1", 0.0, 1, now=0.0)
+    assert book.grant("w1", 0.0, 1, now=0.5) is None  # its own leases only: no self-backup
+    assert [r.lease for r in book.expire(now=a.deadline + 0.01)] == [a.lease, b.lease]
+    again = book.grant("w2", 0.0, 1, now=2.0)
+    assert (again.start, again.stop) == (0, 2)
+    book.accept(again, 0, *results(again, 3.0))
+    assert book.accept(a, 0, *results(a, 9.0)) == (0, 2)  # the healed worker's late result
+    assert np.all(book.costs[:2] == 3.0)
+
+
+def test_dropped_worker_frees_its_indices_at_once():
+    book = LeaseBook(M=8, n=2, policy=POLICY)
+    a = book.grant("w1", 0.0, 2, now=0.0)
+    assert book.drop_worker("w1") == [a]
+    again = book.grant("w2", 0.0, 2, now=0.0)
+    assert again.start == a.start
+
+
+def test_lease_size_follows_the_worker_rate_and_leaves_a_share_for_others():
+    book = LeaseBook(M=300, n=2, policy=POLICY)
+    assert book.grant("w", 40.0, 1, 0.0).stop - 0 == 10  # 40 samples/s * 0.25 s
+    assert book.grant("w", 1e6, 1, 0.0).stop - 10 == 64  # capped by max_size
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    assert book.grant("w", 1e6, 3, 0.0).stop == 50  # an even share of 300 over 2 * 3 workers
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["grant", "accept", "expire", "drop"]), st.integers(0, 3), st.floats(0, 200)), max_size=80))
+def test_any_interleaving_fills_each_index_at_most_once_and_can_always_finish(ops):
+    book = LeaseBook(M=23, n=1, policy=POLICY)
+    now, outstanding, writes = 0.0, [], np.zeros(23, int)
+    for op, w, rate in ops:
+        now += 0.3
+        if op == "grant":
+            rec = book.grant(f"w{w}", rate, 4, now)
+            if rec is not None:
+                outstanding.append(rec)
+        elif op == "accept" and outstanding:
+            rec = outstanding.pop(w % len(outstanding))
+            before = book.filled.copy()
+            book.accept(rec, rec.start, *results(rec, n=1))
+            writes += book.filled & ~before
+        elif op == "expire":
+            book.expire(now + 5)
+        elif op == "drop":
+            book.drop_worker(f"w{w}")
+        assert np.all(book.cover >= 0)
+    assert np.all(writes <= 1)
+    # Whatever happened, fresh workers can finish the batch.
+    for _ in range(100):
+        if book.complete:
+            break
+        book.expire(now + 1e9)
+        rec = book.grant("fresh", 0.0, 1, now)
+        if rec is not None:
+            book.accept(rec, rec.start, *results(rec, n=1))
+    assert book.complete
