@@ -108,13 +108,10 @@ def test_free_body_conserves_angular_momentum_direction_and_spins_at_constant_ra
 def test_lyapunov_function_decreases_in_a_noise_free_approach():
     task = quiet_task()
     p = task.params
-    c = Q.constants(p)
     x = Q.hover_state(p, (7.0, 1.0, 1.0))[None]
-    K = qm.map_gains(GOOD[None])
-    OBS, N = Q.pack_obstacles([empty()])
     Vs = []
     for _ in range(1500):
-        x, u, V = qm.step_batch(x, K, OBS, N, np.zeros((1, 3)), c)
+        x, u, V = task.step(x, GOOD[None], np.zeros((1, 3)))
         Vs.append(V[0])
     Vs = np.array(Vs)
     assert Vs[0] > 10.0 and Vs[-1] < 1e-6 * Vs[0]

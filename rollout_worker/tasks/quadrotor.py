@@ -100,7 +100,7 @@ class QuadrotorParams:
     r_torque: float = 10.0                                # R on tau [1/(N m)^2 s]
     qf_position: float = 4.0                              # Qf on p_N - p_f [1/m^2]
     qf_velocity: float = 0.1                              # Qf on v_N [s^2/m^2]
-    cost_bound: float = 100.0                             # b; also the cost of a collision
+    cost_bound: float = 50.0                              # b; also the cost of a collision
 
     def __post_init__(self) -> None:
         def need(ok: bool, msg: str) -> None:
@@ -286,6 +286,7 @@ class QuadrotorTask(Task):
     version = 1
     gain_names = qm.GAIN_NAMES
     Params = QuadrotorParams
+    position_axes = (qm.IP, qm.IP + 1, qm.IP + 2)  # trajectory columns of the position (figures)
 
     def __init__(self, params: QuadrotorParams | None = None) -> None:
         super().__init__(params)
@@ -338,6 +339,18 @@ class QuadrotorTask(Task):
         noise = np.stack([force_noise(self.params, int(s)) for s in seeds]) if len(seeds) else np.zeros((0, self.n_steps, 3))
         return self.rollout(gains, ctxs.start, ctxs.obstacles, noise, trajectories=trajectories)
 
+    def step(self, X, gains, force, obstacles=None):
+        """One pure batched step: X (B, 20), gains (B, 9) as sampled, force (B, 3) [N], obstacles (an
+        ObstacleBatch, one ObstacleSet per row, or None) -> (X_next (B, 20), inputs (B, 4) =
+        (u'', tau) applied over the step, V (B,) the Lyapunov function at X). No collision handling."""
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        if obstacles is None:
+            obstacles = ObstacleBatch.stack([ObstacleSet(np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3)),
+                                                         np.zeros(0))] * len(X))
+        OBS, NOBS = pack_obstacles(obstacles)
+        return qm.step_batch(X, self.controller_gains(gains), OBS, NOBS,
+                             np.ascontiguousarray(force, dtype=np.float64), self._c)
+
     def rollout(self, gains, X0, obstacles, noise, *, trajectories: bool = False) -> SimResult:
         """The simulation proper: gains (B, 9) as sampled, X0 (B, 20), obstacles (an ObstacleBatch or
         one ObstacleSet per row), noise (B, T, 3) the external force [N]."""
@@ -372,7 +385,8 @@ class QuadrotorTask(Task):
         e = X[:, qm.IP:qm.IP + 3] - np.asarray(p.goal)
         v = X[:, qm.IV:qm.IV + 3]
         terminal = 0.5 * (p.qf_position * np.sum(e * e, axis=1) + p.qf_velocity * np.sum(v * v, axis=1))
-        costs = np.where(collided, p.cost_bound, np.minimum(runcost + terminal, p.cost_bound))
+        costs = runcost + terminal
+        costs = np.where(collided | ~np.isfinite(costs), p.cost_bound, np.minimum(costs, p.cost_bound))
         out = None
         if trajectories:
             for b in np.flatnonzero(kstep < T):  # frozen after a collision
