@@ -1,0 +1,373 @@
+"""The PAC bound of the seed paper (eq. 5, after Kobilarov 2015) on the expected cost of a policy.
+
+Over the replay's L batches (batch i: M_i samples xi_ij ~ nu_i, costs 0 <= J_ij <= b_i):
+
+    l_ij(nu)  = J_ij pi(xi_ij | nu) / pi(xi_ij | nu_i)
+    psi(x)    = log(1 + x + x^2 / 2)
+    J+(nu, a) = 1/(a N) sum_ij psi(a l_ij) + a/(2N) sum_i M_i b_i^2 exp(D2(nu || nu_i)) + log(1/delta)/(a N)
+
+with N = sum_i M_i. With every M_i = M this is eq. (5) exactly (N = L M, the middle term
+a/(2L) sum_i b_i^2 exp(D2_i)); unequal batches keep the same Chernoff argument with each batch's
+variance term weighted by its size. For nu and a fixed before the data, J(nu) <= J+(nu, a) with
+probability >= 1 - delta.
+
+Choices made here (docs/algorithms.md, "The bound"):
+- float64, in log space: log x = log a + log J + log pi_nu - log pi_i, psi through logaddexp, and
+  the variance term as logsumexp of log(M_i b_i^2) + D2_i, so nothing overflows before the bound
+  itself would exceed float64.
+- "Undefined" is a value, not an exception: `BoundResult(value=None, reason=...)` when the replay is
+  empty or D2(nu || nu_i) is infinite for some batch in the window (nu outside the domain).
+- Antithetic batches (PGPE: rows 2k, 2k+1 = mu +- e_k) are not i.i.d. samples, so each pair counts as
+  ONE sample whose importance-weighted cost is the pair mean (l_+ + l_-)/2: it has mean J(nu) and
+  second moment <= b^2 exp(D2) (Jensen), which is all the theorem uses. Such a batch has M_i = M/2.
+- Best alpha: J+(a) = Jhat_a + A a + C / a with Jhat_a decreasing in a, so its minimiser lies in
+  [a0, 2 N J+(a0) / S] where a0 = sqrt(2 log(1/delta) / S) minimises A a + C / a (the closed-form
+  seed, S = sum_i M_i b_i^2 exp(D2_i)); a log-spaced grid on that bracket, then a bounded Brent
+  search on log a around the best grid point.
+- The collision bound is the same bound with J = 1{collision} and b = 1.
+- `certify` claims the cost bound and the collision bound JOINTLY, so each uses delta / 2 (union
+  bound); `joint=False` gives two separate claims at delta each.
+
+Minimising over alpha (and over nu, as PROPS does) on the same data makes the certificate an
+empirical one, as in the paper: the theorem is for (nu, alpha) fixed before the data.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize_scalar
+from scipy.special import logsumexp
+
+from .policy import DomainError, GaussianPolicy, d2_diag, d2_full
+from .replay import Replay
+from .sampling import SamplingPlan
+
+KINDS = ("cost", "collision")
+
+_LOG2 = float(np.log(2.0))
+_LOG2PI = float(np.log(2.0 * np.pi))
+# Beyond this log-value the optimizer's variance term continues linearly (C1), so L-BFGS-B sees
+# a large finite value with a descent direction, never inf; the reported bound never uses it.
+_LOG_EXTEND = 60.0
+_ALPHA_GRID = 24
+
+
+@dataclass(frozen=True)
+class BoundResult:
+    """A PAC upper bound, or why there is none.
+
+    value: the bound (same units as the cost; a probability for the collision bound), or None when
+    undefined. alpha: the alpha it was evaluated at (None when undefined). reason: None when
+    defined, otherwise a sentence saying why not. delta: the confidence parameter it holds at.
+    kind: "cost" or "collision".
+    """
+
+    value: float | None
+    alpha: float | None
+    reason: str | None = None
+    delta: float | None = None
+    kind: str = "cost"
+
+    def __post_init__(self) -> None:
+        if (self.value is None) == (self.reason is None):
+            raise ValueError("BoundResult: exactly one of value and reason must be set")
+        if self.value is not None:
+            object.__setattr__(self, "value", float(self.value))
+        if self.alpha is not None:
+            object.__setattr__(self, "alpha", float(self.alpha))
+
+    @property
+    def defined(self) -> bool:
+        return self.value is not None
+
+    def to_dict(self) -> dict:
+        """JSON-able: value and alpha are floats or None."""
+        return {"value": self.value, "alpha": self.alpha, "reason": self.reason, "delta": self.delta, "kind": self.kind}
+
+
+def _psi_log(lx: np.ndarray) -> np.ndarray:
+    """psi(x) = log(1 + x + x^2/2) from lx = log x (lx may be -inf)."""
+    return np.logaddexp(np.logaddexp(0.0, lx), 2.0 * lx - _LOG2)
+
+
+def _x_dpsi(lx: np.ndarray, psi: np.ndarray) -> np.ndarray:
+    """x psi'(x) = (x + x^2) / (1 + x + x^2/2), in (0, 2), from lx and psi(x)."""
+    return np.exp(np.logaddexp(lx, 2.0 * lx) - psi)
+
+
+def _as_plan(policy: GaussianPolicy | SamplingPlan) -> SamplingPlan:
+    if isinstance(policy, GaussianPolicy):
+        return policy.to_plan()
+    if isinstance(policy, SamplingPlan):
+        return policy
+    raise TypeError(f"policy must be a GaussianPolicy or SamplingPlan, got {type(policy).__name__}")
+
+
+def _check_delta(delta: float) -> float:
+    delta = float(delta)
+    if not (0.0 < delta < 1.0):
+        raise ValueError(f"delta must be in (0, 1), got {delta}")
+    return delta
+
+
+class BoundData:
+    """The replay prepared once for many evaluations of J+ (the PROPS optimizer, the alpha search).
+
+    Only samples with J > 0 are kept (a zero cost contributes psi(0) = 0), but N counts every unit.
+    A unit is one i.i.d. sample, or an antithetic pair averaged (see the module docstring).
+
+    xi: (S, n) kept samples. log_c: (S,) log(J / unit size) - log pi_i(xi) - n/2 log(2 pi), so that
+    log l = log_c + [log pi_nu(xi) + n/2 log(2 pi)]. starts: (U,) first member of each kept unit
+    (None when each unit has one kept member). unit: (S,) unit of each member.
+    log_mb2: (L,) log(M_i b_i^2), M_i in units. b: (L,) the b_i used (1 for collisions). mu_i, sigma_i: (L, n) for diagonal batch plans (else None).
+    """
+
+    def __init__(self, replay: Replay, kind: str = "cost") -> None:
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        if not isinstance(replay, Replay):
+            raise TypeError(f"replay must be a Replay, got {type(replay).__name__}")
+        self.kind = kind
+        self.L = len(replay)
+        self.n = replay.n
+        self.plans = [batch.plan for batch in replay]
+        xs, cs, units, log_mb2, bs = [], [], [], [], []
+        n_units = 0
+        grouped = False
+        for batch in replay:
+            if kind == "cost":
+                cost, b = batch.costs, batch.b
+            else:
+                cost, b = batch.collided.astype(np.float64), 1.0
+            m = batch.M
+            if batch.plan.antithetic:
+                unit = np.arange(m) // 2
+                size = np.where(unit < m // 2, 2.0, 1.0)
+                m_units = (m + 1) // 2
+            else:
+                unit = np.arange(m)
+                size = np.ones(m)
+                m_units = m
+            keep = cost > 0
+            if np.any(keep):
+                xi = batch.xi[keep]
+                log_pi_i = batch.plan.log_pdf(xi) + 0.5 * batch.n * _LOG2PI
+                xs.append(xi)
+                cs.append(np.log(cost[keep] / size[keep]) - log_pi_i)
+                units.append(n_units + unit[keep])
+                grouped = grouped or batch.plan.antithetic
+            n_units += m_units
+            log_mb2.append(np.log(m_units) + 2.0 * np.log(b))
+            bs.append(b)
+        self.N = n_units
+        self.log_mb2 = np.array(log_mb2)
+        self.b = np.array(bs)
+        n = self.n or 0
+        self.xi = np.concatenate(xs) if xs else np.empty((0, n))
+        self.log_c = np.concatenate(cs) if cs else np.empty(0)
+        unit = np.concatenate(units) if units else np.empty(0, dtype=np.int64)
+        self.starts = None
+        self.unit = None
+        if grouped and unit.size:
+            new = np.r_[True, unit[1:] != unit[:-1]]
+            if not np.all(new):
+                self.starts = np.flatnonzero(new)
+                self.unit = np.cumsum(new) - 1
+        self.diagonal = all(p.is_diagonal for p in self.plans)
+        if self.diagonal and self.plans:
+            self.mu_i = np.stack([p.mu for p in self.plans])
+            self.sigma_i = np.stack([p.factor for p in self.plans])
+        else:
+            self.mu_i = self.sigma_i = None
+
+    # -- pieces of J+ -----------------------------------------------------------------------------
+
+    def log_l(self, plan: SamplingPlan) -> np.ndarray:
+        """log l_u(nu) for every kept unit: (U,)."""
+        t = self.log_c + plan.log_pdf(self.xi) + 0.5 * self.n * _LOG2PI if self.xi.shape[0] else self.log_c
+        return t if self.starts is None else np.logaddexp.reduceat(t, self.starts)
+
+    def d2(self, plan: SamplingPlan) -> tuple[np.ndarray, str | None]:
+        """(D2(nu || nu_i) for each batch (L,), reason or None): reason says where the domain fails."""
+        if plan.is_diagonal and self.diagonal:
+            d2, ok = d2_diag(plan.mu, plan.factor, self.mu_i, self.sigma_i)
+            if not np.all(ok):
+                i = int(np.flatnonzero(~ok)[0])
+                u = 2.0 * self.sigma_i[i] ** 2 - plan.factor**2
+                k = int(np.argmin(u))
+                return d2, (
+                    f"D2(nu || nu_i) is infinite for batch {i} of {self.L} in the window: "
+                    f"2 sigma_i^2 - sigma^2 = {u[k]:.4g} <= 0 at coordinate {k} "
+                    f"(sigma = {plan.factor[k]:.4g} >= sqrt(2) sigma_i = {np.sqrt(2.0) * self.sigma_i[i, k]:.4g})"
+                )
+            return d2, None
+        d2 = np.array([d2_full(plan.mu, plan.covariance, p.mu, p.covariance) for p in self.plans])
+        if not np.all(np.isfinite(d2)):
+            i = int(np.flatnonzero(~np.isfinite(d2))[0])
+            return d2, f"D2(nu || nu_i) is infinite for batch {i} of {self.L} in the window: 2 S_i - S is not positive definite"
+        return d2, None
+
+    def value(self, log_l: np.ndarray, log_s: float, log_alpha, log_inv_delta: float):
+        """J+ at log alpha (scalar or (G,)) from log l (U,) and log_s = log sum_i M_i b_i^2 exp(D2_i)."""
+        la = np.asarray(log_alpha, dtype=np.float64)
+        psi = _psi_log(la[..., None] + log_l).sum(axis=-1)
+        return (psi + log_inv_delta) / (np.exp(la) * self.N) + np.exp(la + log_s - np.log(2.0 * self.N))
+
+    # -- analytic gradient (diagonal policy and diagonal batch plans) ---------------------------
+
+    def value_and_grad(self, mu, sigma, log_alpha: float, log_inv_delta: float, extend: bool = False):
+        """(J+, dJ+/dmu (n,), dJ+/dlog sigma (n,), dJ+/dlog alpha) for a diagonal nu inside the domain.
+
+        The seed paper's section III-A gradients, with x = a l_u, w_u = psi'(x) l_u / N:
+            dJ+/dmu        = sum_u w_u d log l_u/dmu        + a/(2N) sum_i M_i b_i^2 e^D2_i * 2 Delta_i / u_i
+            dJ+/dlog sigma = sum_u w_u d log l_u/dlog sigma + a/(2N) sum_i M_i b_i^2 e^D2_i * (2 Delta_i^2 s/u_i^2 + s/u_i - 1)
+            dJ+/dlog a     = sum_u w_u - 1/(aN) sum_u psi(x) + a/(2N) sum_i M_i b_i^2 e^D2_i - log(1/delta)/(aN)
+        where d log l/dmu = (xi - mu)/sigma^2 and d log l/dlog sigma = ((xi - mu)/sigma)^2 - 1 (for a
+        pair, the members' scores weighted by their share of l_u). extend=True continues the variance
+        term linearly in its log beyond exp(60) so the optimizer never sees inf (not for reporting).
+        """
+        if not self.diagonal:
+            raise ValueError("value_and_grad needs diagonal batch plans (the PROPS update is for diagonal policies)")
+        mu = np.asarray(mu, dtype=np.float64)
+        sigma = np.asarray(sigma, dtype=np.float64)
+        alpha = float(np.exp(log_alpha))
+        aN = alpha * self.N
+        log_sigma = np.log(sigma)
+        s = sigma * sigma
+        z = (self.xi - mu) / sigma
+        z2 = z * z
+        t = self.log_c - 0.5 * z2.sum(axis=1) - log_sigma.sum()
+        if self.starts is None:
+            log_l = t
+        else:
+            log_l = np.logaddexp.reduceat(t, self.starts)
+        lx = log_alpha + log_l
+        psi = _psi_log(lx)
+        w_u = _x_dpsi(lx, psi) / aN
+        w = w_u if self.starts is None else w_u[self.unit] * np.exp(t - log_l[self.unit])
+        sum_psi = float(psi.sum())
+        g_mu = (w @ z) / sigma
+        g_ls = w @ z2 - w.sum()
+        # Variance term, per batch: a/(2N) M_i b_i^2 exp(D2_i).
+        u = 2.0 * self.sigma_i**2 - s
+        delta = mu - self.mu_i
+        d2 = np.sum(delta**2 / u + 2.0 * np.log(self.sigma_i) - log_sigma - 0.5 * np.log(u), axis=1)
+        log_term = log_alpha + self.log_mb2 + d2 - np.log(2.0 * self.N)
+        if extend:
+            coef = np.exp(np.minimum(log_term, _LOG_EXTEND))
+            term = coef * (1.0 + np.maximum(log_term - _LOG_EXTEND, 0.0))
+        else:
+            coef = term = np.exp(log_term)
+        value = (sum_psi + log_inv_delta) / aN + term.sum()
+        g_mu = g_mu + coef @ (2.0 * delta / u)
+        g_ls = g_ls + coef @ (2.0 * delta**2 * s / u**2 + s / u - 1.0)
+        g_la = w_u.sum() - (sum_psi + log_inv_delta) / aN + coef.sum()
+        return float(value), g_mu, g_ls, float(g_la)
+
+
+def _prepare(policy, replay: Replay, delta: float, kind: str):
+    """(plan, data, log l, log S, undefined BoundResult or None)."""
+    plan = _as_plan(policy)
+    delta = _check_delta(delta)
+    data = replay if isinstance(replay, BoundData) else BoundData(replay, kind)
+    if data.L == 0:
+        return plan, data, None, None, BoundResult(None, None, "the replay is empty: no data to bound with", delta, data.kind)
+    if plan.n != data.n:
+        raise ValueError(f"policy has n = {plan.n} but the replay's batches have n = {data.n}")
+    d2, reason = data.d2(plan)
+    if reason is not None:
+        return plan, data, None, None, BoundResult(None, None, reason, delta, data.kind)
+    log_s = float(logsumexp(data.log_mb2 + d2))
+    return plan, data, data.log_l(plan), log_s, None
+
+
+def _finish(value: float, alpha: float, delta: float, kind: str) -> BoundResult:
+    if not np.isfinite(value):
+        return BoundResult(None, None, f"the bound exceeds the float64 range (alpha = {alpha:.3g})", delta, kind)
+    return BoundResult(value, alpha, None, delta, kind)
+
+
+def seed_alpha(log_s: float, delta: float) -> float:
+    """a0 = sqrt(2 log(1/delta) / S), S = sum_i M_i b_i^2 exp(D2_i): the minimiser when psi(x) ~ x."""
+    return float(np.exp(0.5 * (np.log(2.0 * np.log(1.0 / delta)) - log_s)))
+
+
+def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: float) -> tuple[float, float]:
+    """(log alpha*, J+ at it) for fixed nu: grid on the bracket [a0, 2 N J+(a0) / S], then Brent."""
+    c = float(np.log(1.0 / delta))
+    lo = float(np.log(seed_alpha(log_s, delta)))
+    j0 = float(data.value(log_l, log_s, lo, c))
+    hi = float(np.log(2.0 * data.N * j0) - log_s) if np.isfinite(j0) else lo
+    if not hi > lo + 1e-9:
+        return lo, j0
+    grid = np.linspace(lo, hi, _ALPHA_GRID)
+    values = data.value(log_l, log_s, grid, c)
+    k = int(np.argmin(values))
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, _ALPHA_GRID - 1)]
+    res = minimize_scalar(lambda la: float(data.value(log_l, log_s, la, c)), bounds=(a, b), method="bounded",
+                          options={"xatol": 1e-7})
+    if res.fun <= values[k]:
+        return float(res.x), float(res.fun)
+    return float(grid[k]), float(values[k])
+
+
+def pac_bound(policy: GaussianPolicy | SamplingPlan, replay: Replay | BoundData, delta: float,
+              kind: str = "cost", alpha: float | None = None) -> BoundResult:
+    """J+(nu, alpha) of eq. (5) on the replay: at the given alpha, or minimised over alpha (None).
+
+    policy: nu (diagonal GaussianPolicy or SamplingPlan, or a full-covariance SamplingPlan).
+    kind: "cost" (J = costs, b = batch.b) or "collision" (J = 1{collided}, b = 1).
+    Returns BoundResult(value=None, reason=...) when the replay is empty or nu leaves the domain.
+    """
+    kind_ = replay.kind if isinstance(replay, BoundData) else kind
+    plan, data, log_l, log_s, undefined = _prepare(policy, replay, delta, kind_)
+    if undefined is not None:
+        return undefined
+    delta = float(delta)
+    if alpha is None:
+        la, value = best_log_alpha(data, log_l, log_s, delta)
+    else:
+        alpha = float(alpha)
+        if not (np.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"alpha must be finite and > 0, got {alpha}")
+        la = float(np.log(alpha))
+        value = float(data.value(log_l, log_s, la, np.log(1.0 / delta)))
+    return _finish(value, float(np.exp(la)), delta, data.kind)
+
+
+def cost_bound(policy, replay: Replay, delta: float, alpha: float | None = None) -> BoundResult:
+    """The PAC bound on the expected cost J(nu) (eq. 5)."""
+    return pac_bound(policy, replay, delta, "cost", alpha)
+
+
+def collision_bound(policy, replay: Replay, delta: float, alpha: float | None = None) -> BoundResult:
+    """The PAC bound on the collision probability: eq. 5 with J = 1{collision}, b = 1."""
+    return pac_bound(policy, replay, delta, "collision", alpha)
+
+
+def certify(policy: GaussianPolicy | SamplingPlan, replay: Replay, delta: float,
+            joint: bool = True) -> tuple[BoundResult, BoundResult]:
+    """(cost bound, collision bound) of nu on the replay, each minimised over its own alpha.
+
+    joint=True (the default, what progress publishes): both claims hold together with probability
+    >= 1 - delta, so each bound is computed at delta / 2 (union bound). joint=False: each at delta.
+    """
+    delta = _check_delta(delta)
+    d = delta / 2.0 if joint else delta
+    return pac_bound(policy, replay, d, "cost"), pac_bound(policy, replay, d, "collision")
+
+
+def bound_grad(policy: GaussianPolicy, replay: Replay, alpha: float, delta: float, kind: str = "cost"):
+    """(J+, dJ+/dmu (n,), dJ+/dlog sigma (n,), dJ+/dlog alpha) at a diagonal nu inside the domain.
+
+    The analytic gradient PROPS optimizes with (BoundData.value_and_grad). Raises DomainError
+    outside the domain (a gradient of an undefined bound means nothing).
+    """
+    if not isinstance(policy, GaussianPolicy):
+        policy = GaussianPolicy.from_plan(_as_plan(policy))
+    data = BoundData(replay, kind)
+    _, reason = data.d2(policy.to_plan())
+    if reason is not None:
+        raise DomainError(reason)
+    return data.value_and_grad(policy.mu, policy.sigma, float(np.log(alpha)), float(np.log(1.0 / _check_delta(delta))))
