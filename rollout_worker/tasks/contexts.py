@@ -1,0 +1,366 @@
+"""Contexts shared by the vehicle tasks: obstacle sets, goals, start states, all pure functions of a seed.
+
+A context is what the paper calls the sampled environment of one rollout: the start state, the goal
+and the obstacles. Everything here is 3D so the car (planar, obstacles as vertical prisms) and the
+quadrotor (spheres, boxes, cylinders in space) share one representation and one collision module.
+
+Obstacle representation (ObstacleSet, K obstacles):
+    kind   (K,)   int8    SPHERE, BOX or CYLINDER (NONE pads a stacked batch)
+    center (K, 3) float64 world position of the shape's centre
+    size   (K, 3) float64 SPHERE (r, r, r); BOX half extents (hx, hy, hz);
+                          CYLINDER (r, r, half height), axis along world z
+    yaw    (K,)   float64 rotation about world z (boxes; ignored by spheres and cylinders)
+
+Determinism: `np.random.default_rng(seed)` is the only source of randomness of a context, so the
+same seed gives the same context on any host, whatever else is sampled in the same batch.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Callable
+
+import numpy as np
+
+NONE, SPHERE, BOX, CYLINDER = -1, 0, 1, 2
+KIND_NAMES = {SPHERE: "sphere", BOX: "box", CYLINDER: "cylinder"}
+
+
+@dataclass(frozen=True)
+class ObstacleSet:
+    """K obstacles; see the module docstring for the meaning of each array."""
+
+    kind: np.ndarray
+    center: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+
+    def __post_init__(self) -> None:
+        kind = np.asarray(self.kind, dtype=np.int8).reshape(-1)
+        k = kind.shape[0]
+        center = np.asarray(self.center, dtype=np.float64).reshape(k, 3)
+        size = np.asarray(self.size, dtype=np.float64).reshape(k, 3)
+        yaw = np.asarray(self.yaw, dtype=np.float64).reshape(k)
+        bad = ~np.isin(kind, (SPHERE, BOX, CYLINDER))
+        if np.any(bad):
+            raise ValueError(f"ObstacleSet.kind must be SPHERE, BOX or CYLINDER, got {kind[bad].tolist()}")
+        if not (np.all(np.isfinite(center)) and np.all(np.isfinite(size)) and np.all(np.isfinite(yaw))):
+            raise ValueError("ObstacleSet arrays must be finite")
+        if np.any(size <= 0):
+            raise ValueError("ObstacleSet.size must be > 0")
+        for name, arr in (("kind", kind), ("center", center), ("size", size), ("yaw", yaw)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+
+    @classmethod
+    def unchecked(cls, kind: np.ndarray, center: np.ndarray, size: np.ndarray, yaw: np.ndarray) -> "ObstacleSet":
+        """Wrap arrays that are valid by construction (samplers) without the checks' cost."""
+        obj = object.__new__(cls)
+        for name, arr in (("kind", kind), ("center", center), ("size", size), ("yaw", yaw)):
+            arr.setflags(write=False)
+            object.__setattr__(obj, name, arr)
+        return obj
+
+    def __len__(self) -> int:
+        return int(self.kind.shape[0])
+
+    @cached_property
+    def bounding_radius(self) -> np.ndarray:
+        """(K,) radius of the smallest sphere about `center` that contains each shape."""
+        return bounding_radius(self.kind, self.size)
+
+    @cached_property
+    def planar_radius(self) -> np.ndarray:
+        """(K,) radius of the smallest circle about the centre's x-y that contains the shape's x-y footprint."""
+        return planar_radius(self.kind, self.size)
+
+    def subset(self, index) -> "ObstacleSet":
+        return ObstacleSet(self.kind[index], self.center[index], self.size[index], self.yaw[index])
+
+    @staticmethod
+    def concat(sets: "list[ObstacleSet]") -> "ObstacleSet":
+        return ObstacleSet(
+            np.concatenate([s.kind for s in sets]),
+            np.concatenate([s.center for s in sets]).reshape(-1, 3),
+            np.concatenate([s.size for s in sets]).reshape(-1, 3),
+            np.concatenate([s.yaw for s in sets]),
+        )
+
+
+def bounding_radius(kind: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(...,) bounding-sphere radius for shape arrays kind (...,), size (..., 3); 0 for NONE."""
+    kind = np.asarray(kind)
+    size = np.asarray(size, dtype=np.float64)
+    r = np.where(
+        kind == SPHERE,
+        size[..., 0],
+        np.where(
+            kind == BOX,
+            np.sqrt(np.sum(size * size, axis=-1)),
+            np.sqrt(size[..., 0] ** 2 + size[..., 2] ** 2),  # cylinder: rim of an end cap
+        ),
+    )
+    return np.where(kind == NONE, 0.0, r)
+
+
+def planar_radius(kind: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(...,) x-y circumradius of each shape's footprint; 0 for NONE."""
+    kind = np.asarray(kind)
+    size = np.asarray(size, dtype=np.float64)
+    r = np.where(kind == BOX, np.hypot(size[..., 0], size[..., 1]), size[..., 0])
+    return np.where(kind == NONE, 0.0, r)
+
+
+@dataclass(frozen=True)
+class ObstacleBatch:
+    """B obstacle sets padded to K: kind (B, K) with NONE as padding, center (B, K, 3), size (B, K, 3),
+    yaw (B, K). Padding has size 1 and centre 0, so every array stays finite."""
+
+    kind: np.ndarray
+    center: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.kind.shape[0])
+
+    @property
+    def max_count(self) -> int:
+        return int(self.kind.shape[1])
+
+    def __getitem__(self, b: int) -> ObstacleSet:
+        keep = self.kind[b] != NONE
+        if keep.all():
+            return ObstacleSet.unchecked(self.kind[b], self.center[b], self.size[b], self.yaw[b])
+        return ObstacleSet.unchecked(self.kind[b][keep], self.center[b][keep], self.size[b][keep], self.yaw[b][keep])
+
+    @cached_property
+    def bounding_radius(self) -> np.ndarray:
+        return bounding_radius(self.kind, self.size)
+
+    @cached_property
+    def planar_radius(self) -> np.ndarray:
+        return planar_radius(self.kind, self.size)
+
+    @staticmethod
+    def stack(sets: "list[ObstacleSet]") -> "ObstacleBatch":
+        b = len(sets)
+        kmax = max((len(s) for s in sets), default=0)
+        kind = np.full((b, kmax), NONE, dtype=np.int8)
+        center, size, yaw = np.zeros((b, kmax, 3)), np.ones((b, kmax, 3)), np.zeros((b, kmax))
+        for i, s in enumerate(sets):
+            n = len(s)
+            kind[i, :n], center[i, :n], size[i, :n], yaw[i, :n] = s.kind, s.center, s.size, s.yaw
+        return ObstacleBatch(kind, center, size, yaw)
+
+    @staticmethod
+    def repeat(obstacles: ObstacleSet, b: int) -> "ObstacleBatch":
+        rep = lambda a: np.broadcast_to(a, (b,) + a.shape)  # noqa: E731 - read-only views, no copies
+        return ObstacleBatch(rep(obstacles.kind), rep(obstacles.center), rep(obstacles.size), rep(obstacles.yaw))
+
+
+def generators(seeds) -> list[np.random.Generator]:
+    """One independent generator per context seed: np.random.default_rng(seed)."""
+    return [np.random.default_rng(int(s)) for s in np.asarray(seeds, dtype=np.uint64).reshape(-1)]
+
+
+def _clear_mask(center: np.ndarray, rad: np.ndarray, points: np.ndarray, clearance: np.ndarray, planar: bool) -> np.ndarray:
+    """center (B, ..., 3), rad (B, ...), points (B, P, 3), clearance (P,) -> (B, ...) clear of all points."""
+    ok = np.ones(rad.shape, dtype=bool)
+    extra = (1,) * (rad.ndim - 1)
+    for q in range(points.shape[1]):
+        diff = center - points[:, q].reshape((-1,) + extra + (3,))
+        d2 = np.sum(diff[..., :2] ** 2 if planar else diff**2, axis=-1)
+        ok &= d2 > (clearance[q] + rad) ** 2
+    return ok
+
+
+def first_accepted(candidates: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """candidates (B, S, ...), ok (B, S) -> (the first accepted candidate of each row (B, ...), found (B,))."""
+    first = np.argmax(ok, axis=1)
+    return candidates[np.arange(candidates.shape[0]), first], ok.any(axis=1)
+
+
+@dataclass(frozen=True)
+class ObstacleSampler:
+    """How a random obstacle set is drawn: uniform centres in a box, a shape per obstacle, uniform sizes.
+
+    region_lo, region_hi: (3,) corners of the box the centres are drawn in (equal z for a plane).
+    kinds, kind_probs: the shapes and their probabilities.
+    radius: (lo, hi) for sphere and cylinder radii; half_extent: (lo, hi) for each box half extent
+    in x and y; half_height: (lo, hi) for box hz and cylinder half heights (spheres ignore it).
+    random_yaw: boxes get a uniform yaw in [0, pi) (else 0).
+    """
+
+    region_lo: tuple[float, float, float]
+    region_hi: tuple[float, float, float]
+    kinds: tuple[int, ...] = (CYLINDER, BOX)
+    kind_probs: tuple[float, ...] = (0.5, 0.5)
+    radius: tuple[float, float] = (0.2, 0.5)
+    half_extent: tuple[float, float] = (0.15, 0.4)
+    half_height: tuple[float, float] = (0.5, 0.5)
+    random_yaw: bool = True
+
+    N_UNIFORM = 8  # uniforms per candidate obstacle
+
+    def draw(self, u: np.ndarray):
+        """Candidate obstacles from uniforms u (..., 8) -> kind (...,), center (..., 3), size (..., 3), yaw (...,)."""
+        lo, hi = np.asarray(self.region_lo, dtype=np.float64), np.asarray(self.region_hi, dtype=np.float64)
+        cum = np.cumsum(self.kind_probs) / np.sum(self.kind_probs)
+        kind = np.asarray(self.kinds, dtype=np.int8)[np.minimum(np.searchsorted(cum, u[..., 0], side="right"), len(cum) - 1)]
+        center = lo + (hi - lo) * u[..., 1:4]
+        (r0, r1), (e0, e1), (z0, z1) = self.radius, self.half_extent, self.half_height
+        size = np.empty(u.shape[:-1] + (3,))
+        is_box = kind == BOX
+        size[..., 0] = np.where(is_box, e0 + (e1 - e0) * u[..., 4], r0 + (r1 - r0) * u[..., 4])
+        size[..., 1] = np.where(is_box, e0 + (e1 - e0) * u[..., 5], size[..., 0])
+        size[..., 2] = np.where(kind == SPHERE, size[..., 0], z0 + (z1 - z0) * u[..., 6])
+        yaw = np.where(is_box, np.pi * u[..., 7], 0.0) if self.random_yaw else np.zeros(u.shape[:-1])
+        return kind, center, size, yaw
+
+    def sample_batch(
+        self,
+        rngs: list[np.random.Generator],
+        count: int,
+        keep_clear=np.zeros((0, 3)),
+        clearance=(),
+        *,
+        planar: bool = False,
+        tries: int = 4,
+        max_rounds: int = 64,
+    ) -> ObstacleBatch:
+        """`count` obstacles per generator. An obstacle whose bounding sphere (circle if `planar`)
+        comes within clearance[q] of keep_clear point q ((P, 3), or (B, P, 3) per row) is rejected
+        and its slot takes the next candidate (rejection sampling per slot), so e.g. the goal stays
+        reachable. Each round draws (tries, count, 8) uniforms from every row still unfilled, so a
+        row's set depends on its own generator only."""
+        b = len(rngs)
+        points = np.asarray(keep_clear, dtype=np.float64)
+        points = np.broadcast_to(points, (b,) + points.shape[-2:]) if points.ndim == 2 else points
+        clearance = np.asarray(clearance, dtype=np.float64).reshape(-1)
+        kind = np.full((b, count), NONE, dtype=np.int8)
+        center, size, yaw = np.zeros((b, count, 3)), np.ones((b, count, 3)), np.zeros((b, count))
+        todo = np.ones((b, count), dtype=bool)
+        rows = np.arange(b)
+        for _ in range(max_rounds):
+            if rows.size == 0 or count == 0:
+                return ObstacleBatch(kind, center, size, yaw)
+            u = np.stack([rngs[i].random((tries, count, self.N_UNIFORM)) for i in rows]).swapaxes(1, 2)
+            k, c, s, y = self.draw(u)  # (R, count, tries, ...)
+            rad = planar_radius(k, s) if planar else bounding_radius(k, s)
+            ok = _clear_mask(c, rad, points[rows], clearance, planar)
+            first = np.argmax(ok, axis=2)
+            take = ok.any(axis=2) & todo[rows]
+            r_i, j_i = np.nonzero(take)
+            t_i = first[r_i, j_i]
+            dst = rows[r_i]
+            kind[dst, j_i], center[dst, j_i] = k[r_i, j_i, t_i], c[r_i, j_i, t_i]
+            size[dst, j_i], yaw[dst, j_i] = s[r_i, j_i, t_i], y[r_i, j_i, t_i]
+            todo[dst, j_i] = False
+            rows = rows[todo[rows].any(axis=1)]
+        raise RuntimeError(f"could not place {count} obstacles clear of the keep-clear points in {max_rounds} rounds")
+
+    def sample(self, rng: np.random.Generator, count: int, keep_clear=np.zeros((0, 3)), clearance=(), *,
+               planar: bool = False) -> ObstacleSet:
+        """One set: exactly what sample_batch gives for this generator."""
+        return self.sample_batch([rng], count, keep_clear, clearance, planar=planar)[0]
+
+
+def clear_of(points: np.ndarray, radius: float, obstacles: ObstacleSet, *, planar: bool = False,
+             per_obstacle: bool = False) -> np.ndarray:
+    """Conservative clearance: (n,) True where a ball (disc if planar) of `radius` at each of
+    points (n, 3) misses every obstacle's bounding sphere (circle). With per_obstacle: (n, K)."""
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    if planar:
+        d = np.hypot(points[:, None, 0] - obstacles.center[None, :, 0], points[:, None, 1] - obstacles.center[None, :, 1])
+        ok = d > radius + obstacles.planar_radius[None]
+    else:
+        d = np.linalg.norm(points[:, None, :] - obstacles.center[None], axis=-1)
+        ok = d > radius + obstacles.bounding_radius[None]
+    return ok if per_obstacle else np.all(ok, axis=1)
+
+
+def rejection_sample(
+    rngs: list[np.random.Generator],
+    propose: Callable[[np.ndarray], np.ndarray],
+    accept: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    n_uniform: int,
+    *,
+    tries: int = 16,
+    max_rounds: int = 256,
+) -> np.ndarray:
+    """The first accepted candidate per generator, (B, d).
+
+    propose(u (R, tries, n_uniform)) -> candidates (R, tries, d); accept(candidates, rows (R,)) ->
+    (R, tries) bool, where rows index the batch (so accept can look up each row's obstacles). Each
+    round draws (tries, n_uniform) uniforms from every row still without a candidate: a row's result
+    depends on its own generator only, whatever the batch."""
+    b = len(rngs)
+    out = None
+    rows = np.arange(b)
+    for _ in range(max_rounds):
+        if rows.size == 0:
+            return out if out is not None else np.zeros((0, 0))
+        u = np.stack([rngs[i].random((tries, n_uniform)) for i in rows])
+        cands = propose(u)
+        chosen, found = first_accepted(cands, accept(cands, rows))
+        if out is None:
+            out = np.zeros((b,) + cands.shape[2:])
+        out[rows[found]] = chosen[found]
+        rows = rows[~found]
+    raise RuntimeError(f"rejection sampling found no acceptable candidate in {max_rounds * tries} tries")
+
+
+@dataclass(frozen=True)
+class Context:
+    """One rollout's environment: start state (d,), goal position (3,), obstacles."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    obstacles: ObstacleSet
+
+
+@dataclass(frozen=True)
+class ContextBatch:
+    """B contexts: start (B, d), goal (B, 3), obstacles; ctx[b] is the Context of row b."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    obstacles: ObstacleBatch
+
+    def __len__(self) -> int:
+        return int(self.start.shape[0])
+
+    def __getitem__(self, b: int) -> Context:
+        return Context(start=self.start[b], goal=self.goal[b], obstacles=self.obstacles[b])
+
+
+# Named static obstacle sets for figures (paper Fig. 2). Literal so a figure never changes with code
+# that samples random sets. The car's: vertical prisms spanning z in [-0.5, 0.5] between a start
+# region at x in [0, 2.5] and the goal at (10, 0).
+_STATIC_SETS: dict[str, tuple[list[int], list[tuple[float, float, float]], list[tuple[float, float, float]], list[float]]] = {
+    "car-fig2": (
+        [CYLINDER, BOX, CYLINDER, CYLINDER, BOX, CYLINDER, BOX, CYLINDER, BOX, CYLINDER],
+        [(3.0, 1.2, 0), (3.4, -1.4, 0), (4.6, 0.1, 0), (5.5, 2.2, 0), (6.0, -1.6, 0),
+         (6.6, 0.6, 0), (7.6, 2.0, 0), (7.9, -0.5, 0), (8.8, 1.0, 0), (4.8, -2.8, 0)],
+        [(0.40, 0.40, 0.5), (0.35, 0.25, 0.5), (0.45, 0.45, 0.5), (0.35, 0.35, 0.5), (0.30, 0.40, 0.5),
+         (0.30, 0.30, 0.5), (0.25, 0.35, 0.5), (0.40, 0.40, 0.5), (0.20, 0.30, 0.5), (0.30, 0.30, 0.5)],
+        [0.0, 0.4, 0.0, 0.0, 1.0, 0.0, 0.2, 0.0, 0.7, 0.0],
+    ),
+}
+STATIC_SET_NAMES = tuple(_STATIC_SETS)
+
+
+def static_obstacle_set(name: str) -> ObstacleSet:
+    """A named, fixed obstacle set (for figures): one of STATIC_SET_NAMES."""
+    if name not in _STATIC_SETS:
+        raise KeyError(f"unknown static obstacle set {name!r}; known: {list(_STATIC_SETS)}")
+    kind, center, size, yaw = _STATIC_SETS[name]
+    return ObstacleSet(np.array(kind), np.array(center, dtype=np.float64), np.array(size, dtype=np.float64), np.array(yaw))
+
+
+__all__ = [
+    "NONE", "SPHERE", "BOX", "CYLINDER", "KIND_NAMES", "ObstacleSet", "ObstacleBatch", "ObstacleSampler",
+    "Context", "ContextBatch", "generators", "bounding_radius", "planar_radius", "clear_of", "first_accepted",
+    "rejection_sample", "static_obstacle_set", "STATIC_SET_NAMES",
+]
