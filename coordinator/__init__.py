@@ -1,0 +1,1 @@
+"""The coordinator of a PROPS run: leases, replay, updates, progress, checkpoints, and the CLI."""

@@ -1,0 +1,67 @@
+"""Start a run: open the bus (embedded router or client), start local workers, run, clean up."""
+from __future__ import annotations
+
+import logging
+import re
+import threading
+from typing import Callable
+
+from protocol import bus
+from rollout_worker.worker import WorkerConfig, start_processes
+
+from .config import RunConfig
+from .run import Coordinator
+
+log = logging.getLogger("props.coordinator")
+
+
+def local_endpoint(endpoint: str) -> str:
+    """Where a worker on this machine reaches a listening endpoint (0.0.0.0 and [::] mean any)."""
+    return re.sub(r"^(tcp|tls|udp|quic)/(0\.0\.0\.0|\[::\])(:\d+)$", r"\1/127.0.0.1\3", endpoint)
+
+
+def session_config(config: RunConfig):
+    if config.connect:
+        return bus.make_config(
+            "client", connect=list(config.connect), config_file=config.zenoh_config or None, link_lease_ms=config.link_lease_ms
+        )
+    return bus.make_config(
+        "router", listen=list(config.listen), config_file=config.zenoh_config or None, link_lease_ms=config.link_lease_ms
+    )
+
+
+def start(
+    config: RunConfig,
+    *,
+    resume: bool = False,
+    on_progress: Callable[[dict], None] | None = None,
+    stop: threading.Event | None = None,
+    attach: Callable[[Coordinator], None] | None = None,
+) -> dict:
+    """Run to the stopping rule (or until `stop` is set); returns the final record."""
+    coordinator = Coordinator(config, resume=resume, on_progress=on_progress)
+    if attach is not None:
+        attach(coordinator)
+    cfg = coordinator.config
+    workers = []
+    with bus.open_session(session_config(cfg)) as session:
+        try:
+            if cfg.local_workers > 0:
+                endpoints = tuple(cfg.connect) if cfg.connect else tuple(local_endpoint(e) for e in cfg.listen)
+                wcfg = WorkerConfig(
+                    connect=endpoints, run=cfg.run_id, worker_id=f"local-{cfg.run_id}", zenoh_config=cfg.zenoh_config,
+                    exit_when_done=True, link_lease_ms=cfg.link_lease_ms,
+                )
+                workers = start_processes(wcfg, cfg.local_workers, logging.WARNING)
+            result = coordinator.run(session, stop)
+        finally:
+            # Local workers see "finished" and leave; give them a moment to undeclare, then insist.
+            finished = coordinator.phase == "finished"
+            for w in workers:
+                w.join(timeout=10 if finished else 0.1)
+            for w in workers:
+                if w.is_alive():
+                    w.terminate()
+                    w.join(timeout=5)
+    result["run_dir"] = cfg.run_dir
+    return result

@@ -1,0 +1,216 @@
+"""`props-coord`: run PROPS (or a baseline) over Zenoh, and watch or query runs on the bus."""
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from protocol import bus, keys
+from protocol.records import decode_record
+
+from .config import ConfigError, RunConfig, load_toml
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="PROPS: PAC Robust Policy Search on a Zenoh bus. `props-coord start` runs the car scenario "
+    "to its stopping rule with an embedded router and one local worker per core.",
+)
+console = Console()
+
+ConnectOpt = Annotated[
+    list[str],
+    typer.Option("--connect", "-c", help="Router endpoint(s) to join as a client, e.g. tcp/10.0.0.5:7447 (repeatable)."),
+]
+
+
+@app.callback()
+def main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def _fail(message: str, code: int = 2):
+    console.print(f"[bold red]error:[/] {message}")
+    raise typer.Exit(code)
+
+
+@app.command()
+def start(
+    task: Annotated[Optional[str], typer.Option(help="Scenario: car | quadrotor | quadratic.")] = None,
+    algorithm: Annotated[Optional[str], typer.Option("--algorithm", "-a", help="props | rwr | reps | pgpe | lsfd | cmaes.")] = None,
+    M: Annotated[Optional[int], typer.Option("-M", help="Samples per batch (paper: 300).")] = None,
+    L: Annotated[Optional[int], typer.Option("-L", help="Batches kept in the replay (paper: 20).")] = None,
+    delta: Annotated[Optional[float], typer.Option(help="The bound holds with probability >= 1 - delta (paper: 0.05).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed root: fixes every batch, whatever the workers.")] = None,
+    bound_threshold: Annotated[Optional[float], typer.Option(help="Stop once the PAC bound on cost is at or below this.")] = None,
+    collision_threshold: Annotated[Optional[float], typer.Option(help="Also stop once the PAC bound on P(collision) is at or below this.")] = None,
+    max_iterations: Annotated[Optional[int], typer.Option(help="Stop after this many batches.")] = None,
+    run_id: Annotated[Optional[str], typer.Option(help="Run id (key chunk on the bus); default <task>-<random>.")] = None,
+    run_dir: Annotated[Optional[str], typer.Option(help="Run directory; default runs/<run id>.")] = None,
+    listen: Annotated[Optional[list[str]], typer.Option("--listen", "-l", help="Endpoint(s) of the embedded router (default tcp/127.0.0.1:7447; tcp/0.0.0.0:7447 for other hosts).")] = None,
+    connect: ConnectOpt = [],
+    zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file (TLS, access control; see deploy/).")] = None,
+    local_workers: Annotated[Optional[int], typer.Option(help="Worker processes on this machine (default: one per core; 0 for remote workers only).")] = None,
+    config: Annotated[Optional[Path], typer.Option("--config", help="TOML file of settings (command-line options win).")] = None,
+    resume: Annotated[Optional[Path], typer.Option(help="Continue the run in this directory from its last checkpoint.")] = None,
+    display: Annotated[bool, typer.Option(help="Live progress table (--no-display: one JSON line per iteration).")] = True,
+) -> None:
+    """Run policy search to its stopping rule: PAC bound <= --bound-threshold, or --max-iterations.
+
+    Publishes the policy, leases sample indices to workers, keeps the replay of the last L batches,
+    certifies each policy with the PAC bound, writes progress, checkpoints and the final policy to
+    the run directory. Kill it at any time and continue with --resume RUN_DIR.
+    """
+    from . import app as runner
+    from .display import RunDisplay
+
+    try:
+        values: dict = {}
+        if resume is not None:
+            from . import checkpoint as ckpt
+
+            path = resume / ckpt.CONFIG
+            if not path.is_file():
+                _fail(f"--resume {resume}: no {ckpt.CONFIG}; is it a run directory of props-coord start?")
+            values = ckpt.read_json(path)["config"]
+            values.update(run_dir=str(resume))
+        elif config is not None:
+            values = load_toml(config)
+        given = {
+            "task": task, "algorithm": algorithm, "M": M, "L": L, "delta": delta, "seed": seed,
+            "bound_threshold": bound_threshold, "collision_threshold": collision_threshold, "max_iterations": max_iterations, "run_id": run_id, "run_dir": run_dir,
+            "listen": listen, "connect": connect or None, "zenoh_config": zenoh_config, "local_workers": local_workers,
+        }
+        if resume is not None:
+            # A resumed run keeps what decides its result; only where it runs may change.
+            fixed = [k for k in ("task", "algorithm", "M", "L", "delta", "seed", "run_id") if given[k] is not None]
+            if fixed:
+                _fail(f"--resume keeps the run's settings; drop {', '.join('--' + f.replace('_', '-') for f in fixed)}")
+        values.update({k: v for k, v in given.items() if v is not None})
+        cfg = RunConfig.from_dict(values, where=str(config or resume or "options"))
+    except ConfigError as e:
+        _fail(str(e))
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    view = RunDisplay(console) if display else None
+
+    def on_progress(record):
+        if view is not None:
+            view.on_progress(record)
+        else:
+            print(json.dumps(record), flush=True)
+
+    def attach(coordinator):
+        if view is not None:
+            view.coordinator = coordinator
+
+    try:
+        if view is not None:
+            view.__enter__()
+        try:
+            result = runner.start(cfg, resume=resume is not None, on_progress=on_progress, stop=stop, attach=attach)
+        except KeyboardInterrupt:
+            stop.set()
+            result = {"interrupted": True}
+        finally:
+            if view is not None:
+                view.__exit__(None, None, None)
+    except (ValueError, FileExistsError, FileNotFoundError, ConnectionError) as e:
+        _fail(str(e))
+    if result.get("interrupted"):
+        console.print(f"[yellow]interrupted[/]; continue with: props-coord start --resume {result.get('run_dir', cfg.resolved().run_dir)}")
+        raise typer.Exit(130)
+    b = result["bound"]
+    console.print(
+        f"[bold green]done[/] after iteration {result['iteration']} ({', '.join(k for k, v in result['stopped_by'].items() if v)}): "
+        f"with probability >= {1 - result['delta']:.0%} the expected cost is <= {b['cost'] if b['cost'] is not None else 'undefined'} "
+        f"and P(collision) <= {b['collision'] if b['collision'] is not None else 'undefined'}. "
+        f"Empirical cost {result['cost_mean']:.4g}, collisions {100 * result['collision_rate']:.1f}%. "
+        f"Final policy: {Path(result['run_dir']) / 'final_policy.json'}"
+    )
+
+
+def _client(connect: list[str]):
+    return bus.open_session(bus.make_config("client", connect=connect or [bus.DEFAULT_LISTEN]))
+
+
+@app.command()
+def status(
+    connect: ConnectOpt = [],
+    run: Annotated[str, typer.Option("--run", help="Run id; default: every run on the bus.")] = "",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the raw status records.")] = False,
+    timeout: Annotated[float, typer.Option(help="Seconds to wait for answers.")] = 3.0,
+) -> None:
+    """Ask the coordinators on the bus for their run's state, settings and latest progress."""
+    import zenoh
+
+    key = keys.RunKeys(run).status if run else keys.ALL_STATUS
+    found = 0
+    with _client(connect) as session:
+        for reply in session.get(key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
+            if reply.ok is None:
+                continue
+            rec = decode_record(reply.ok.payload.to_bytes())
+            found += 1
+            if as_json:
+                print(json.dumps(rec))
+                continue
+            p = rec.get("progress") or {}
+            bound = (p.get("bound") or {})
+            console.print(
+                f"[bold]{rec['run']}[/] {rec['config']['task']}/{rec['config']['algorithm']}: {rec['state']}, iteration {rec['iteration']}, "
+                f"{rec['collected']}/{rec['config']['M']} samples, {len(rec['workers'])} workers; "
+                f"bound on cost {bound.get('cost', 'n/a')}, on P(collision) {bound.get('collision', 'n/a')}"
+            )
+    if not found:
+        _fail(f"no coordinator answered on {connect or [bus.DEFAULT_LISTEN]} within {timeout}s", 1)
+
+
+@app.command()
+def watch(
+    connect: ConnectOpt = [],
+    run: Annotated[str, typer.Option("--run", help="Run id; default: every run on the bus.")] = "",
+    as_json: Annotated[bool, typer.Option("--json", help="Print each progress record as a JSON line.")] = False,
+    count: Annotated[int, typer.Option(help="Exit after this many records (0: never).")] = 0,
+) -> None:
+    """Follow the progress of runs on the bus (any run, from any host that reaches a router)."""
+    import queue
+
+    from .display import progress_table
+
+    key = keys.RunKeys(run).progress if run else keys.ALL_PROGRESS
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    rows: dict[str, list] = {}
+    seen = 0
+    with _client(connect) as session:
+        sub = session.declare_subscriber(key, lambda s: q.put(s.payload.to_bytes()))
+        try:
+            while count == 0 or seen < count:
+                try:
+                    raw = q.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+                rec = decode_record(raw)
+                seen += 1
+                if as_json:
+                    print(json.dumps(rec), flush=True)
+                else:
+                    rows.setdefault(rec["run"], []).append(rec)
+                    console.print(progress_table(rows[rec["run"]][-1:], title=rec["run"]))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sub.undeclare()
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,439 @@
+"""One PROPS run on the bus: publish, collect, tell, report, checkpoint, until a stopping rule fires.
+
+The main thread runs the iteration; zenoh threads answer lease, submit, policy and status queries
+under one short-held lock. Anything a callback wants published goes through a queue that the main
+thread drains, so no callback ever blocks on the bus.
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from props.algorithms import make_algorithm
+from props.bound import certify
+from props.replay import Batch, Replay
+from props.sampling import SamplingPlan, draw_gains
+from props.termination import check_termination
+from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, decode
+from protocol import bus, records
+from rollout_worker.tasks import default_task, make_task
+
+from . import checkpoint as ckpt
+from .config import RunConfig
+from .leases import LeaseBook
+
+log = logging.getLogger("props.coordinator")
+
+def algorithm_config(config: RunConfig) -> dict:
+    """The algorithm's hyperparameters: its own table, with M (and L, delta for PROPS) from the run."""
+    out = dict(config.algorithm_config)
+    out["M"] = config.M
+    if config.algorithm == "props":
+        out.setdefault("L", config.L)
+        out.setdefault("delta", config.delta)
+    return out
+
+
+@dataclass
+class IterationState:
+    """What the callbacks read: replaced (not mutated) at each iteration under the lock."""
+
+    it: int
+    plan: SamplingPlan
+    policy: Policy
+    book: LeaseBook
+    started: float
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+class Coordinator:
+    def __init__(self, config: RunConfig, *, resume: bool = False, on_progress: Callable[[dict], None] | None = None):
+        self.config = config.resolved()
+        self.keys = RunKeys(self.config.run_id)
+        self.run_dir = Path(self.config.run_dir)
+        self.on_progress = on_progress or (lambda record: None)
+        base = default_task(self.config.task)
+        spec = base.spec
+        spec["params"].update(self.config.task_params)
+        self.task = make_task(spec)  # refuses bad task_params with the parameter's name
+        self.alg = make_algorithm(self.config.algorithm, algorithm_config(self.config))
+        self.lock = threading.Lock()
+        self.outbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.workers: set[str] = set()
+        self.rejected: Counter = Counter()
+        self.lease_counts: Counter = Counter()
+        self.phase = "starting"  # starting | collect | update | finished
+        self.latest: dict | None = None
+        self.finished_reason: dict | None = None
+        self.history_predicted: float | None = None
+        self.elapsed_before = 0.0
+        if resume:
+            self._load()
+        else:
+            self.iteration = 0
+            mu0, sigma0 = self.task.default_policy()
+            self.alg_state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
+            self.replay = Replay(self.config.L)
+            self._init_run_dir()
+
+    # ---- run directory ---------------------------------------------------------------------
+    def _init_run_dir(self) -> None:
+        if (self.run_dir / ckpt.CHECKPOINT).exists():
+            raise FileExistsError(
+                f"run directory {self.run_dir} already holds a run; continue it with --resume {self.run_dir} "
+                "or choose another --run-dir"
+            )
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        ckpt.write_json(self.run_dir / ckpt.CONFIG, {"config": self.config.to_dict(), "task_spec": self.task.spec})
+        for name in (ckpt.PROGRESS, ckpt.EVENTS):
+            (self.run_dir / name).write_bytes(b"")
+
+    def _load(self) -> None:
+        state = ckpt.load_checkpoint(self.run_dir)
+        saved = ckpt.read_json(self.run_dir / ckpt.CONFIG)
+        if saved["task_spec"] != self.task.spec:
+            raise ValueError(f"--resume {self.run_dir}: the task spec differs from the one the run started with")
+        self.iteration = state["iteration"]
+        self.alg_state = state["alg_state"]
+        self.replay = state["replay"]
+        self.rejected = Counter(state["rejected"])
+        self.lease_counts = Counter(state["lease_counts"])
+        self.history_predicted = state["predicted"]
+        self.elapsed_before = state["elapsed"]
+        ckpt.truncate_progress(self.run_dir / ckpt.PROGRESS, self.iteration)
+
+    def _checkpoint(self) -> None:
+        ckpt.save_checkpoint(
+            self.run_dir,
+            {
+                "iteration": self.iteration,
+                "alg_state": self.alg_state,
+                "replay": self.replay,
+                "rejected": dict(self.rejected),
+                "lease_counts": dict(self.lease_counts),
+                "predicted": self.history_predicted,
+                "elapsed": self.elapsed_before + time.monotonic() - self.t0,
+            },
+        )
+
+    # ---- the run -------------------------------------------------------------------------------
+    def run(self, session: zenoh.Session, stop: threading.Event | None = None) -> dict:
+        """Run to a stopping rule on an open session; returns the final record."""
+        stop = stop or threading.Event()
+        self.t0 = time.monotonic()
+        k = self.keys
+        self.pub_policy = bus.publisher(session, k.policy, bus.MSGPACK)
+        self.pub_progress = bus.publisher(session, k.progress, bus.JSON)
+        self.pub_events = bus.publisher(session, k.events, bus.JSON)
+        handles = [
+            session.liveliness().declare_token(k.alive_coordinator),
+            session.declare_queryable(k.lease, self._on_lease, complete=True),
+            session.declare_queryable(k.submit, self._on_submit, complete=True),
+            session.declare_queryable(k.policy, self._on_policy_query, complete=True),
+            session.declare_queryable(k.status, self._on_status_query, complete=True),
+            session.liveliness().declare_subscriber(k.alive_workers, self._on_liveliness, history=True),
+        ]
+        try:
+            self._event("run_started", config=self.config.to_dict(), resumed_at=self.iteration)
+            while True:
+                self.publish(self.iteration)
+                if not self.collect(stop):
+                    self._flush()
+                    return {"interrupted": True, "iteration": self.iteration}
+                record = self.report()
+                reasons = check_termination(
+                    self.iteration + 1, record["bound"]["cost"], self._termination_config(), record["bound"]["collision"]
+                )
+                if any(reasons.values()):
+                    return self.finish(record, reasons)
+                self.tell()
+                self.iteration += 1
+                self._checkpoint()
+        finally:
+            if self.finished_reason:
+                self._linger(stop)
+            self._flush()
+            for h in reversed(handles):
+                try:
+                    h.undeclare()
+                except Exception:  # the session may already be closing
+                    pass
+
+    def _linger(self, stop: threading.Event, grace_s: float = 5.0) -> None:
+        """Keep answering "finished" for a moment so workers learn the run ended and leave cleanly."""
+        end = time.monotonic() + grace_s
+        while time.monotonic() < end and not stop.is_set():
+            with self.lock:
+                if not self.workers:
+                    return
+            self._flush()
+            time.sleep(0.05)
+
+    def _termination_config(self):
+        from props.termination import TerminationConfig
+
+        c = self.config
+        return TerminationConfig(
+            bound_threshold=c.bound_threshold, collision_threshold=c.collision_threshold, max_iterations=c.max_iterations
+        )
+
+    # publish: a new lease book and the policy of iteration `it`
+    def publish(self, it: int) -> None:
+        plan = self.alg.plan(self.alg_state)
+        policy = Policy(
+            run=self.keys.run, it=it, job="train", task=self.task.spec, algorithm=self.config.algorithm,
+            M=self.config.M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
+            b=float(self.task.cost_bound),
+        )
+        with self.lock:
+            self.current = IterationState(it, plan, policy, LeaseBook(self.config.M, self.task.n, self.config.lease), time.monotonic())
+            self.phase = "collect"
+        self.pub_policy.put(policy.encode())
+
+    # collect: wait until every sample index is in, expiring leases meanwhile
+    def collect(self, stop: threading.Event) -> bool:
+        cur = self.current
+        while not cur.done.wait(0.05):
+            self._flush()
+            if stop.is_set():
+                return False
+            with self.lock:
+                expired = cur.book.expire(time.monotonic())
+            for rec in expired:
+                self._event("lease_expired", lease=rec.lease, worker=rec.worker, start=rec.start, stop=rec.stop, why="deadline")
+        self._flush()
+        return True
+
+    # report: the batch joins the replay; the bound of the current policy is certified and published
+    def report(self) -> dict:
+        cur = self.current
+        with self.lock:
+            self.phase = "update"
+            book = cur.book
+            for name, v in book.counts.items():
+                self.lease_counts[name] += v
+        batch = Batch(plan=cur.plan, xi=book.xi.copy(), costs=book.costs.copy(), collided=book.collided.copy(), b=float(self.task.cost_bound))
+        self.replay = self.replay.push(batch)
+        cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta)
+        wall = time.monotonic() - cur.started
+        policy = self.alg.policy(self.alg_state)
+        record = {
+            "algorithm": self.config.algorithm,
+            "task": self.config.task,
+            "M": self.config.M,
+            "L": self.config.L,
+            "delta": self.config.delta,
+            "b": float(self.task.cost_bound),
+            "cost": {
+                "mean": float(batch.costs.mean()),
+                "std": float(batch.costs.std()),
+                "min": float(batch.costs.min()),
+                "max": float(batch.costs.max()),
+            },
+            "collision_rate": float(batch.collided.mean()),
+            "bound": {
+                "cost": cost_bound.value,
+                "cost_alpha": cost_bound.alpha,
+                "collision": collision_bound.value,
+                "collision_alpha": collision_bound.alpha,
+                "undefined_reason": cost_bound.reason or collision_bound.reason,
+            },
+            "predicted_bound": self.history_predicted,
+            "policy": {"mu": policy.mu.tolist(), "factor": policy.factor.tolist(), "gain_names": list(self.task.gain_names)},
+            "workers": len(self.workers),
+            "rollouts_per_s": self.config.M / wall if wall > 0 else None,
+            "batch_wall_s": wall,
+            "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
+            "rejected": dict(self.rejected),
+            "leases": dict(self.lease_counts),
+        }
+        raw = records.encode_record(records.PROGRESS, self.keys.run, cur.it, record)
+        ckpt.append_line(self.run_dir / ckpt.PROGRESS, raw)
+        self.pub_progress.put(raw)
+        self.latest = records.decode_record(raw)
+        self.on_progress(self.latest)
+        return record
+
+    # tell: the algorithm's update from the replay
+    def tell(self) -> None:
+        self.alg_state, info = self.alg.tell(self.alg_state, self.replay)
+        self.history_predicted = info.get("bound") if isinstance(info, dict) else None
+
+    def finish(self, record: dict, reasons: dict) -> dict:
+        self.finished_reason = reasons
+        policy = self.alg.policy(self.alg_state)
+        final = {
+            "run": self.keys.run,
+            "iteration": self.current.it,
+            "task": self.task.spec,
+            "algorithm": self.config.algorithm,
+            "gain_names": list(self.task.gain_names),
+            "mu": policy.mu.tolist(),
+            "factor": policy.factor.tolist(),
+            "bound": record["bound"],
+            "delta": self.config.delta,
+            "cost_mean": record["cost"]["mean"],
+            "collision_rate": record["collision_rate"],
+            "stopped_by": reasons,
+        }
+        ckpt.write_json(self.run_dir / ckpt.FINAL, records._clean(final))
+        self._checkpoint()
+        with self.lock:
+            self.phase = "finished"
+        self._event("run_finished", reasons=reasons, final=final)
+        self._flush()
+        return final
+
+    # ---- callbacks (zenoh threads) ---------------------------------------------------------------
+    def _reject(self, query: zenoh.Query, it: int, code: str, reason: str, count: bool = True) -> None:
+        if count:
+            with self.lock:
+                self.rejected[code] += 1
+            self.outbox.put(("input_rejected", {"code": code, "reason": reason}))
+        query.reply_err(Reject(run=self.keys.run, it=it, code=code, reason=reason).encode(), encoding=bus.MSGPACK)
+
+    def _decode(self, query: zenoh.Query, *types):
+        try:
+            msg = decode(query.payload.to_bytes() if query.payload is not None else None, *types)
+        except ProtocolError as e:
+            self._reject(query, 0, e.code, str(e))
+            return None
+        if msg.run != self.keys.run:
+            self._reject(query, msg.it, "wrong_run", f"this coordinator runs {self.keys.run!r}, not {msg.run!r}")
+            return None
+        return msg
+
+    def _on_lease(self, query: zenoh.Query) -> None:
+        with query:
+            req = self._decode(query, LeaseRequest)
+            if req is None:
+                return
+            with self.lock:
+                cur, phase = getattr(self, "current", None), self.phase
+                if phase == "finished":
+                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
+                elif phase != "collect" or cur is None:
+                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.02, reason=f"coordinator is in {phase}")
+                else:
+                    self.workers.add(req.worker)  # a lease request proves liveness even before the token shows
+                    rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic())
+                    if rec is None:
+                        reply = Wait(run=self.keys.run, it=cur.it, retry_s=0.02, reason="batch fully leased")
+                    else:
+                        reply = Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop, deadline_s=rec.deadline - rec.issued)
+            query.reply(self.keys.lease, reply.encode(), encoding=bus.MSGPACK)
+
+    def _on_submit(self, query: zenoh.Query) -> None:
+        with query:
+            sub = self._decode(query, Submit)
+            if sub is None:
+                return
+            with self.lock:
+                cur, phase = getattr(self, "current", None), self.phase
+            if cur is None:
+                self._reject(query, sub.it, "not_ready", "no batch is being collected yet")
+                return
+            if sub.it > cur.it:
+                self._reject(query, sub.it, "wrong_iteration", f"iteration {sub.it} is ahead of the current {cur.it}")
+                return
+            if sub.it < cur.it or phase != "collect":
+                # Late: that batch is complete and the first valid results won. Acknowledge, so the
+                # worker stops retrying, with every sample counted as a duplicate.
+                with self.lock:
+                    self.rejected["stale"] += 1
+                k = sub.stop - sub.start
+                query.reply(self.keys.submit, Ack(run=self.keys.run, it=sub.it, lease=sub.lease, accepted=0, duplicates=k).encode(), encoding=bus.MSGPACK)
+                return
+            rec = cur.book.known(sub.lease)
+            if rec is None or not (rec.start <= sub.start and sub.stop <= rec.stop):
+                self._reject(query, sub.it, "unknown_lease", f"lease {sub.lease} [{sub.start}, {sub.stop}) was not issued in iteration {sub.it}")
+                return
+            if sub.xi.shape[1] != cur.plan.n:
+                self._reject(query, sub.it, "bad_shape", f"xi has {sub.xi.shape[1]} gains, the task has {cur.plan.n}")
+                return
+            expected = draw_gains(cur.plan, self.config.seed, cur.it, np.arange(sub.start, sub.stop))
+            if not np.allclose(sub.xi, expected, rtol=1e-9, atol=1e-12):
+                self._reject(query, sub.it, "forged_gains", "gains do not match the draws of (seed, iteration, index)")
+                return
+            b = float(self.task.cost_bound)
+            if np.any(sub.costs < 0) or np.any(sub.costs > b):
+                self._reject(query, sub.it, "cost_out_of_bound", f"costs must lie in [0, b = {b}]; saturate them at b")
+                return
+            with self.lock:
+                if self.current is not cur:  # the batch moved on while we checked
+                    accepted, dup = 0, sub.stop - sub.start
+                else:
+                    accepted, dup = cur.book.accept(rec, sub.start, expected, sub.costs, sub.collided)
+                    if cur.book.complete:
+                        cur.done.set()
+            query.reply(self.keys.submit, Ack(run=self.keys.run, it=sub.it, lease=sub.lease, accepted=accepted, duplicates=dup).encode(), encoding=bus.MSGPACK)
+
+    def _on_policy_query(self, query: zenoh.Query) -> None:
+        with query:
+            cur = getattr(self, "current", None)
+            if cur is None:
+                query.reply_err(Reject(run=self.keys.run, it=0, code="not_ready", reason="no policy yet").encode(), encoding=bus.MSGPACK)
+            else:
+                query.reply(self.keys.policy, cur.policy.encode(), encoding=bus.MSGPACK)
+
+    def status_record(self) -> bytes:
+        cur = getattr(self, "current", None)
+        with self.lock:
+            body = {
+                "state": self.phase,
+                "config": self.config.to_dict(),
+                "task_spec": self.task.spec,
+                "workers": sorted(self.workers),
+                "collected": cur.book.n_filled if cur else 0,
+                "progress": self.latest,
+                "rejected": dict(self.rejected),
+                "stopped_by": self.finished_reason,
+            }
+        return records.encode_record(records.STATUS, self.keys.run, cur.it if cur else self.iteration, body)
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(self.keys.status, self.status_record(), encoding=bus.JSON)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        worker = self.keys.worker_of(str(sample.key_expr))
+        if worker is None:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self.lock:
+                self.workers.add(worker)
+            self.outbox.put(("worker_joined", {"worker": worker}))
+        else:
+            with self.lock:
+                self.workers.discard(worker)
+                cur = getattr(self, "current", None)
+                dropped = cur.book.drop_worker(worker) if cur else []
+            self.outbox.put(("worker_left", {"worker": worker}))
+            for rec in dropped:
+                self.outbox.put(("lease_expired", {"lease": rec.lease, "worker": worker, "start": rec.start, "stop": rec.stop, "why": "worker left"}))
+
+    # ---- events ------------------------------------------------------------------------------------
+    def _event(self, kind: str, **detail) -> None:
+        it = self.current.it if getattr(self, "current", None) else self.iteration
+        raw = records.event(self.keys.run, it, kind, **detail)
+        ckpt.append_line(self.run_dir / ckpt.EVENTS, raw)
+        self.pub_events.put(raw)
+
+    def _flush(self) -> None:
+        while True:
+            try:
+                kind, detail = self.outbox.get_nowait()
+            except queue.Empty:
+                return
+            if kind == "input_rejected":
+                log.warning("rejected input: %s", detail["reason"])
+            self._event(kind, **detail)

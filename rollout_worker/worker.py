@@ -1,0 +1,228 @@
+"""The stateless rollout worker: ask for a lease, simulate it as one batch, submit until acknowledged.
+
+Everything a worker needs is in the policy and the lease, so workers may join, die or be restarted
+at any moment. With --procs P the worker runs P such loops in processes started with `spawn`
+(zenoh does not survive fork), each with its own session and liveliness token.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from props.sampling import SamplingPlan, context_seeds, draw_gains
+from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, bus, decode, keys
+from protocol.records import decode_record
+
+from .tasks import Task, TaskSpecError, make_task
+
+log = logging.getLogger("props.worker")
+
+EXIT_SPEC_REFUSED = 3
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    connect: tuple[str, ...] = (bus.DEFAULT_LISTEN,)  # routers (or the coordinator's embedded one)
+    run: str = ""  # run id to serve; '' : the first coordinator found on the bus
+    worker_id: str = ""  # '' : host-pid-random (must be unique on the bus)
+    zenoh_config: str = ""  # a zenoh config file (TLS credentials, see deploy/)
+    exit_when_done: bool = False  # exit when the run finishes (local workers) instead of waiting for the next
+    request_timeout_s: float = 5.0
+    link_lease_ms: int = 3000
+
+
+def default_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:24] or "host"
+    return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+class SpecRefused(RuntimeError):
+    pass
+
+
+@dataclass
+class _Cache:
+    """Per-worker caches: the policy of the current iteration and the task built from its spec."""
+
+    policy: Policy | None = None
+    plan: SamplingPlan | None = None
+    task: Task | None = None
+    spec_json: str = ""
+    rate: float = 0.0  # samples/s measured on the last lease
+
+
+class Worker:
+    def __init__(self, config: WorkerConfig, stop: threading.Event | None = None) -> None:
+        self.config = config
+        self.worker_id = keys.check_id(config.worker_id or default_worker_id(), "worker id")
+        self.stop = stop or threading.Event()
+        self.cache = _Cache()
+        self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0}
+
+    # ---- bus -------------------------------------------------------------------------------------
+    def _session(self):
+        conf = bus.make_config(
+            "client", connect=list(self.config.connect), config_file=self.config.zenoh_config or None,
+            link_lease_ms=self.config.link_lease_ms,
+        )
+        return bus.open_session(conf)
+
+    def _find_run(self, session) -> str | None:
+        for reply in session.liveliness().get(keys.ALL_COORDINATORS, timeout=self.config.request_timeout_s):
+            if reply.ok is not None:
+                run = keys.run_of(str(reply.ok.key_expr))
+                if run:
+                    return run
+        return None
+
+    def _ask(self, session, key: str, payload: bytes):
+        """A query; None when nobody answered (coordinator away). Decoding errors raise."""
+        return bus.request(session, key, payload, self.config.request_timeout_s)
+
+    def run(self) -> int:
+        """Serve until stopped (or the run finishes, with exit_when_done). Returns an exit code."""
+        with self._session() as session:
+            run = self.config.run
+            while not run and not self.stop.is_set():
+                run = self._find_run(session)
+                if not run:
+                    log.info("no coordinator on the bus yet; waiting")
+                    self.stop.wait(1.0)
+            if self.stop.is_set():
+                return 0
+            k = RunKeys(run)
+            token = session.liveliness().declare_token(k.alive_worker(self.worker_id))
+            try:
+                return self._serve(session, k)
+            except SpecRefused as e:
+                log.error("%s", e)
+                return EXIT_SPEC_REFUSED
+            finally:
+                token.undeclare()
+
+    def _serve(self, session, k: RunKeys) -> int:
+        backoff = 0.05
+        while not self.stop.is_set():
+            req = LeaseRequest(run=k.run, it=self.cache.policy.it if self.cache.policy else 0, worker=self.worker_id, rate=self.cache.rate)
+            got = self._ask(session, k.lease, req.encode())
+            if got is None:
+                log.info("coordinator of run %s is not answering; retrying in %.1fs", k.run, backoff)
+                self.stop.wait(backoff)
+                backoff = min(2.0, backoff * 2)
+                continue
+            backoff = 0.05
+            try:
+                msg = decode(got[1], Lease, Wait, Reject)
+            except ProtocolError as e:
+                log.error("unreadable lease reply (%s); is the coordinator a compatible version?", e)
+                self.stop.wait(1.0)
+                continue
+            if isinstance(msg, Reject):
+                log.error("lease request refused: %s (%s)", msg.reason, msg.code)
+                self.stop.wait(1.0)
+                continue
+            if isinstance(msg, Wait):
+                if msg.finished and self.config.exit_when_done:
+                    return 0
+                self.stop.wait(msg.retry_s)
+                continue
+            self._work(session, k, msg)
+        return 0
+
+    def _policy_for(self, session, k: RunKeys, it: int) -> bool:
+        if self.cache.policy is not None and self.cache.policy.it == it:
+            return True
+        got = self._ask(session, k.policy, b"")
+        if got is None or not got[0]:
+            return False
+        try:
+            policy = decode(got[1], Policy)
+        except ProtocolError as e:
+            log.error("unreadable policy (%s)", e)
+            return False
+        if policy.it != it:
+            return False  # the coordinator moved on meanwhile; ask for a new lease
+        spec_json = json.dumps(policy.task, sort_keys=True)
+        if spec_json != self.cache.spec_json:
+            try:
+                task = make_task(policy.task)
+            except TaskSpecError as e:
+                raise SpecRefused(f"refusing run {k.run}: this worker cannot run its task spec: {e}") from None
+            self.cache.task, self.cache.spec_json = task, spec_json
+        self.cache.policy = policy
+        self.cache.plan = SamplingPlan(policy.mu, policy.factor, policy.antithetic)
+        return True
+
+    def _work(self, session, k: RunKeys, lease: Lease) -> None:
+        if not self._policy_for(session, k, lease.it):
+            return
+        policy, plan, task = self.cache.policy, self.cache.plan, self.cache.task
+        idx = np.arange(lease.start, lease.stop)
+        t = time.perf_counter()
+        xi = draw_gains(plan, policy.seed, lease.it, idx)
+        result = task.simulate(xi, context_seeds(policy.seed, lease.it, idx))
+        sim_s = time.perf_counter() - t
+        self.cache.rate = len(idx) / max(sim_s, 1e-6)
+        self.stats["leases"] += 1
+        sub = Submit(
+            run=k.run, it=lease.it, lease=lease.lease, worker=self.worker_id, start=lease.start, stop=lease.stop,
+            xi=xi, costs=np.asarray(result.costs, dtype=np.float64), collided=np.asarray(result.collided, dtype=bool), sim_s=sim_s,
+        ).encode()
+        self._submit(session, k, sub)
+
+    def _submit(self, session, k: RunKeys, payload: bytes) -> None:
+        """Retry until acknowledged (or refused): a result is never silently lost."""
+        delay = 0.05
+        while True:
+            got = self._ask(session, k.submit, payload)
+            if got is not None:
+                try:
+                    msg = decode(got[1], Ack, Reject)
+                except ProtocolError as e:
+                    log.error("unreadable submit reply (%s); dropping this submission", e)
+                    return
+                self.stats["submits"] += 1
+                if isinstance(msg, Ack):
+                    self.stats["samples"] += msg.accepted
+                else:
+                    self.stats["rejected"] += 1
+                    log.error("submission refused: %s (%s)", msg.reason, msg.code)
+                return
+            if self.stop.is_set():
+                log.warning("stopping with an unacknowledged submission; its lease will be reissued")
+                return
+            self.stats["retries"] += 1
+            self.stop.wait(delay)
+            delay = min(2.0, delay * 2)
+
+
+def _process_main(config: WorkerConfig, log_level: int) -> None:
+    """Entry of a spawned simulation process: its own session, token and signal handling."""
+    logging.basicConfig(level=log_level, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    raise SystemExit(Worker(config, stop).run())
+
+
+def start_processes(config: WorkerConfig, procs: int, log_level: int = logging.INFO) -> list[mp.Process]:
+    """Start `procs` worker loops with the spawn method; ids get a -p<k> suffix to stay unique."""
+    ctx = mp.get_context("spawn")
+    base = config.worker_id or default_worker_id()
+    out = []
+    for p in range(procs):
+        cfg = WorkerConfig(**{**config.__dict__, "worker_id": f"{base}-p{p}" if procs > 1 else base})
+        proc = ctx.Process(target=_process_main, args=(cfg, log_level), name=f"props-worker-{p}", daemon=False)
+        proc.start()
+        out.append(proc)
+    return out

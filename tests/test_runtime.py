@@ -1,0 +1,155 @@
+"""The distributed runtime end to end on a real Zenoh bus (loopback, scouting off)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.checkpoint import read_progress
+from coordinator.config import RunConfig
+from coordinator.leases import LeasePolicy
+from rollout_worker.worker import WorkerConfig, start_processes
+
+pytestmark = pytest.mark.timeout(240)
+
+FAST_LEASES = LeasePolicy(target_s=0.05, first_size=4, max_size=64, min_deadline_s=3.0)
+
+
+def quadratic(tmp_path, endpoint, **kw):
+    base = dict(task="quadratic", algorithm="props", M=24, L=3, seed=11, max_iterations=4, bound_threshold=1e-9,
+                run_id="t-" + os.urandom(3).hex(), run_dir=str(tmp_path / "run"), listen=(endpoint,), local_workers=0,
+                lease=FAST_LEASES, link_lease_ms=1000)
+    base.update(kw)
+    return RunConfig(**base)
+
+
+def workers(endpoint, run_id, n, **kw):
+    return start_processes(WorkerConfig(connect=(endpoint,), run=run_id, exit_when_done=True, link_lease_ms=1000, **kw), n)
+
+
+def stop_all(procs):
+    for p in procs:
+        p.join(15)
+        if p.is_alive():
+            p.kill()
+            p.join(5)
+
+
+def policies(records):
+    return [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in records]
+
+
+def test_run_with_two_workers_stops_on_its_rule_and_writes_its_run_directory(tmp_path, endpoint, run_in_thread):
+    cfg = quadratic(tmp_path, endpoint)
+    run = run_in_thread(cfg)
+    procs = workers(endpoint, cfg.run_id, 2)
+    final = run.join(180)
+    stop_all(procs)
+    assert final["stopped_by"]["max_iterations"] and not final["stopped_by"]["bound_threshold"]
+    assert final["iteration"] == cfg.max_iterations - 1
+    lines = read_progress(tmp_path / "run")
+    assert [r["iteration"] for r in lines] == list(range(cfg.max_iterations))
+    assert all(r["schema"] == "props.progress/1" for r in lines)
+    assert all(r["leases"]["accepted"] == cfg.M * (r["iteration"] + 1) for r in lines)
+    saved = json.loads((tmp_path / "run" / "final_policy.json").read_text())
+    assert saved["mu"] == final["mu"] and len(saved["mu"]) == 4
+    assert (tmp_path / "run" / "checkpoint.pkl").is_file() and (tmp_path / "run" / "config.json").is_file()
+    assert all(p.exitcode == 0 for p in procs)  # workers left when told the run finished
+
+
+def test_same_seed_gives_identical_policies_with_one_and_three_workers(tmp_path, endpoint, run_in_thread):
+    from tests.conftest import free_port
+
+    results = []
+    for n_workers in (1, 3):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        cfg = quadratic(tmp_path / str(n_workers), ep, max_iterations=3)
+        run = run_in_thread(cfg)
+        procs = workers(ep, cfg.run_id, n_workers)
+        run.join(180)
+        stop_all(procs)
+        results.append(policies(run.records))
+    assert results[0] == results[1]
+    assert len(results[0]) == 3 and results[0][0][1] != results[0][2][1]  # the policy did move
+
+
+def test_progress_is_readable_by_a_plain_zenoh_subscriber(tmp_path, endpoint, run_in_thread):
+    # A reader that imports nothing of this project: only zenoh and json.
+    reader = textwrap.dedent(
+        f"""
+        import json, sys, zenoh
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", '["{endpoint}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as s:
+            sub = s.declare_subscriber("props/*/progress")
+            print("ready", flush=True)
+            got = 0
+            for sample in sub:
+                assert str(sample.encoding).startswith("application/json"), sample.encoding
+                rec = json.loads(sample.payload.to_bytes())
+                print(json.dumps({{"it": rec["iteration"], "bound": rec["bound"]["cost"], "schema": rec["schema"]}}), flush=True)
+                got += 1
+                if got == 3:
+                    break
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.Popen([sys.executable, "-I", "-c", reader], stdout=subprocess.PIPE, text=True, env=env, cwd="/")
+    cfg = quadratic(tmp_path, endpoint, max_iterations=3)
+    run = run_in_thread(cfg)
+    # The reader connects to the coordinator's embedded router once it listens.
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(0.5)
+    procs = workers(endpoint, cfg.run_id, 2)
+    run.join(180)
+    out, _ = proc.communicate(timeout=30)
+    stop_all(procs)
+    seen = [json.loads(line) for line in out.splitlines()]
+    assert [s["it"] for s in seen] == [0, 1, 2]
+    assert all(s["schema"] == "props.progress/1" for s in seen)
+    assert [s["bound"] for s in seen] == [r["bound"]["cost"] for r in run.records]
+
+
+def test_worker_killed_mid_lease_its_samples_are_reissued_and_counted_once(tmp_path, endpoint, run_in_thread):
+    from tests.conftest import free_port
+
+    # The reference: an undisturbed run with the same seed.
+    ep0 = f"tcp/127.0.0.1:{free_port()}"
+    ref_cfg = quadratic(tmp_path / "ref", ep0, max_iterations=3, task_params={"work": 0})
+    ref = run_in_thread(ref_cfg)
+    procs = workers(ep0, ref_cfg.run_id, 1)
+    ref.join(180)
+    stop_all(procs)
+
+    # Slow rollouts so that leases are held long enough to be killed in flight.
+    cfg = quadratic(tmp_path / "kill", endpoint, max_iterations=3, task_params={"work": 30000},
+                    lease=LeasePolicy(target_s=0.05, first_size=12, max_size=12, min_deadline_s=30.0))
+    run = run_in_thread(cfg)
+    victim = workers(endpoint, cfg.run_id, 1, worker_id="victim")[0]
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        c = run.coordinator
+        cur = getattr(c, "current", None) if c else None
+        if cur is not None and any(r.open and r.worker == "victim" for r in list(cur.book.leases.values())):
+            break
+        time.sleep(0.001)
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.join(5)
+    survivors = workers(endpoint, cfg.run_id, 1)
+    run.join(180)
+    stop_all(survivors)
+    assert policies(run.records) == policies(ref.records)
+    replay = run.coordinator.replay
+    assert len(replay) == 3 and all(b.costs.shape == (cfg.M,) for b in replay)
+    assert run.records[-1]["leases"]["accepted"] == 3 * cfg.M  # every index exactly once
+    assert run.records[-1]["leases"]["expired"] >= 1  # the victim's lease was reissued
