@@ -1,0 +1,249 @@
+"""The ask/tell contract every algorithm implements, its typed config, and helpers they share.
+
+    alg = make_algorithm("reps", {"eps": 0.5})
+    state = alg.init(mu0, sigma0)                 # immutable, picklable
+    plan = alg.plan(state)                        # the distribution of the next batch (workers draw it)
+    state, info = alg.tell(state, replay)         # replay.newest was drawn from plan(state)
+    cost, collision = alg.certify(state, replay)  # PAC bounds of alg.policy(state), BoundResult each
+
+The algorithms never draw samples: workers do, from the plan, with props.sampling.draw_gains, so a
+run is the same whatever the number of workers. States are frozen dataclasses of read-only arrays
+and plain numbers (the coordinator checkpoints them with pickle); `tell` returns a new state.
+
+Configs are frozen dataclasses with a one-line doc per field (`field_docs`), validated on
+construction, built from a plain dict (TOML, CLI) by `from_dict`, which refuses unknown or mistyped
+keys by name, and exported by `to_dict` (dataclasses.asdict).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ..bound import BoundResult, certify
+from ..replay import Replay
+from ..sampling import SamplingPlan
+
+
+def doc(default: Any, text: str) -> Any:
+    """A config field with its default and one-line documentation."""
+    return field(default=default, metadata={"doc": text})
+
+
+def _type_ok(value: Any, tp: Any) -> tuple[bool, Any]:
+    """(accepted, coerced value) for the few field types configs use."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return True, None
+        for arg in args:
+            if arg is type(None):
+                continue
+            ok, coerced = _type_ok(value, arg)
+            if ok:
+                return True, coerced
+        return False, value
+    if tp is bool:
+        return isinstance(value, (bool, np.bool_)), bool(value) if isinstance(value, (bool, np.bool_)) else value
+    if tp is int:
+        ok = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+        return ok, int(value) if ok else value
+    if tp is float:
+        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+        return ok, float(value) if ok else value
+    if tp is str:
+        return isinstance(value, str), value
+    raise TypeError(f"unsupported config field type {tp!r}")
+
+
+def _type_name(tp: Any) -> str:
+    args = typing.get_args(tp)
+    if args:
+        return " | ".join("None" if a is type(None) else a.__name__ for a in args)
+    return tp.__name__
+
+
+@dataclass(frozen=True)
+class AlgorithmConfig:
+    """Fields every algorithm has. Subclasses add theirs and extend `validate`."""
+
+    M: int = doc(300, "samples per batch: the batch size workers draw from plan(state) (paper: 300)")
+    L: int = doc(20, "batches in the replay window the bound is computed on; PROPS optimizes over them (paper: 20)")
+    delta: float = doc(0.05, "confidence: the reported cost and collision bounds hold jointly w.p. >= 1 - delta (paper: 0.05)")
+    sigma_floor: float = doc(1e-6, "lower limit on every sigma_k, in gain units (weighted-MLE methods shrink sigma geometrically)")
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            ok, coerced = _type_ok(value, hints[f.name])
+            if not ok:
+                raise ValueError(
+                    f"{type(self).__name__}.{f.name} must be {_type_name(hints[f.name])}, got {value!r} ({type(value).__name__})"
+                )
+            object.__setattr__(self, f.name, coerced)
+        self.validate()
+
+    def validate(self) -> None:
+        """Range checks that need no knowledge of n (those that do are in Algorithm.init)."""
+        _require(self, "M", self.M >= 1, "must be >= 1")
+        _require(self, "L", self.L >= 1, "must be >= 1")
+        _require(self, "delta", 0.0 < self.delta < 1.0, "must be in (0, 1)")
+        _require(self, "sigma_floor", math.isfinite(self.sigma_floor) and self.sigma_floor > 0, "must be finite and > 0")
+
+    @classmethod
+    def from_dict(cls, values: dict | None) -> "AlgorithmConfig":
+        """Build from a plain dict; unknown keys or wrong types raise ValueError naming them."""
+        values = dict(values or {})
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} key(s) {unknown}; valid keys: {names}")
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def field_docs(cls) -> dict[str, str]:
+        """{field name: one-line doc}, e.g. for CLI help."""
+        return {f.name: f.metadata.get("doc", "") for f in dataclasses.fields(cls)}
+
+
+def _require(config: AlgorithmConfig, name: str, ok: bool, what: str) -> None:
+    if not ok:
+        raise ValueError(f"{type(config).__name__}.{name} {what}, got {getattr(config, name)!r}")
+
+
+def frozen_array(value, dtype=np.float64) -> np.ndarray:
+    arr = np.array(value, dtype=dtype, copy=True)
+    arr.setflags(write=False)
+    return arr
+
+
+def info_dict(**values) -> dict:
+    """A JSON-able info dict: numpy scalars to float/int, bools to int, non-finite floats dropped."""
+    out = {}
+    for key, value in values.items():
+        if value is None:
+            continue
+        if isinstance(value, (bool, np.bool_)):
+            out[key] = int(value)
+        elif isinstance(value, (int, np.integer)):
+            out[key] = int(value)
+        else:
+            value = float(value)
+            if math.isfinite(value):
+                out[key] = value
+    return out
+
+
+class Algorithm(ABC):
+    """One policy-search method behind ask/tell. Holds only its config; all else is in the state."""
+
+    name: ClassVar[str]
+    config_class: ClassVar[type[AlgorithmConfig]]
+
+    def __init__(self, config: AlgorithmConfig | dict | None = None) -> None:
+        if config is None or isinstance(config, dict):
+            config = self.config_class.from_dict(config)
+        if not isinstance(config, self.config_class):
+            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(config).__name__}")
+        self.config = config
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.config!r})"
+
+    @abstractmethod
+    def init(self, mu0, sigma0) -> Any:
+        """The state of iteration 0. mu0: (n,). sigma0: (n,) or a scalar, > 0."""
+
+    @abstractmethod
+    def plan(self, state) -> SamplingPlan:
+        """The distribution the next batch (config.M samples) is drawn from."""
+
+    @abstractmethod
+    def tell(self, state, replay: Replay) -> tuple[Any, dict]:
+        """(new state, info) from the replay whose newest batch was drawn from plan(state)."""
+
+    @abstractmethod
+    def policy(self, state) -> SamplingPlan:
+        """The current policy nu (non-antithetic): the one whose bound is reported."""
+
+    def certify(self, state, replay: Replay) -> tuple[BoundResult, BoundResult]:
+        """(cost bound, collision bound) of policy(state) on the newest config.L batches of the
+        replay, holding jointly with probability >= 1 - config.delta (delta/2 each); undefined
+        (BoundResult.value None) where the policy leaves the domain."""
+        return certify(self.policy(state), replay.window(self.config.L), self.config.delta, joint=True)
+
+    # -- shared checks ----------------------------------------------------------------------------
+
+    def _initial(self, mu0, sigma0) -> tuple[np.ndarray, np.ndarray]:
+        """Validated (mu0 (n,), sigma0 (n,)) as read-only float64 arrays."""
+        mu = np.array(mu0, dtype=np.float64)
+        if mu.ndim != 1 or mu.size == 0 or not np.all(np.isfinite(mu)):
+            raise ValueError(f"{self.name}.init: mu0 must be a finite (n,) array, got shape {mu.shape}")
+        sigma = np.array(sigma0, dtype=np.float64)
+        if sigma.ndim == 0:
+            sigma = np.full(mu.shape, float(sigma))
+        if sigma.shape != mu.shape:
+            raise ValueError(f"{self.name}.init: sigma0 must be a scalar or have shape {mu.shape} like mu0, got {sigma.shape}")
+        if not np.all(np.isfinite(sigma)) or np.any(sigma <= 0):
+            raise ValueError(f"{self.name}.init: sigma0 must be finite and > 0, got {sigma.tolist()}")
+        if np.any(sigma < self.config.sigma_floor):
+            raise ValueError(f"{self.name}.init: sigma0 {sigma.tolist()} is below sigma_floor = {self.config.sigma_floor}")
+        return frozen_array(mu), frozen_array(sigma)
+
+    def _newest(self, state, replay: Replay):
+        """The replay's newest batch, checked to be a full batch drawn from plan(state)."""
+        if not isinstance(replay, Replay):
+            raise TypeError(f"{self.name}.tell needs a Replay, got {type(replay).__name__}")
+        batch = replay.newest
+        plan = self.plan(state)
+        same = (
+            batch.plan.antithetic == plan.antithetic
+            and batch.plan.mu.shape == plan.mu.shape
+            and batch.plan.factor.shape == plan.factor.shape
+            and np.array_equal(batch.plan.mu, plan.mu)
+            and np.array_equal(batch.plan.factor, plan.factor)
+        )
+        if not same:
+            raise ValueError(f"{self.name}.tell: the replay's newest batch was not drawn from plan(state)")
+        if batch.M != self.config.M:
+            raise ValueError(f"{self.name}.tell: the newest batch has M = {batch.M} samples, config.M = {self.config.M}")
+        return batch
+
+
+def weighted_mle(xi: np.ndarray, p: np.ndarray, unbiased: bool, sigma_floor: float):
+    """Weighted maximum likelihood of a diagonal Gaussian, shared by RWR and REPS.
+
+    xi: (M, n). p: (M,) weights summing to 1. mu' = sum_j p_j xi_j;
+    sigma'^2 = sum_j p_j (xi_j - mu')^2 / Z, Z = 1 (biased) or 1 - sum_j p_j^2 (unbiased). With an
+    effective sample size ESS = 1 / sum p_j^2 near 1 the unbiased Z -> 0 is ill-posed, so the
+    biased estimate is used below ESS = 1.5. sigma' is floored at sigma_floor.
+    Returns (mu' (n,), sigma' (n,), ESS).
+    """
+    sum_p2 = float(np.sum(p * p))
+    ess = 1.0 / sum_p2
+    mu = p @ xi
+    var = p @ (xi - mu) ** 2
+    if unbiased and ess >= 1.5:
+        var = var / (1.0 - sum_p2)
+    sigma = np.maximum(np.sqrt(var), sigma_floor)
+    return mu, sigma, ess
+
+
+@dataclass(frozen=True)
+class DiagState:
+    """State of a diagonal-Gaussian method: the iteration count and nu = (mu (n,), sigma (n,))."""
+
+    iteration: int
+    mu: np.ndarray
+    sigma: np.ndarray
