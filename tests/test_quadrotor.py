@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -380,6 +381,7 @@ def test_spec_round_trips_and_bad_specs_are_refused_with_clear_errors():
     task = Q.QuadrotorTask()
     spec = task.spec
     assert make_task(spec).params == task.params
+    assert make_task(json.loads(json.dumps(spec))).params == task.params  # what travels is plain JSON-able data
     assert task.n_steps == 1500
 
     def bad(match, **change):
