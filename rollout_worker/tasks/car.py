@@ -42,7 +42,7 @@ class CarParams:
     gravity: float = 9.81               # g, m/s^2
     delta_max: float = 0.4189           # |delta| <= delta_max, rad
     force_max: float = 7.5              # |u_p| <= force_max, N (CHOICE: 2 m/s^2 at full force)
-    v_min: float = -0.2                 # reverse limit, m/s (CHOICE: reverse only in the kinematic regime)
+    v_min: float = -1.0                 # reverse limit, m/s (CHOICE: reverse is kinematic, a slow manoeuvre)
     v_max: float = 4.0                  # m/s (CHOICE)
     v_blend: tuple = (0.2, 0.5)         # kinematic below v_blend[0], dynamic above v_blend[1], m/s
     kinematic_tau: float = 0.02         # relaxation of (psidot, beta) to the kinematic values, s
@@ -84,7 +84,7 @@ class CarParams:
             need(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
         need(self.delta_max < 1.5, f"delta_max must be < 1.5 rad, got {self.delta_max}")
         need(0 < self.v_blend[0] < self.v_blend[1], f"v_blend must be 0 < lo < hi, got {self.v_blend}")
-        need(-self.v_blend[0] <= self.v_min <= 0, f"v_min must be in [-v_blend[0], 0] = [{-self.v_blend[0]}, 0], got {self.v_min}")
+        need(-self.v_max <= self.v_min <= 0, f"v_min must be in [-v_max, 0], got {self.v_min}")
         need(self.v_max > self.v_blend[1], f"v_max must exceed v_blend[1], got {self.v_max}")
         amax = self.force_max / self.mass
         need(amax * self.cg_height < self.gravity * min(self.lf, self.lr),
@@ -212,9 +212,13 @@ class CarTask(Task):
         return c
 
     # -- simulation ----------------------------------------------------------------------------
-    def simulate(self, gains, seeds, *, trajectories: bool = False) -> SimResult:
+    def simulate(self, gains, seeds, *, trajectories: bool = False, contexts: ContextBatch | None = None) -> SimResult:
+        """gains (B, 4) as sampled, seeds (B,) uint64 -> SimResult. The seed gives the context and the
+        noise; `contexts` (tests, hand-built scenes) replaces the seeded contexts, the seed still the noise."""
         gains, seeds = self.check_inputs(gains, seeds)
-        ctxs = self.contexts(seeds)
+        ctxs = self.contexts(seeds) if contexts is None else contexts
+        if len(ctxs) != len(seeds):
+            raise ValueError(f"car: {len(seeds)} seeds but {len(ctxs)} contexts")
         res, _ = self._run(gains, seeds, ctxs, trajectories)
         return res
 

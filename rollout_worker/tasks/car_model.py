@@ -52,6 +52,7 @@ def normal_pair(key, counter):  # pragma: no cover - compiled
     method on draws 16*counter + 1 .. 16*counter + 16; Box-Muller on the last two in the ~5e-6 case
     that all eight tries miss the unit disc). Counter-based: step k's noise is the same however the
     rollout was scheduled."""
+    key = np.uint64(key)  # a key returned to Python comes back as int: keep uint64 arithmetic
     c = np.uint64(counter) * np.uint64(16)
     z1 = z2 = np.uint64(0)
     for i in range(8):
@@ -106,14 +107,15 @@ def kinematic_targets(v, delta, P):  # pragma: no cover - compiled
 
 @njit(cache=True, inline="always")
 def blended_lateral(v, a, delta, wyf, wyr, P):  # pragma: no cover - compiled
-    """Lateral system blended from kinematic (|v| <= VLO) to dynamic (|v| >= VHI), smoothstep in |v|.
+    """Lateral system blended from kinematic (v <= VLO) to dynamic (v >= VHI), smoothstep in v.
 
     Kinematic part: (r, beta) relax to the kinematic targets with time constant TAU; the system
-    stays linear in s so the step below can integrate it implicitly."""
-    t = (abs(v) - P[VLO]) / (P[VHI] - P[VLO])
+    stays linear in s so the step below can integrate it implicitly. Reverse (v < 0) is always
+    kinematic: the linear-tire model is unstable for v < 0 and reversing is a low-speed manoeuvre."""
+    t = (v - P[VLO]) / (P[VHI] - P[VLO])
     t = min(max(t, 0.0), 1.0)
     w = t * t * (3.0 - 2.0 * t)
-    d11, d12, d21, d22, e1, e2 = dynamic_lateral(max(abs(v), P[VLO]), a, delta, wyf, wyr, P)
+    d11, d12, d21, d22, e1, e2 = dynamic_lateral(max(v, P[VLO]), a, delta, wyf, wyr, P)
     if w == 1.0:
         return d11, d12, d21, d22, e1, e2
     rk, bk = kinematic_targets(v, delta, P)
