@@ -18,6 +18,7 @@ CONFIG = "config.json"
 PROGRESS = "progress.jsonl"
 EVENTS = "events.jsonl"
 FINAL = "final_policy.json"
+FINAL_BATCH = "final_batch.npz"
 CHECKPOINT_FORMAT = 1
 
 
@@ -54,6 +55,16 @@ def load_checkpoint(run_dir: Path) -> dict:
     if state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: checkpoint format {state.get('format')!r}, this version reads {CHECKPOINT_FORMAT}")
     return state
+
+
+def save_arrays(path: Path, **arrays) -> None:
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write(path, buf.getvalue())
 
 
 def write_json(path: Path, obj: dict) -> None:

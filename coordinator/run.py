@@ -84,6 +84,8 @@ class Coordinator:
             self.alg_state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
             self.replay = Replay(self.config.L)
             self._init_run_dir()
+            self.t0 = time.monotonic()
+            self._checkpoint()  # so that a run killed during its first batch resumes too
 
     # ---- run directory ---------------------------------------------------------------------
     def _init_run_dir(self) -> None:
@@ -99,6 +101,10 @@ class Coordinator:
 
     def _load(self) -> None:
         state = ckpt.load_checkpoint(self.run_dir)
+        if state.get("finished"):
+            raise ValueError(
+                f"--resume {self.run_dir}: this run already finished (see {ckpt.FINAL}); start a new run instead"
+            )
         saved = ckpt.read_json(self.run_dir / ckpt.CONFIG)
         if saved["task_spec"] != self.task.spec:
             raise ValueError(f"--resume {self.run_dir}: the task spec differs from the one the run started with")
@@ -111,10 +117,11 @@ class Coordinator:
         self.elapsed_before = state["elapsed"]
         ckpt.truncate_progress(self.run_dir / ckpt.PROGRESS, self.iteration)
 
-    def _checkpoint(self) -> None:
+    def _checkpoint(self, finished: bool = False) -> None:
         ckpt.save_checkpoint(
             self.run_dir,
             {
+                "finished": finished,
                 "iteration": self.iteration,
                 "alg_state": self.alg_state,
                 "replay": self.replay,
@@ -286,7 +293,10 @@ class Coordinator:
             "stopped_by": reasons,
         }
         ckpt.write_json(self.run_dir / ckpt.FINAL, records._clean(final))
-        self._checkpoint()
+        # The last batch sample by sample (evaluations pair costs across policies by sample index).
+        last = self.replay.newest
+        ckpt.save_arrays(self.run_dir / ckpt.FINAL_BATCH, xi=last.xi, costs=last.costs, collided=last.collided)
+        self._checkpoint(finished=True)
         with self.lock:
             self.phase = "finished"
         self._event("run_finished", reasons=reasons, final=final)
