@@ -271,15 +271,17 @@ def _true_cost(mu, sigma, b):
     return b * float(np.prod(np.sqrt(TAU**2 / v) * np.exp(-((mu - C) ** 2) / (2 * v))))
 
 
-def _coverage_trials(trials, delta, m, seed, optimize_alpha=False):
+def _coverage_trials(trials, delta, m, seed, optimize_alpha=False, antithetic=False):
     """(bounds, IS means, true J(nu)) over independent trials; alpha fixed before the data unless
-    optimize_alpha (then minimized on each trial's data, as reported in a run)."""
+    optimize_alpha (then minimized on each trial's data, as reported in a run). antithetic: the
+    batches are drawn in pairs mu +- e_k (PGPE's plan), which the bound counts as m/2 samples."""
     rng = np.random.default_rng(seed)
     b = 1.0
     olds = [GaussianPolicy(np.zeros(2), np.ones(2)), GaussianPolicy(np.array([0.3, -0.2]), np.array([0.9, 0.9]))]
     nu = GaussianPolicy(np.array([0.5, 0.3]), np.array([0.8, 0.85]))
     # alpha fixed before any data: the seed a0 depends on D2, b, M, L and delta only.
-    s = sum(m * b**2 * math.exp(nu.renyi_d2(o)) for o in olds)
+    units = m // 2 if antithetic else m
+    s = sum(units * b**2 * math.exp(nu.renyi_d2(o)) for o in olds)
     alpha = math.sqrt(2 * math.log(1 / delta) / s)
     truth = _true_cost(nu.mu, nu.sigma, b)
     bounds, means = np.empty(trials), np.empty(trials)
@@ -287,20 +289,25 @@ def _coverage_trials(trials, delta, m, seed, optimize_alpha=False):
         replay = Replay(2)
         w_sum = 0.0
         for o in olds:
-            xi = o.sample(rng, m)
+            if antithetic:
+                e = o.sigma * rng.standard_normal((m // 2, 2))
+                xi = np.empty((m, 2))
+                xi[0::2], xi[1::2] = o.mu + e, o.mu - e
+            else:
+                xi = o.sample(rng, m)
             p = np.exp(-np.sum((xi - C) ** 2, axis=1) / (2 * TAU**2))
             j = b * (rng.random(m) < p)
-            replay = replay.push(Batch(o.to_plan(), xi, j, j > 0, b))
+            replay = replay.push(Batch(o.to_plan(antithetic=antithetic), xi, j, j > 0, b))
             w_sum += np.sum(j * np.exp(nu.log_pdf(xi) - o.log_pdf(xi)))
         bounds[t] = pac_bound(nu, replay, delta, alpha=None if optimize_alpha else alpha).value
         means[t] = w_sum / (2 * m)
     return bounds, means, truth
 
 
-@pytest.mark.parametrize("delta", [0.05, 0.3])
-def test_bound_holds_with_probability_at_least_one_minus_delta(delta):
+@pytest.mark.parametrize("delta, antithetic", [(0.05, False), (0.3, False), (0.3, True)])
+def test_bound_holds_with_probability_at_least_one_minus_delta(delta, antithetic):
     trials = 2000
-    bounds, means, truth = _coverage_trials(trials, delta, m=40, seed=int(delta * 1000))
+    bounds, means, truth = _coverage_trials(trials, delta, m=40, seed=int(delta * 1000) + antithetic, antithetic=antithetic)
     failures = int(np.sum(bounds < truth))
     # H0: failure rate <= delta. Reject (fail the test) only on strong evidence it is above.
     assert binomtest(failures, trials, delta, alternative="greater").pvalue > 1e-3, (failures, trials)
