@@ -37,7 +37,7 @@ def _as_vector(name: str, value, n: int | None = None) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class GaussianPolicy:
     """nu = (mu, sigma): xi ~ N(mu, diag sigma^2).
 
@@ -60,6 +60,13 @@ class GaussianPolicy:
     @property
     def n(self) -> int:
         return int(self.mu.shape[0])
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, GaussianPolicy):
+            return NotImplemented
+        return np.array_equal(self.mu, other.mu) and np.array_equal(self.sigma, other.sigma)
+
+    __hash__ = None  # a value with array fields: equal by content, not hashable
 
     @classmethod
     def from_plan(cls, plan: SamplingPlan) -> "GaussianPolicy":

@@ -24,9 +24,9 @@ def _frozen(arr: np.ndarray) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Batch:
-    """One iteration's data.
+    """One iteration's data. Compared by identity (its arrays are large and read-only).
 
     plan: the SamplingPlan nu_i the samples were drawn from (n = plan.n).
     xi: (M, n) gains, row j is sample index j. costs: (M,) in [0, b]. collided: (M,) bool.

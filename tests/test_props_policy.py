@@ -35,6 +35,7 @@ def test_policy_is_an_immutable_value():
         nu.mu[0] = 1.0
     with pytest.raises(AttributeError):
         nu.mu = np.ones(2)
+    assert nu == GaussianPolicy(np.zeros(2), np.ones(2)) and nu != GaussianPolicy(np.zeros(2), 2 * np.ones(2))
 
 
 def test_sample_is_seeded_and_has_the_policy_moments():
