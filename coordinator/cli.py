@@ -212,5 +212,29 @@ def watch(
             sub.undeclare()
 
 
+@app.command()
+def plot(
+    run_dir: Annotated[Path, typer.Argument(help="A run directory written by props-coord start.")],
+    out: Annotated[Optional[Path], typer.Option(help="Folder for the PNGs (default: the run directory).")] = None,
+    rollouts: Annotated[int, typer.Option(help="Rollouts drawn in each trajectory figure.")] = 60,
+) -> None:
+    """Draw a run: convergence of cost, collisions and both PAC bounds, and the rollouts of its
+    first and last policy on the task's static obstacle set (collided ones in red)."""
+    from .plots import plot_convergence, plot_trajectories
+
+    out = out or run_dir
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        paths = [plot_convergence(run_dir, out / "convergence.png")]
+    except (ValueError, FileNotFoundError) as e:
+        _fail(str(e))
+    try:
+        paths += plot_trajectories(run_dir, out, rollouts)
+    except ValueError as e:  # a task without trajectories (the synthetic quadratic)
+        console.print(f"[yellow]no trajectory figures:[/] {e}")
+    for p in paths:
+        console.print(f"wrote {p}")
+
+
 if __name__ == "__main__":
     app()
