@@ -137,6 +137,15 @@ def test_gains_are_used_as_absolute_values_and_never_modified():
     np.testing.assert_array_equal(a.trajectories, b.trajectories)
 
 
+def test_extreme_gains_still_give_finite_states_and_bounded_costs():
+    task = CarTask()
+    xi = np.array([[1e200, 1e200, 1e200, 1e200], [-1e308, 1e308, -1e308, 1e308], [1e-300, 0.0, 0.0, 0.0],
+                   [0.0, 0.0, 1e9, 1e9], [50.0, 50.0, 50.0, 50.0]])
+    res = task.simulate(xi, np.arange(5, dtype=np.uint64), trajectories=True)
+    assert np.isfinite(res.trajectories).all()
+    assert np.all(np.isfinite(res.costs) & (res.costs >= 0) & (res.costs <= task.cost_bound))
+
+
 # -- collisions and costs ---------------------------------------------------------------------------
 
 def test_a_collision_ends_the_rollout_with_cost_b_and_a_frozen_state():

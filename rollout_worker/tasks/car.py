@@ -161,10 +161,12 @@ class CarTask(Task):
         collide (the paper's iteration 1: 75.7%); gains near (0.5, 1.5, 8, 9) collide in ~7%."""
         return np.array([0.5, 1.0, 1.0, 2.0]), np.array([0.3, 0.5, 1.0, 1.5])
 
+    GAIN_MAX = 1e6  # beyond this every input saturates anyway; the cap keeps k1 * k2 finite
+
     @staticmethod
     def controller_gains(xi: np.ndarray) -> np.ndarray:
-        """The map from sampled xi (recorded unchanged) to the controller's valid gains: |xi|."""
-        return np.abs(np.asarray(xi, dtype=np.float64))
+        """The map from sampled xi (recorded unchanged) to the controller's valid gains: min(|xi|, 1e6)."""
+        return np.minimum(np.abs(np.asarray(xi, dtype=np.float64)), CarTask.GAIN_MAX)
 
     def with_static_obstacles(self, name: str = "car-fig2") -> "CarTask":
         """The same task on a named static obstacle set (figures); starts stay random per seed."""
@@ -264,8 +266,10 @@ class CarTask(Task):
         if trajectories:
             for i in np.flatnonzero(collided):  # a collision ends the rollout: the state stays frozen
                 traj[i, k[i] + 1:] = x[i]
-        costs = np.minimum(cost_u + self.terminal_cost(x, goal), p.cost_bound)
-        costs[collided] = p.cost_bound
+        costs = cost_u + self.terminal_cost(x, goal)
+        # Saturate at b; a collision costs b. (Non-finite cannot arise from finite gains with the cap
+        # above, but the bound must never see it: it would count as b too.)
+        costs = np.where(collided | ~np.isfinite(costs), p.cost_bound, np.minimum(costs, p.cost_bound))
         return SimResult(costs=costs, collided=collided, trajectories=traj if trajectories else None), k
 
     def terminal_cost(self, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
