@@ -52,7 +52,9 @@ def gyro_accel(x, ko, obstacles: ObstacleSet, p) -> np.ndarray:
     q, v, *_ = unpack(x)
     speed = np.linalg.norm(v)
     rb = float(np.hypot(p.arm, 0.5 * p.body_height))
-    items = [obstacle_distance(q, obstacles, j) for j in range(len(obstacles))]
+    # obstacles whose bounding sphere is beyond the detection radius cannot act: spare fcl the call
+    far = np.linalg.norm(obstacles.center - q, axis=1) - obstacles.bounding_radius - rb >= p.detect_radius
+    items = [obstacle_distance(q, obstacles, j) for j in range(len(obstacles)) if not far[j]]
     items.append((q[2] - p.floor_z, -E3))
     a = np.zeros(3)
     for d, n in items:
@@ -105,11 +107,15 @@ def dynamics(x, udd, tau, f, p) -> np.ndarray:
     J = np.diag(p.inertia)
     vn = v + p.dt * ((u * R @ E3 + f) / p.mass + np.array([0.0, 0.0, -p.gravity]))
     pn = pos + p.dt * vn
-    # implicit midpoint for J w' = (J w) x w + tau, iterated well past convergence
+    # implicit midpoint for J w' = (J w) x w + tau, iterated to a fixed point
     wn = w.copy()
     for _ in range(100):
         mid = 0.5 * (w + wn)
-        wn = w + p.dt * np.linalg.solve(J, np.cross(J @ mid, mid) + tau)
+        new = w + p.dt * np.linalg.solve(J, np.cross(J @ mid, mid) + tau)
+        done = np.array_equal(new, wn)
+        wn = new
+        if done:
+            break
     Rn = R @ Rotation.from_rotvec(p.dt * wn).as_matrix()
     udn = ud + p.dt * udd
     un = u + p.dt * udn
