@@ -11,7 +11,7 @@ from rollout_worker.tasks.car import CarParams, CarTask
 from rollout_worker.tasks.collision import check_poses, rotation_z
 from rollout_worker.tasks.contexts import (
     BOX, CYLINDER, NONE, SPHERE, STATIC_SET_NAMES, ObstacleBatch, ObstacleSampler, ObstacleSet, bounding_radius,
-    generators, planar_radius, rejection_sample, static_obstacle_set,
+    clear_of, generators, planar_radius, rejection_sample, static_obstacle_set,
 )
 
 
@@ -118,6 +118,7 @@ def test_generic_3d_sampler_is_per_row_pure_and_keeps_points_clear():
     assert np.all(d0 > 1.0 + batch.bounding_radius) and np.all(d1 > 0.5 + batch.bounding_radius)
     sph = batch.kind == SPHERE
     np.testing.assert_array_equal(batch.size[sph][:, 0], batch.size[sph][:, 2])
+    assert clear_of(keep[:1], 1.0, batch[3]).all() and not clear_of(batch[3].center[:1], 0.0, batch[3]).any()
     # Row 7 alone (and through sample()) is row 7 of the batch.
     alone = sampler.sample(np.random.default_rng(7), 12, keep, (1.0, 0.5))
     np.testing.assert_array_equal(alone.center, batch[7].center)

@@ -11,8 +11,23 @@ Obstacle representation (ObstacleSet, K obstacles):
                           CYLINDER (r, r, half height), axis along world z
     yaw    (K,)   float64 rotation about world z (boxes; ignored by spheres and cylinders)
 
-Determinism: `np.random.default_rng(seed)` is the only source of randomness of a context, so the
-same seed gives the same context on any host, whatever else is sampled in the same batch.
+API:
+    ObstacleSet(kind, center, size, yaw)      one set (validated, read-only); .bounding_radius (K,),
+                                              .planar_radius (K,) (x-y footprint), .subset, .concat
+    ObstacleBatch(kind, center, size, yaw)    B sets padded to (B, K, ...); batch[b] -> ObstacleSet
+                                              (padding dropped); .stack(sets), .repeat(set, B)
+    Context(start, goal, obstacles)           one rollout's environment; ContextBatch(start (B, d),
+                                              goal (B, 3), obstacles: ObstacleBatch), ctx[b] -> Context
+    generators(seeds)                         [np.random.default_rng(seed) for each seed]
+    ObstacleSampler(...).sample_batch(rngs, count, keep_clear, clearance, planar=False)
+                                              random sets, obstacles near keep_clear points redrawn
+    rejection_sample(rngs, propose, accept, n_uniform)   first accepted candidate per row (B, d)
+    clear_of(points, radius, obstacles)       conservative clearance by bounding spheres / circles
+    static_obstacle_set(name)                 the named literal sets (STATIC_SET_NAMES), for figures
+
+Determinism: `np.random.default_rng(seed)` is the only source of randomness of a context, and each
+row of a batch draws from its own generator only (rejection rounds included), so the same seed gives
+the same context on any host, whatever else is sampled in the same batch.
 """
 from __future__ import annotations
 
