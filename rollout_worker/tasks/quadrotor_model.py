@@ -3,7 +3,7 @@
 Everything here is a pure function of arrays (state, mapped gains, obstacles, noise, constants) over
 the leading axis (B rollouts); the task (quadrotor.py) owns contexts, seeds, fcl and costs.
 
-Model (vehicles.md section 2, standard rigid body, world z up):
+Model (the standard rigid body of ../shared/reference/vehicles.md section 2, world z up):
     p' = v,   m v' = u R e3 + m gamma + f,      gamma = (0, 0, -g0), f ~ N(0, noise^2 I) per step
     R' = R hat(w),   J w' = (J w) x w + tau
 with thrust u along the body axis e3 and body torques tau. The thrust is dynamically extended:
@@ -366,7 +366,7 @@ def dynamics(x, ctrl, f, c, xn):
 
 @njit(cache=True)
 def step_batch(X, K, OBS, NOBS, F, c):
-    """Pure batched step: X (B, 20), K (B, 9) mapped gains, OBS (B, n, 16), NOBS (B,), F (B, 3)
+    """Pure batched step: X (B, 20), K (B, 9) mapped gains, OBS (B, n, OBS_W), NOBS (B,), F (B, 3)
     -> (X_next (B, 20), U (B, 4) applied (u'', tau), V (B,) Lyapunov value at X)."""
     B = X.shape[0]
     Xn = np.empty_like(X)
