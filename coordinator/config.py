@@ -17,10 +17,12 @@ from protocol.keys import check_id
 
 from .leases import LeasePolicy
 
-# Where the paper is silent on when to stop, each task states a threshold its default policy
-# starts above and a trained policy reaches in a few minutes on 2 cores (README: "choices").
-DEFAULT_BOUND_THRESHOLD = {"car": None, "quadrotor": None, "quadratic": 2.0}
-DEFAULT_MAX_ITERATIONS = 40
+# The paper does not say where its runs stopped. Each task's default threshold is one its default
+# policy starts well above (car 17.4, quadrotor 27.8 at iteration 0, M = 300) and PROPS reaches in
+# about 50 (car) or 75 (quadrotor) iterations, i.e. in well under two minutes on 2 cores; measured,
+# see README "Choices". max_iterations is the backstop when a threshold is out of reach.
+DEFAULT_BOUND_THRESHOLD = {"car": 4.5, "quadrotor": 6.0, "quadratic": 2.0}
+DEFAULT_MAX_ITERATIONS = 200
 
 
 class ConfigError(ValueError):
