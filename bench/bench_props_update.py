@@ -45,13 +45,19 @@ def build(n: int, M: int, L: int, b: float = 50.0, seed: int = 0):
     return alg, state, replay
 
 
+CPU_TIMES: dict[int, float] = {}
+
+
 def median_time(fn, repeats: int) -> tuple[float, object]:
+    """Median wall time of fn() over repeats (its median process CPU time goes to CPU_TIMES)."""
     out = fn()  # warm-up (imports, caches)
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    CPU_TIMES[id(fn)] = statistics.median(cpu)
     return statistics.median(times), out
 
 
@@ -63,10 +69,13 @@ def main() -> None:
     args = parser.parse_args()
     print(f"machine: {platform.platform()} | {platform.processor() or platform.machine()} | "
           f"os.cpu_count() = {os.cpu_count()} | python {platform.python_version()} | numpy {np.__version__} | scipy {scipy.__version__}")
+    print(f"load average {os.getloadavg()[0]:.2f} (wall times grow with other load; CPU time less so)")
     print(f"PROPS update, L = {args.L}, M = {args.M}, median of {args.repeats} repeats")
     for n in (9, 4):
         alg, state, replay = build(n, args.M, args.L)
-        t_update, (new, info) = median_time(lambda: alg.tell(state, replay), args.repeats)
+        update = lambda: alg.tell(state, replay)  # noqa: E731
+        t_update, (new, info) = median_time(update, args.repeats)
+        cpu_update = CPU_TIMES[id(update)]
         policy = alg.policy(new)
         t_certify, (cost, collision) = median_time(lambda: certify(policy, replay, alg.config.delta), args.repeats)
         t_fixed, _ = median_time(lambda: pac_bound(policy, replay, alg.config.delta, alpha=new.alpha), args.repeats)
@@ -74,7 +83,7 @@ def main() -> None:
         c = np.log(1 / alg.config.delta)
         t_eval, _ = median_time(lambda: data.value_and_grad(new.mu, new.sigma, np.log(new.alpha), c), args.repeats)
         mean_cost = float(np.mean([b.costs.mean() for b in replay]))
-        print(f"  n = {n}: update {t_update * 1e3:7.2f} ms | L-BFGS-B iterations {info['optimizer/iterations']}, "
+        print(f"  n = {n}: update {t_update * 1e3:7.2f} ms wall, {cpu_update * 1e3:7.2f} ms CPU | L-BFGS-B iterations {info['optimizer/iterations']}, "
               f"evaluations {info['optimizer/evaluations']}, converged {bool(info['optimizer/converged'])} | "
               f"bound {info['props/bound_start']:.4f} -> {info['bound']:.4f} (alpha {info['alpha']:.3g}; "
               f"window mean cost {mean_cost:.4f}, b = 50)")

@@ -247,8 +247,10 @@ class BoundData:
         w_u = _x_dpsi(lx, psi) / aN
         w = w_u if self.starts is None else w_u[self.unit] * np.exp(t - log_l[self.unit])
         sum_psi = float(psi.sum())
-        g_mu = (w @ z) / sigma
-        g_ls = w @ z2 - w.sum()
+        # einsum, not @: a BLAS gemv here is multi-threaded by OpenBLAS, and on a loaded machine its
+        # spinning threads made the whole update 5x slower (bench/bench_props_update.py).
+        g_mu = np.einsum("s,sk->k", w, z) / sigma
+        g_ls = np.einsum("s,sk->k", w, z2) - w.sum()
         # Variance term, per batch: a/(2N) M_i b_i^2 exp(D2_i).
         u = 2.0 * self.sigma_i**2 - s
         delta = mu - self.mu_i
@@ -260,8 +262,8 @@ class BoundData:
         else:
             coef = term = np.exp(log_term)
         value = (sum_psi + log_inv_delta) / aN + term.sum()
-        g_mu = g_mu + coef @ (2.0 * delta / u)
-        g_ls = g_ls + coef @ (2.0 * delta**2 * s / u**2 + s / u - 1.0)
+        g_mu = g_mu + np.einsum("i,ik->k", coef, 2.0 * delta / u)
+        g_ls = g_ls + np.einsum("i,ik->k", coef, 2.0 * delta**2 * s / u**2 + s / u - 1.0)
         g_la = w_u.sum() - (sum_psi + log_inv_delta) / aN + coef.sum()
         return float(value), g_mu, g_ls, float(g_la)
 
