@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from .base import Algorithm, AlgorithmConfig
 from .cmaes import CMAES, CMAESConfig, CMAESState
+from .fixed import Fixed, FixedConfig, FixedState
 from .lsfd import LSFD, LSFDConfig, LSFDState
 from .pgpe import PGPE, PGPEConfig, PGPEState
 from .props import PROPS, PROPSConfig, PROPSState
@@ -17,6 +18,8 @@ from .rwr import RWR, RWRConfig, RWRState
 
 ALGORITHMS: dict[str, type[Algorithm]] = {cls.name: cls for cls in (PROPS, RWR, REPS, PGPE, LSFD, CMAES)}
 ALGORITHM_NAMES: tuple[str, ...] = tuple(ALGORITHMS)
+# Not a search method: runs a given policy unchanged (evaluations on test contexts, coordinator.evaluate).
+ALGORITHMS[Fixed.name] = Fixed
 
 
 def make_algorithm(name: str, config: dict | AlgorithmConfig | None = None) -> Algorithm:
@@ -41,4 +44,5 @@ __all__ = [
     "ALGORITHMS", "ALGORITHM_NAMES", "Algorithm", "AlgorithmConfig", "make_algorithm", "config_class",
     "PROPS", "PROPSConfig", "PROPSState", "RWR", "RWRConfig", "RWRState", "REPS", "REPSConfig", "REPSState",
     "PGPE", "PGPEConfig", "PGPEState", "LSFD", "LSFDConfig", "LSFDState", "CMAES", "CMAESConfig", "CMAESState",
+    "Fixed", "FixedConfig", "FixedState",
 ]
