@@ -1,4 +1,5 @@
-"""PROPS: PAC robust policy search (Sheckells, Boutselis & Kobilarov, ICRA 2017, eq. 6 and sec. III-A).
+"""PROPS: PAC robust policy search ("Robust Policy Search with Applications to Safe Vehicle Navigation",
+ICRA 2017: eq. 6 and sec. III-A).
 
 Update: the new policy minimizes the PAC bound of eq. (5) over the last L batches, jointly with alpha:
 
