@@ -153,3 +153,34 @@ def test_worker_killed_mid_lease_its_samples_are_reissued_and_counted_once(tmp_p
     assert len(replay) == 3 and all(b.costs.shape == (cfg.M,) for b in replay)
     assert run.records[-1]["leases"]["accepted"] == 3 * cfg.M  # every index exactly once
     assert run.records[-1]["leases"]["expired"] >= 1  # the victim's lease was reissued
+
+
+def test_worker_leaves_cleanly_on_sigterm_and_its_token_goes(tmp_path, endpoint, run_in_thread):
+    cfg = quadratic(tmp_path, endpoint, max_iterations=50, task_params={"work": 20000})
+    run = run_in_thread(cfg)
+    (proc,) = workers(endpoint, cfg.run_id, 1, worker_id="polite")
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (run.records and "polite" in run.coordinator.workers):
+        time.sleep(0.05)
+    assert "polite" in run.coordinator.workers
+    os.kill(proc.pid, signal.SIGTERM)
+    proc.join(15)
+    assert proc.exitcode == 0
+    deadline = time.monotonic() + 5  # a graceful undeclare is immediate, far below the link lease
+    while time.monotonic() < deadline and "polite" in run.coordinator.workers:
+        time.sleep(0.05)
+    assert "polite" not in run.coordinator.workers
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "worker_left" and e["detail"]["worker"] == "polite" for e in events)
+    run.stop.set()
+
+
+def test_a_worker_started_before_its_coordinator_waits_for_it(tmp_path, endpoint, run_in_thread):
+    cfg = quadratic(tmp_path, endpoint, max_iterations=2)
+    procs = workers(endpoint, cfg.run_id, 1)  # nothing listens on the endpoint yet
+    time.sleep(2.0)
+    assert procs[0].is_alive()
+    run = run_in_thread(cfg)
+    final = run.join(120)
+    stop_all(procs)
+    assert final["stopped_by"]["max_iterations"] and procs[0].exitcode == 0
