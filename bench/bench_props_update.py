@@ -2,6 +2,10 @@
 quadrotor's gains) and n = 4, and the bound evaluation it is built on. Run by hand:
 
     python bench/bench_props_update.py [--repeats 21]
+    OPENBLAS_NUM_THREADS=1 python bench/bench_props_update.py     # what a coordinator next to workers should use
+
+(scipy's L-BFGS-B wakes its OpenBLAS worker thread, which spins during the objective: with other
+load on a 2-core machine that alone made updates 5-8x slower.)
 
 The replay is the real one of a PROPS run: 20 iterations on a noisy quadratic with the cost
 saturated at b = 50, so the window holds 20 successive policies as in a run. Each figure is the
