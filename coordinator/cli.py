@@ -130,10 +130,12 @@ def start(
         console.print(f"[yellow]interrupted[/]; continue with: props-coord start --resume {result.get('run_dir', cfg.resolved().run_dir)}")
         raise typer.Exit(130)
     b = result["bound"]
+    fmt = lambda v: "undefined" if v is None else f"{v:.4g}"  # noqa: E731
+    console.print()
     console.print(
         f"[bold green]done[/] after iteration {result['iteration']} ({', '.join(k for k, v in result['stopped_by'].items() if v)}): "
-        f"with probability >= {1 - result['delta']:.0%} the expected cost is <= {b['cost'] if b['cost'] is not None else 'undefined'} "
-        f"and P(collision) <= {b['collision'] if b['collision'] is not None else 'undefined'}. "
+        f"with probability >= {1 - result['delta']:.0%} the expected cost is <= {fmt(b['cost'])} "
+        f"and P(collision) <= {fmt(b['collision'])}. "
         f"Empirical cost {result['cost_mean']:.4g}, collisions {100 * result['collision_rate']:.1f}%. "
         f"Final policy: {Path(result['run_dir']) / 'final_policy.json'}"
     )
