@@ -17,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 import zenoh
+from threadpoolctl import threadpool_limits
 
 from props.algorithms import make_algorithm
 from props.bound import certify
@@ -230,7 +231,8 @@ class Coordinator:
                 self.lease_counts[name] += v
         batch = Batch(plan=cur.plan, xi=book.xi.copy(), costs=book.costs.copy(), collided=book.collided.copy(), b=float(self.task.cost_bound))
         self.replay = self.replay.push(batch)
-        cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta)
+        with threadpool_limits(limits=1):  # see tell()
+            cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta)
         wall = time.monotonic() - cur.started
         policy = self.alg.policy(self.alg_state)
         record = {
@@ -272,7 +274,10 @@ class Coordinator:
 
     # tell: the algorithm's update from the replay
     def tell(self) -> None:
-        self.alg_state, info = self.alg.tell(self.alg_state, self.replay)
+        # One BLAS thread: L-BFGS-B's small products gain nothing from threads, and an OpenBLAS
+        # thread spinning beside the local workers made updates 5-8x slower on 2 cores.
+        with threadpool_limits(limits=1):
+            self.alg_state, info = self.alg.tell(self.alg_state, self.replay)
         self.history_predicted = info.get("bound") if isinstance(info, dict) else None
 
     def finish(self, record: dict, reasons: dict) -> dict:
