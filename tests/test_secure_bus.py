@@ -1,0 +1,420 @@
+"""The secure profile in deploy/: mutual TLS and the router's access control, on real loopback sessions.
+
+Certificates are made by deploy/certs/make-certs.sh into a temporary directory; the router is a
+zenoh session opened from deploy/zenoh/router-secure.json5 itself (only the certificate directory
+and the port are changed), and every client is built by protocol.bus.make_config from the
+deploy/ client profiles, as props-coord and props-worker build theirs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from contextlib import ExitStack
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from protocol import LeaseRequest, RunKeys, Wait, bus, decode
+
+pytestmark = pytest.mark.timeout(30)
+
+ROOT = Path(__file__).resolve().parents[1]
+ZENOH_DIR = ROOT / "deploy" / "zenoh"
+MAKE_CERTS = ROOT / "deploy" / "certs" / "make-certs.sh"
+CERT_DIR_IN_FILES = "/etc/props/certs"  # where the deploy/ profiles expect the certificates
+QUIET_S = 0.5  # how long a denied message is given to (not) arrive after an allowed one did
+
+if shutil.which("openssl") is None:
+    pytest.skip("openssl is not installed: cannot make the certificates", allow_module_level=True)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_certs(out: Path, *args: str) -> Path:
+    subprocess.run(["bash", str(MAKE_CERTS), *args, str(out)], check=True, capture_output=True, text=True, timeout=30)
+    return out
+
+
+def profile(name: str, certs: Path, tmp: Path) -> Path:
+    """deploy/zenoh/<name> with its certificate directory moved to `certs` (the file is otherwise as shipped)."""
+    text = (ZENOH_DIR / name).read_text()
+    if CERT_DIR_IN_FILES not in text:
+        raise AssertionError(f"{name} does not name its certificates under {CERT_DIR_IN_FILES}")
+    path = tmp / f"{certs.name}-{name}"
+    path.write_text(text.replace(CERT_DIR_IN_FILES, str(certs)))
+    return path
+
+
+def strict_client(endpoint: str, **tls: str) -> zenoh.Config:
+    """A client that gives up at once when it cannot open a session (zenoh's client default)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in tls.items():
+        conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+    return conf
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    """Our CA with router, coordinator, worker, observer and an unlisted "intruder" identity; and a rogue CA."""
+    root = tmp_path_factory.mktemp("pki")
+    certs = make_certs(root / "certs", "--observer", "--worker", "worker", "--worker", "intruder")
+    rogue = make_certs(root / "rogue")  # same file names and CNs, signed by another CA
+    return {"certs": certs, "rogue": rogue, "tmp": root}
+
+
+@pytest.fixture(scope="module")
+def secure_router(pki):
+    """The router of router-secure.json5 on a free loopback port: (session, tls endpoint)."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    conf = zenoh.Config.from_file(str(profile("router-secure.json5", pki["certs"], pki["tmp"])))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    with zenoh.open(conf) as router:
+        yield router, endpoint
+
+
+@pytest.fixture
+def held(open_as):
+    """Declared subscribers, queryables and tokens: zenoh undeclares what Python garbage-collects."""
+    entities: list = []
+    yield entities
+    entities.clear()  # before open_as closes the sessions
+
+
+@pytest.fixture
+def open_as(pki, secure_router):
+    """open_as("coordinator" | "worker" | "observer" | "intruder"): a session of that identity, closed after."""
+    _, endpoint = secure_router
+    tmp = pki["tmp"]
+    files = {"coordinator": "coordinator-secure.json5", "worker": "worker-secure.json5", "observer": "observer-secure.json5"}
+    with ExitStack() as stack:
+
+        def open_as(identity: str) -> zenoh.Session:
+            path = profile(files.get(identity, "worker-secure.json5"), pki["certs"], tmp)
+            conf = bus.make_config("client", connect=[endpoint], config_file=path)
+            if identity not in files:  # a certificate of our CA whose CN no policy names
+                conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(pki["certs"] / f"{identity}.pem")))
+                conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(pki["certs"] / f"{identity}-key.pem")))
+            return stack.enter_context(bus.open_session(conf))
+
+        yield open_as
+
+
+def run_keys() -> RunKeys:
+    return RunKeys("sec-" + uuid.uuid4().hex[:8])
+
+
+def collect(held: list, session: zenoh.Session, key: str) -> list[bytes]:
+    """A callback subscriber (kept in `held`): the list of payloads it receives."""
+    got: list[bytes] = []
+    held.append(session.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes())))
+    return got
+
+
+def serve(session: zenoh.Session, key: str, answer: bytes, asked: list | None = None):
+    def on_query(query):
+        with query:
+            if asked is not None:
+                asked.append(query.payload.to_bytes() if query.payload is not None else b"")
+            query.reply(key, answer)
+
+    return session.declare_queryable(key, on_query, complete=True)
+
+
+def replies(session: zenoh.Session, key: str, timeout: float = 1.5) -> list[bytes]:
+    """Every ok reply to one query (target ALL, consolidation NONE, as the protocol asks)."""
+    got = session.get(
+        key, payload=b"q", target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
+    )
+    return [r.ok.payload.to_bytes() for r in got if r.ok is not None]
+
+
+def tokens(session: zenoh.Session, key: str) -> list[str]:
+    return sorted(str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=1.5) if r.ok is not None)
+
+
+def wait_for(predicate, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def put_blocking(session: zenoh.Session, key: str, payload: bytes) -> None:
+    pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    pub.put(payload)
+    session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+    pub.undeclare()
+
+
+# ---- (a) no credentials, no session --------------------------------------------------------------
+
+
+def test_client_without_a_certificate_cannot_open_a_session(pki, secure_router):
+    _, endpoint = secure_router
+    ca = str(pki["certs"] / "ca.pem")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(strict_client(endpoint, root_ca_certificate=ca))
+    with pytest.raises(zenoh.ZError):  # nor over plain tcp on the same port
+        zenoh.open(strict_client(endpoint.replace("tls/", "tcp/")))
+
+
+def test_certificate_of_another_ca_is_refused_even_with_the_coordinator_cn(pki, secure_router):
+    _, endpoint = secure_router
+    rogue = pki["rogue"]
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(strict_client(
+            endpoint, root_ca_certificate=str(pki["certs"] / "ca.pem"), enable_mtls="true",
+            connect_certificate=str(rogue / "coordinator.pem"), connect_private_key=str(rogue / "coordinator-key.pem"),
+        ))
+
+
+def test_worker_profile_without_credentials_never_gets_a_session(secure_router):
+    """props-worker keeps retrying its router: without a certificate its session never opens."""
+    _, endpoint = secure_router
+    code = (
+        "import zenoh; from protocol import bus\n"
+        f"conf = bus.make_config('client', connect=[{endpoint!r}])\n"
+        "print('OPENING', flush=True)\n"
+        "zenoh.open(conf)\n"
+        "print('OPENED', flush=True)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline() == "OPENING\n"
+        time.sleep(2.0)  # a session to loopback opens in milliseconds when it is allowed to
+        assert proc.poll() is None, f"the client exited (rc {proc.returncode}) instead of waiting"
+    finally:
+        proc.kill()
+        out, _ = proc.communicate(timeout=10)
+    assert "OPENED" not in out
+
+
+# ---- (b) what an authenticated worker may do ----------------------------------------------------
+
+
+def test_authenticated_worker_queries_the_coordinator_and_declares_its_token(open_as, secure_router, held):
+    router, _ = secure_router
+    k = run_keys()
+    coord, worker = open_as("coordinator"), open_as("worker")
+    asked: list[bytes] = []
+    held.append(serve(coord, k.lease, b"lease", asked))
+    held.append(serve(coord, k.policy, b"policy"))
+    held.append(coord.liveliness().declare_token(k.alive_coordinator))
+    joined: list[str] = []
+    held.append(coord.liveliness().declare_subscriber(k.alive_workers, lambda s: joined.append(str(s.key_expr)), history=True))
+    assert wait_for(lambda: tokens(worker, "props/*/alive/coordinator") == [k.alive_coordinator])
+
+    assert replies(worker, k.lease) == [b"lease"] and asked == [b"q"]
+    assert replies(worker, k.policy) == [b"policy"]
+    held.append(worker.liveliness().declare_token(k.alive_worker("w1")))
+    assert wait_for(lambda: joined == [k.alive_worker("w1")])
+    assert tokens(router, f"props/{k.run}/alive/**") == sorted([k.alive_coordinator, k.alive_worker("w1")])
+
+
+# ---- (c) a worker cannot publish ------------------------------------------------------------------
+
+
+def test_authenticated_worker_cannot_publish_a_policy(open_as, secure_router, held):
+    router, _ = secure_router
+    k = run_keys()
+    coord, worker, observer = open_as("coordinator"), open_as("worker"), open_as("observer")
+    at_router = collect(held, router, k.policy)  # the router's own subscriber: sees all that gets in
+    at_observer = collect(held, observer, k.policy)
+    time.sleep(0.3)  # subscriptions reach the clients
+    put_blocking(worker, k.policy, b"forged policy")
+    put_blocking(coord, k.policy, b"policy")
+    assert wait_for(lambda: b"policy" in at_router and b"policy" in at_observer)
+    time.sleep(QUIET_S)
+    assert at_router == [b"policy", b"policy"] and at_observer == [b"policy", b"policy"]
+    assert replies(worker, k.lease) == []  # the worker session is alive all along: it just has no one to ask
+
+
+def test_authenticated_worker_cannot_publish_progress_or_events(open_as, held):
+    k = run_keys()
+    coord, worker, observer = open_as("coordinator"), open_as("worker"), open_as("observer")
+    progress = collect(held, observer, k.progress)
+    events = collect(held, observer, k.events)
+    time.sleep(0.3)
+    put_blocking(worker, k.progress, b"forged")
+    put_blocking(worker, k.events, b"forged")
+    put_blocking(coord, k.progress, b"progress")
+    put_blocking(coord, k.events, b"event")
+    assert wait_for(lambda: progress and events)
+    time.sleep(QUIET_S)
+    assert set(progress) == {b"progress"} and set(events) == {b"event"}
+
+
+# ---- (d) a worker cannot serve ----------------------------------------------------------------------
+
+
+def test_authenticated_worker_cannot_answer_submissions(open_as, secure_router, held):
+    router, _ = secure_router
+    k = run_keys()
+    coord, evil, honest = open_as("coordinator"), open_as("worker"), open_as("worker")
+    stolen: list[bytes] = []
+    held.append(serve(evil, k.submit, b"forged ack", stolen))
+    held.append(serve(evil, k.lease, b"forged lease", stolen))
+    time.sleep(0.3)
+    # With no coordinator serving, nobody answers: the worker's queryables are unreachable.
+    assert replies(honest, k.submit) == [] and replies(honest, k.lease) == []
+    assert replies(router, k.submit) == []  # not even the router itself can reach them
+    held.append(serve(coord, k.submit, b"ack"))
+    assert wait_for(lambda: replies(honest, k.submit, timeout=0.5) == [b"ack"])
+    assert replies(honest, k.submit) == [b"ack"]
+    assert stolen == []
+
+
+def test_worker_cannot_pose_as_the_coordinator(open_as, secure_router, held):
+    router, _ = secure_router
+    k = run_keys()
+    worker, observer = open_as("worker"), open_as("observer")
+    held.append(worker.liveliness().declare_token(k.alive_coordinator))
+    held.append(worker.liveliness().declare_token(k.alive_worker("w1")))
+    assert wait_for(lambda: tokens(observer, f"props/{k.run}/alive/**") == [k.alive_worker("w1")])
+    assert tokens(router, k.alive_coordinator) == []
+
+
+# ---- other identities --------------------------------------------------------------------------------
+
+
+def test_certificate_with_an_unlisted_cn_is_denied_everything(open_as, secure_router, held):
+    router, _ = secure_router
+    k = run_keys()
+    coord, intruder, observer = open_as("coordinator"), open_as("intruder"), open_as("observer")
+    held.append(serve(coord, k.lease, b"lease"))
+    held.append(serve(coord, k.status, b"status"))
+    held.append(coord.liveliness().declare_token(k.alive_coordinator))
+    at_observer = collect(held, observer, k.policy)
+    at_intruder = collect(held, intruder, k.policy)
+    time.sleep(0.3)
+    put_blocking(intruder, k.policy, b"forged policy")
+    held.append(intruder.liveliness().declare_token(k.alive_worker("intruder")))
+    put_blocking(coord, k.policy, b"policy")
+    assert wait_for(lambda: b"policy" in at_observer)
+    time.sleep(QUIET_S)
+    assert set(at_observer) == {b"policy"}
+    assert b"policy" not in at_intruder  # its own put comes back to it locally, nothing from the router
+    assert replies(intruder, k.lease) == [] and replies(intruder, k.status) == []
+    assert k.alive_coordinator not in tokens(intruder, f"props/{k.run}/alive/**")
+    assert tokens(router, f"props/{k.run}/alive/**") == [k.alive_coordinator]
+
+
+def test_observer_reads_progress_and_status_but_cannot_ask_for_work(open_as, secure_router, held):
+    router, _ = secure_router
+    k = run_keys()
+    coord, observer = open_as("coordinator"), open_as("observer")
+    at_router = collect(held, router, k.progress)
+    held.append(serve(coord, k.status, b"status"))
+    asked: list[bytes] = []
+    held.append(serve(coord, k.lease, b"lease", asked))
+    progress = collect(held, observer, k.progress)
+    time.sleep(0.3)
+    put_blocking(coord, k.progress, b"progress")
+    assert wait_for(lambda: progress)
+    assert replies(observer, k.status) == [b"status"]
+    assert replies(observer, k.lease) == [] and asked == []
+    put_blocking(observer, k.progress, b"forged")
+    time.sleep(QUIET_S)
+    assert set(at_router) == {b"progress"}  # (its own subscriber hears the observer's put locally)
+
+
+# ---- the real worker through the secure router --------------------------------------------------------
+
+
+def test_props_worker_serves_a_run_through_the_secure_router(open_as, pki, secure_router, held):
+    """rollout_worker.Worker with worker-secure.json5: finds the run, holds its token, asks for a lease."""
+    from rollout_worker.worker import Worker, WorkerConfig
+
+    _, endpoint = secure_router
+    k = run_keys()
+    coord = open_as("coordinator")
+    requests: list[bytes] = []
+    finished = Wait(run=k.run, it=0, retry_s=0.1, reason="run finished", finished=True).encode()
+    held.append(serve(coord, k.lease, finished, requests))
+    held.append(coord.liveliness().declare_token(k.alive_coordinator))
+    joined: list[tuple[str, str]] = []
+    held.append(coord.liveliness().declare_subscriber(
+        k.alive_workers, lambda s: joined.append((str(s.kind), str(s.key_expr))), history=True
+    ))
+
+    config = WorkerConfig(
+        connect=(endpoint,), run=k.run, worker_id="secure-w1", exit_when_done=True,
+        zenoh_config=str(profile("worker-secure.json5", pki["certs"], pki["tmp"])),
+    )
+    worker = Worker(config)
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(worker.run()), daemon=True)
+    thread.start()
+    thread.join(20)
+    if thread.is_alive():
+        worker.stop.set()
+        thread.join(10)
+        pytest.fail("the worker did not finish through the secure router")
+    assert result == [0]
+    token = k.alive_worker("secure-w1")
+    assert wait_for(lambda: len(joined) == 2)  # the worker held its token, and took it away on leaving
+    assert joined == [(str(zenoh.SampleKind.PUT), token), (str(zenoh.SampleKind.DELETE), token)]
+    request = decode(requests[0], LeaseRequest)
+    assert (request.run, request.worker) == (k.run, "secure-w1")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("router", ["zenohd", "coordinator"])
+def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_router, tmp_path):
+    """The real CLIs as in deploy/README.md, both secure: through the router of router-secure.json5
+    (here the test's router session, as zenohd would run it), or with the coordinator as that router."""
+    tmp = pki["tmp"]
+    if router == "zenohd":
+        _, endpoint = secure_router
+        where = ["--connect", endpoint, "--zenoh-config", str(profile("coordinator-secure.json5", pki["certs"], tmp))]
+    else:
+        endpoint = f"tls/127.0.0.1:{free_port()}"
+        where = ["--listen", endpoint, "--zenoh-config", str(profile("router-secure.json5", pki["certs"], tmp))]
+    run_id = "sec-" + uuid.uuid4().hex[:6]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    coord = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "start", "--task", "quadratic", "-M", "16", "-L", "2",
+         "--max-iterations", "2", "--seed", "3", "--run-id", run_id, "--run-dir", str(tmp_path / "run"),
+         *where, "--local-workers", "0", "--no-display"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "rollout_worker.cli", "--connect", endpoint, "--run", run_id, "--procs", "1",
+         "--exit-when-done", "--zenoh-config", str(profile("worker-secure.json5", pki["certs"], tmp))],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    try:
+        out, err = coord.communicate(timeout=80)
+        assert coord.returncode == 0, err[-3000:]
+        _, werr = worker.communicate(timeout=25)
+        assert worker.returncode == 0, werr[-3000:]
+    finally:
+        if coord.poll() is None:
+            coord.kill()
+            coord.communicate(timeout=10)
+        if worker.poll() is None:  # props-worker and the simulation process it spawned
+            os.killpg(worker.pid, signal.SIGKILL)
+            worker.communicate(timeout=10)
+    lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
+    assert [r["iteration"] for r in lines] == [0, 1]
+    assert all(r["workers"] >= 1 for r in lines)
+    assert all(not r["rejected"] for r in lines)
