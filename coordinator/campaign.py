@@ -1,0 +1,206 @@
+"""Many runs, one bus: a sequence of training and evaluation runs on one Zenoh session and one set of
+workers (an evaluation, a hyperparameter sweep).
+
+    with Campaign(bus_config, prefix="ev1a2b3c", local_workers=2) as c:
+        final = c.run(run_config)          # skipped if done, resumed if interrupted
+
+Each run is an ordinary coordinator run (coordinator.run.Coordinator) on the campaign's session
+(an embedded router, or a client of --connect routers) with its own run id, so it keeps every
+guarantee of a run: determinism, leases, checkpoints, progress on the bus. Workers follow the
+campaign: a follower serves whichever coordinator whose run id starts with the prefix is alive,
+leaves when that run says it finished (or its coordinator token disappears), then looks for the
+next. Local followers are spawned once for the whole campaign (spawn start method, like every
+worker); on other hosts run `props-coord follow --connect ROUTER --prefix PREFIX`.
+
+Resumable, one run at a time: a run directory with final_policy.json and final_batch.npz is done
+and not recomputed; one with an unfinished checkpoint is resumed from it; one whose checkpoint
+says finished but whose final files are gone is recomputed from scratch (runs are deterministic,
+so the result is the same).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing as mp
+import shutil
+import signal
+import threading
+from pathlib import Path
+from typing import Callable
+
+from protocol import bus, keys
+from rollout_worker.worker import EXIT_SPEC_REFUSED, Worker, WorkerConfig, default_worker_id
+
+from . import checkpoint as ckpt
+from .config import RunConfig
+from .run import Coordinator
+
+log = logging.getLogger("props.campaign")
+
+
+def run_done(run_dir: Path) -> bool:
+    return (Path(run_dir) / ckpt.FINAL).is_file() and (Path(run_dir) / ckpt.FINAL_BATCH).is_file()
+
+
+def run_state(run_dir: Path) -> str:
+    """'done', 'partial' (an unfinished checkpoint to resume), 'stale' (finished, final files lost)
+    or 'new'."""
+    run_dir = Path(run_dir)
+    if run_done(run_dir):
+        return "done"
+    if (run_dir / ckpt.CHECKPOINT).is_file():
+        try:
+            finished = ckpt.load_checkpoint(run_dir).get("finished")
+        except (ValueError, EOFError, OSError):
+            return "stale"  # unreadable: start over
+        return "stale" if finished else "partial"
+    return "new"
+
+
+# ---- followers (worker side) -------------------------------------------------------------------
+
+
+def _alive_runs(session, prefix: str, timeout: float = 2.0) -> list[str]:
+    runs = []
+    for reply in session.liveliness().get(keys.ALL_COORDINATORS, timeout=timeout):
+        if reply.ok is not None:
+            run = keys.run_of(str(reply.ok.key_expr))
+            if run and run.startswith(prefix):
+                runs.append(run)
+    return sorted(runs)
+
+
+def follow(config: WorkerConfig, prefix: str, stop: threading.Event, poll_s: float = 0.1) -> int:
+    """Serve the campaign's runs one after another until `stop`; returns an exit code."""
+    served: set[str] = set()
+    with bus.open_session(
+        bus.make_config("client", connect=list(config.connect), config_file=config.zenoh_config or None, link_lease_ms=config.link_lease_ms)
+    ) as session:
+        while not stop.is_set():
+            todo = [r for r in _alive_runs(session, prefix) if r not in served]
+            if not todo:
+                stop.wait(poll_s)
+                continue
+            run = todo[0]
+            run_stop = threading.Event()
+
+            def watch(run=run, run_stop=run_stop):
+                # A worker whose coordinator is gone would back off forever: leave after two misses.
+                misses = 0
+                while not run_stop.wait(0.5):
+                    if stop.is_set():
+                        run_stop.set()
+                        return
+                    misses = 0 if run in _alive_runs(session, prefix) else misses + 1
+                    if misses >= 2:
+                        run_stop.set()
+
+            watcher = threading.Thread(target=watch, daemon=True)
+            watcher.start()
+            code = Worker(dataclasses.replace(config, run=run, exit_when_done=True), run_stop).run()
+            run_stop.set()
+            watcher.join()
+            served.add(run)
+            if code == EXIT_SPEC_REFUSED:
+                log.error("could not run the task of %s; skipping it", run)
+    return 0
+
+
+def _follower_main(config: WorkerConfig, prefix: str, log_level: int) -> None:
+    logging.basicConfig(level=log_level, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    raise SystemExit(follow(config, prefix, stop))
+
+
+def start_followers(config: WorkerConfig, prefix: str, procs: int, log_level: int = logging.WARNING) -> list[mp.Process]:
+    ctx = mp.get_context("spawn")
+    base = config.worker_id or default_worker_id()
+    out = []
+    for p in range(procs):
+        cfg = dataclasses.replace(config, worker_id=f"{base}-p{p}")
+        proc = ctx.Process(target=_follower_main, args=(cfg, prefix, log_level), name=f"props-follower-{p}", daemon=False)
+        proc.start()
+        out.append(proc)
+    return out
+
+
+def stop_followers(procs: list[mp.Process], timeout: float = 10.0) -> None:
+    for p in procs:
+        if p.is_alive():
+            p.terminate()  # SIGTERM: the follower finishes its submission attempt and leaves
+    for p in procs:
+        p.join(timeout)
+        if p.is_alive():
+            p.kill()
+            p.join(5)
+
+
+# ---- the campaign (coordinator side) -----------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class BusConfig:
+    """Where the campaign's runs happen (the bus settings of RunConfig)."""
+
+    listen: tuple[str, ...] = (bus.DEFAULT_LISTEN,)
+    connect: tuple[str, ...] = ()
+    zenoh_config: str = ""
+    local_workers: int = 2
+    link_lease_ms: int = 3000
+
+    def apply(self, config: RunConfig) -> RunConfig:
+        """A run's config placed on this bus (local workers are the campaign's, not the run's)."""
+        return dataclasses.replace(
+            config, listen=self.listen, connect=self.connect, zenoh_config=self.zenoh_config, local_workers=0, link_lease_ms=self.link_lease_ms
+        )
+
+
+class Campaign:
+    def __init__(self, bus_config: BusConfig, prefix: str, stop: threading.Event | None = None, log_level: int = logging.WARNING):
+        keys.check_id(prefix, "campaign prefix")
+        self.bus_config = bus_config
+        self.prefix = prefix
+        self.stop = stop or threading.Event()
+        self.log_level = log_level
+        self.session = None
+        self.followers: list[mp.Process] = []
+
+    def __enter__(self) -> "Campaign":
+        from .app import local_endpoint, session_config
+
+        bc = self.bus_config
+        probe = bc.apply(RunConfig(task="quadratic"))
+        self.session = bus.open_session(session_config(probe))
+        if bc.local_workers > 0:
+            endpoints = tuple(bc.connect) if bc.connect else tuple(local_endpoint(e) for e in bc.listen)
+            wcfg = WorkerConfig(connect=endpoints, worker_id=f"local-{self.prefix}", zenoh_config=bc.zenoh_config, link_lease_ms=bc.link_lease_ms)
+            self.followers = start_followers(wcfg, self.prefix, bc.local_workers, self.log_level)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            stop_followers(self.followers)
+        finally:
+            if self.session is not None:
+                self.session.close()
+                self.session = None
+
+    def run(self, config: RunConfig, on_progress: Callable[[dict], None] | None = None) -> dict | None:
+        """Run one run to its stopping rule (or skip it if done); its final record, or None if the
+        campaign was stopped meanwhile."""
+        if not config.run_id.startswith(self.prefix):
+            raise ValueError(f"run id {config.run_id!r} does not start with the campaign prefix {self.prefix!r}")
+        run_dir = Path(config.run_dir)
+        state = run_state(run_dir)
+        if state == "done":
+            return ckpt.read_json(run_dir / ckpt.FINAL)
+        if state == "stale":
+            log.warning("%s finished but its final files are gone: recomputing it", run_dir)
+            shutil.rmtree(run_dir)
+        coordinator = Coordinator(self.bus_config.apply(config), resume=state == "partial", on_progress=on_progress)
+        result = coordinator.run(self.session, self.stop)
+        if result.get("interrupted"):
+            return None
+        return result

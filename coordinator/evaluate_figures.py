@@ -1,0 +1,140 @@
+"""Figures of an evaluation (PNG, matplotlib Agg): the paper's Fig. 6 (convergence of every algorithm),
+Figs. 3 and 5 (the reference's predicted bound against the next batch's cost), Figs. 2 and 4
+(trajectories of the first and final policy, through coordinator.plots), and the test costs."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+COLORS = {"props": "tab:red", "rwr": "tab:blue", "reps": "tab:green", "pgpe": "tab:purple", "lsfd": "tab:orange", "cmaes": "tab:brown"}
+PANELS = (
+    ("cost", "Empirical cost", "cost"),
+    ("collision_rate", "Probability of collision", "probability"),
+    ("bound_cost", "PAC bound on cost", "cost"),
+    ("bound_collision", "PAC bound on P(collision)", "probability"),
+)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(ax, x, values: np.ndarray, color: str, label: str) -> None:
+    """Mean over trials with a min-max band. A NaN (undefined) in any trial leaves a gap there."""
+    with np.errstate(invalid="ignore"):
+        mean, lo, hi = values.mean(axis=0), values.min(axis=0), values.max(axis=0)
+    ax.plot(x, mean, color=color, label=label, linewidth=1.4, marker="." if np.isnan(mean).any() else None, markersize=3)
+    ax.fill_between(x, lo, hi, color=color, alpha=0.18, linewidth=0)
+
+
+def plot_convergence(ec, curves: dict, path: Path) -> Path:
+    """Fig. 6: one panel per quantity, one curve per algorithm (mean, min/max band over trials)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
+    x = np.arange(ec.iterations)
+    for ax, (key, title, ylabel) in zip(axes, PANELS):
+        for alg in ec.algorithms:
+            _band(ax, x, curves[alg][key], COLORS.get(alg, "k"), alg.upper())
+        ax.set(title=title, xlabel="iteration", ylabel=ylabel)
+        if ylabel == "probability":
+            ax.set_ylim(0, 1.02)
+        else:
+            ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    # A baseline's bound can be orders of magnitude above the others: cap the axis at the
+    # task's cost bound b would hide nothing of PROPS and keep the others readable.
+    defined = [curves[a]["bound_cost"] for a in ec.algorithms]
+    finite = np.concatenate([d[np.isfinite(d)] for d in defined]) if defined else np.array([])
+    if finite.size:
+        axes[2].set_ylim(0, min(float(finite.max()) * 1.05, 3.0 * float(np.nanpercentile(finite, 90)) + 1e-12))
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{ec.task}: {ec.trials} trials, M = {ec.M}, L = {ec.L}, delta = {ec.delta} (gaps: bound undefined in some trial)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_bound(ec, training: dict, path: Path) -> Path | None:
+    """Figs. 3, 5: the reference's predicted bound for nu_{i+1} against the empirical cost of the batch
+    nu_{i+1} drew; the collision rate and its bound beside it."""
+    from .evaluate_stats import convergence
+
+    ref = ec.reference
+    c = convergence(training[ref], ec.iterations)
+    if np.all(np.isnan(c["predicted_bound"])):
+        return None
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.4))
+    x = np.arange(ec.iterations)
+    marked = False
+    for t in range(ec.trials):
+        bold = t == 0
+        kw = dict(linewidth=1.5 if bold else 0.7, alpha=1.0 if bold else 0.3)
+        ax.plot(x, c["cost"][t], color="tab:blue", label="empirical cost of the batch" if bold else None, **kw)
+        ax.plot(x, c["predicted_bound"][t], color="tab:red", label="95% bound predicted for its policy" if bold else None, **kw)
+        over = c["cost"][t] > c["predicted_bound"][t]
+        if over.any():
+            ax.plot(x[over], c["cost"][t][over], "kx", markersize=6, label=None if marked else "bound exceeded")
+            marked = True
+        ax2.plot(x, c["collision_rate"][t], color="tab:blue", label="collision rate of the batch" if bold else None, **kw)
+        ax2.plot(x, c["bound_collision"][t], color="tab:red", label="PAC bound on P(collision)" if bold else None, **kw)
+    ax.set(title=f"{ref.upper()} on {ec.task}: bound vs next batch's cost", xlabel="iteration", ylabel="cost")
+    ax2.set(title="Collisions", xlabel="iteration", ylabel="probability", ylim=(0, 1.02))
+    ax.set_ylim(bottom=0)
+    for a in (ax, ax2):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_test(ec, results_algorithms: dict, path: Path) -> Path:
+    """Per-trial mean test cost and collision probability of each algorithm's final policies."""
+    plt = _plt()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for i, alg in enumerate(ec.algorithms):
+        a = results_algorithms[alg]
+        col = COLORS.get(alg, "k")
+        jitter = np.linspace(-0.15, 0.15, ec.trials) if ec.trials > 1 else np.zeros(1)
+        ax.plot(i + jitter, a["test_cost_per_trial"], "o", color=col, alpha=0.7)
+        ax.hlines(np.mean(a["test_cost_per_trial"]), i - 0.3, i + 0.3, color=col)
+        ax2.plot(i + jitter, a["test_collision_per_trial"], "o", color=col, alpha=0.7)
+        ax2.hlines(np.mean(a["test_collision_per_trial"]), i - 0.3, i + 0.3, color=col)
+    for a, title in ((ax, "mean test cost per trial"), (ax2, "collision probability per trial")):
+        a.set_xticks(range(len(ec.algorithms)), [x.upper() for x in ec.algorithms])
+        a.set_title(f"{ec.task}: {title} (K = {ec.test_contexts})")
+        a.grid(alpha=0.3, axis="y")
+        a.set_ylim(bottom=0)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def all_figures(ec, eval_dir: Path, curves: dict, training: dict, results_algorithms: dict | None = None) -> dict[str, Path]:
+    from .evaluate import train_dir
+    from .plots import plot_trajectories
+
+    out_dir = Path(eval_dir) / "figures"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"convergence": plot_convergence(ec, curves, out_dir / "convergence.png")}
+    bound = plot_bound(ec, training, out_dir / "bound.png")
+    if bound is not None:
+        paths["bound"] = bound
+    if results_algorithms is not None:
+        paths["test"] = plot_test(ec, results_algorithms, out_dir / "test.png")
+    try:
+        first, last = plot_trajectories(train_dir(eval_dir, ec.reference, 0), out_dir, 60)
+        paths["trajectories_first"], paths["trajectories_last"] = first, last
+    except (ValueError, AttributeError):  # a task without trajectories (the synthetic quadratic)
+        pass
+    return paths
