@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -236,6 +237,124 @@ def plot(
         console.print(f"[yellow]no trajectory figures:[/] {e}")
     for p in paths:
         console.print(f"wrote {p}")
+
+
+@app.command()
+def evaluate(
+    task: Annotated[Optional[str], typer.Option(help="Scenario: car | quadrotor | quadratic (default car).")] = None,
+    trials: Annotated[Optional[int], typer.Option(help="Training trials T per algorithm (paper: 10).")] = None,
+    test_contexts: Annotated[Optional[int], typer.Option("--test-contexts", "-K", help="Test contexts K each final policy runs on (paper: 1000).")] = None,
+    algorithms: Annotated[Optional[str], typer.Option(help="Comma list; the first is Table I's reference (default props,rwr,reps,pgpe,lsfd,cmaes).")] = None,
+    iterations: Annotated[Optional[int], typer.Option(help="Batches per training run (default 100).")] = None,
+    M: Annotated[Optional[int], typer.Option("-M", help="Samples per batch (paper: 300).")] = None,
+    L: Annotated[Optional[int], typer.Option("-L", help="Batches kept in the replay (paper: 20).")] = None,
+    delta: Annotated[Optional[float], typer.Option(help="Confidence parameter (paper: 0.05).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Trial t trains on seed root SEED + t; the test contexts use SEED + 1000000.")] = None,
+    eval_dir: Annotated[Optional[Path], typer.Option(help="Evaluation directory (default runs/evaluate-<task>); an existing one is continued.")] = None,
+    algorithm_config: Annotated[Optional[Path], typer.Option(help="TOML of hyperparameters: [<alg>] and [<task>.<alg>] tables (default: the tuned values shipped in coordinator/tuned_hyperparameters.toml).")] = None,
+    listen: Annotated[Optional[list[str]], typer.Option("--listen", "-l", help="Endpoint(s) of the embedded router (default tcp/127.0.0.1:7447).")] = None,
+    connect: ConnectOpt = [],
+    zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file (TLS, access control; see deploy/).")] = None,
+    local_workers: Annotated[Optional[int], typer.Option(help="Worker processes on this machine, kept for every run (default: one per core).")] = None,
+    report_only: Annotated[bool, typer.Option(help="Only recompute statistics, figures and report.md of a complete evaluation.")] = False,
+) -> None:
+    """Reproduce the paper's comparison: T training trials of every algorithm on common sample seeds,
+    every final policy on K common test contexts, then Table I (matched-pair CIs of PROPS minus each
+    baseline, Holm-corrected), Table II (collision probabilities, Clopper-Pearson), how often the
+    predicted bound was exceeded, the figures and report.md in the evaluation directory.
+
+    All runs go through the workers on one bus. Interrupt it at any time and run the same command
+    again: completed runs are skipped and an interrupted one resumes from its checkpoint. Workers on
+    other hosts: props-coord follow --connect ROUTER --prefix <eval id> (printed at the start).
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from . import evaluate as ev
+    from .campaign import BusConfig
+
+    task_name = task or "car"
+    out = eval_dir or Path("runs") / f"evaluate-{task_name}"
+    try:
+        if report_only:
+            results = ev.analyze(out)
+            console.print(f"wrote {out / 'report.md'}")
+            return
+        existing = (out / ev.EVALUATION).is_file()
+        requested = {
+            "task": task, "trials": trials, "test_contexts": test_contexts, "iterations": iterations, "M": M, "L": L,
+            "delta": delta, "seed": seed,
+            "algorithms": tuple(a.strip() for a in algorithms.split(",") if a.strip()) if algorithms else None,
+        }
+        if algorithm_config is not None or not existing:
+            source = algorithm_config or ev.DEFAULT_HYPERPARAMETERS
+            requested["hyperparameters"] = ev.load_hyperparameters(source, task_name, M or 300)
+            requested["hyperparameters_source"] = str(source) if algorithm_config is not None else ev.DEFAULT_SOURCE
+        ec = ev.prepare(out, requested)
+        bus_config = BusConfig(
+            listen=tuple(listen) if listen else BusConfig.listen, connect=tuple(connect), zenoh_config=zenoh_config or "",
+            local_workers=local_workers if local_workers is not None and local_workers >= 0 else (os.cpu_count() or 1),
+        )
+    except (ev.EvalError, ConfigError, FileNotFoundError) as e:
+        _fail(str(e))
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    console.print(f"evaluation [bold]{ec.eval_id}[/] in {out}: {ec.task}, {ec.trials} trials x {len(ec.algorithms)} algorithms "
+                  f"x {ec.iterations} iterations, K = {ec.test_contexts}; workers on other hosts: "
+                  f"props-coord follow --connect ROUTER --prefix {ec.eval_id}")
+    t0 = time.monotonic()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("runs"), TimeElapsedColumn(),
+                  TextColumn("{task.fields[detail]}"), console=console, transient=False) as bar:
+        job = bar.add_task(f"{ec.task}", total=len(ev.run_plan(ec)), detail="starting workers")
+        label = {"text": ""}
+
+        def on_run(done, total, text, state):
+            label["text"] = text
+            bar.update(job, completed=done, detail=f"{text} ({'skipped: done' if state == 'done' else 'resumed' if state == 'partial' else 'running'})")
+
+        def on_progress(record):
+            b = record["bound"]["cost"]
+            bar.update(job, detail=f"{label['text']}: iteration {record['iteration'] + 1}, cost {record['cost']['mean']:.4g}, "
+                                   f"bound {'undefined' if b is None else format(b, '.4g')}")
+
+        try:
+            outcome = ev.evaluate(ec, out, bus_config, stop=stop, on_run=on_run, on_progress=on_progress)
+        except KeyboardInterrupt:
+            stop.set()
+            outcome = {"complete": False}
+        except (ValueError, FileExistsError, FileNotFoundError, ConnectionError) as e:
+            _fail(str(e))
+    if not outcome["complete"]:
+        console.print(f"[yellow]interrupted[/] after {time.monotonic() - t0:.0f}s; continue with the same command (--eval-dir {out})")
+        raise typer.Exit(130)
+    res = outcome["results"]
+    console.print(f"[bold green]done[/] in {time.monotonic() - t0:.0f}s ({outcome['computed']} runs computed, {outcome['skipped']} skipped). Report: {out / 'report.md'}")
+    for row in res["table2"]:
+        console.print(f"  {row['algorithm']:>6}: test cost {res['algorithms'][row['algorithm']]['test_cost_mean']:.4g}, "
+                      f"collision probability {100 * row['rate']:.1f}% [{100 * row['ci'][0]:.1f}%, {100 * row['ci'][1]:.1f}%]")
+
+
+@app.command()
+def follow(
+    connect: ConnectOpt = [],
+    prefix: Annotated[str, typer.Option(help="Serve the runs whose id starts with this (an evaluation's id).")] = "ev",
+    procs: Annotated[int, typer.Option("--procs", "-p", min=1, help="Worker processes on this machine.")] = 1,
+    zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file (TLS, credentials; see deploy/).")] = None,
+) -> None:
+    """A worker for a sequence of runs (an evaluation): serve each run whose id starts with --prefix,
+    one after another, until interrupted."""
+    from rollout_worker.worker import WorkerConfig
+
+    from .campaign import start_followers, stop_followers
+
+    procs_ = start_followers(WorkerConfig(connect=tuple(connect or [bus.DEFAULT_LISTEN]), zenoh_config=zenoh_config or ""), prefix, procs, logging.INFO)
+    try:
+        for p in procs_:
+            p.join()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop_followers(procs_)
 
 
 if __name__ == "__main__":
