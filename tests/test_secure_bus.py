@@ -330,6 +330,7 @@ def test_observer_reads_progress_and_status_but_cannot_ask_for_work(open_as, sec
     put_blocking(coord, k.progress, b"progress")
     assert wait_for(lambda: progress)
     assert replies(observer, k.status) == [b"status"]
+    assert b"status" in replies(observer, "props/*/status")  # how `props-coord status` finds every run
     assert replies(observer, k.lease) == [] and asked == []
     put_blocking(observer, k.progress, b"forged")
     time.sleep(QUIET_S)
