@@ -9,7 +9,7 @@ from typing import Callable
 from protocol import bus
 from rollout_worker.worker import WorkerConfig, start_processes
 
-from .config import RunConfig
+from .config import ConfigError, RunConfig
 from .run import Coordinator
 
 log = logging.getLogger("props.coordinator")
@@ -30,6 +30,20 @@ def session_config(config: RunConfig):
     )
 
 
+def local_worker_config(config: RunConfig, conf) -> WorkerConfig:
+    """Local workers join the routers the coordinator joined, or the one it embeds."""
+    targets = list(config.connect) or [local_endpoint(e) for e in bus.endpoints(conf, "listen")]
+    if any(not t.startswith("tcp/") for t in targets) and not config.worker_zenoh_config:
+        raise ConfigError(
+            f"local workers would connect to {targets}, which needs credentials: give them a worker profile with "
+            "--worker-zenoh-config deploy/zenoh/worker-secure.json5, or run with --local-workers 0"
+        )
+    return WorkerConfig(
+        connect=tuple(targets), run=config.run_id, worker_id=f"local-{config.run_id}",
+        zenoh_config=config.worker_zenoh_config, exit_when_done=True, link_lease_ms=config.link_lease_ms,
+    )
+
+
 def start(
     config: RunConfig,
     *,
@@ -43,15 +57,12 @@ def start(
     if attach is not None:
         attach(coordinator)
     cfg = coordinator.config
+    conf = session_config(cfg)
+    wcfg = local_worker_config(cfg, conf) if cfg.local_workers > 0 else None
     workers = []
-    with bus.open_session(session_config(cfg)) as session:
+    with bus.open_session(conf) as session:
         try:
-            if cfg.local_workers > 0:
-                endpoints = tuple(cfg.connect) if cfg.connect else tuple(local_endpoint(e) for e in cfg.listen)
-                wcfg = WorkerConfig(
-                    connect=endpoints, run=cfg.run_id, worker_id=f"local-{cfg.run_id}", zenoh_config=cfg.zenoh_config,
-                    exit_when_done=True, link_lease_ms=cfg.link_lease_ms,
-                )
+            if wcfg is not None:
                 workers = start_processes(wcfg, cfg.local_workers, logging.WARNING)
             result = coordinator.run(session, stop)
         finally:

@@ -56,9 +56,10 @@ def start(
     max_iterations: Annotated[Optional[int], typer.Option(help="Stop after this many batches.")] = None,
     run_id: Annotated[Optional[str], typer.Option(help="Run id (key chunk on the bus); default <task>-<random>.")] = None,
     run_dir: Annotated[Optional[str], typer.Option(help="Run directory; default runs/<run id>.")] = None,
-    listen: Annotated[Optional[list[str]], typer.Option("--listen", "-l", help="Endpoint(s) of the embedded router (default tcp/127.0.0.1:7447; tcp/0.0.0.0:7447 for other hosts).")] = None,
+    listen: Annotated[Optional[list[str]], typer.Option("--listen", "-l", help="Endpoint(s) of the embedded router (default: the --zenoh-config file's, else tcp/127.0.0.1:7447; tcp/0.0.0.0:7447 for other hosts).")] = None,
     connect: ConnectOpt = [],
     zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file (TLS, access control; see deploy/).")] = None,
+    worker_zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file of the local workers (their certificate, with a secure profile).")] = None,
     local_workers: Annotated[Optional[int], typer.Option(help="Worker processes on this machine (default: one per core; 0 for remote workers only).")] = None,
     config: Annotated[Optional[Path], typer.Option("--config", help="TOML file of settings (command-line options win).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue the run in this directory from its last checkpoint.")] = None,
@@ -88,7 +89,8 @@ def start(
         given = {
             "task": task, "algorithm": algorithm, "M": M, "L": L, "delta": delta, "seed": seed,
             "bound_threshold": bound_threshold, "collision_threshold": collision_threshold, "max_iterations": max_iterations, "run_id": run_id, "run_dir": run_dir,
-            "listen": listen, "connect": connect or None, "zenoh_config": zenoh_config, "local_workers": local_workers,
+            "listen": listen, "connect": connect or None, "zenoh_config": zenoh_config, "worker_zenoh_config": worker_zenoh_config,
+            "local_workers": local_workers,
         }
         if resume is not None:
             # A resumed run keeps what decides its result; only where it runs may change.
@@ -142,8 +144,13 @@ def start(
     )
 
 
-def _client(connect: list[str]):
-    return bus.open_session(bus.make_config("client", connect=connect or [bus.DEFAULT_LISTEN]))
+ZenohConfigOpt = Annotated[
+    Optional[str], typer.Option("--zenoh-config", help="Zenoh config file (e.g. deploy/zenoh/observer-secure.json5).")
+]
+
+
+def _client(connect: list[str], zenoh_config: str | None = None):
+    return bus.open_session(bus.make_config("client", connect=connect, config_file=zenoh_config))
 
 
 @app.command()
@@ -152,13 +159,14 @@ def status(
     run: Annotated[str, typer.Option("--run", help="Run id; default: every run on the bus.")] = "",
     as_json: Annotated[bool, typer.Option("--json", help="Print the raw status records.")] = False,
     timeout: Annotated[float, typer.Option(help="Seconds to wait for answers.")] = 3.0,
+    zenoh_config: ZenohConfigOpt = None,
 ) -> None:
     """Ask the coordinators on the bus for their run's state, settings and latest progress."""
     import zenoh
 
     key = keys.RunKeys(run).status if run else keys.ALL_STATUS
     found = 0
-    with _client(connect) as session:
+    with _client(connect, zenoh_config) as session:
         for reply in session.get(key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
             if reply.ok is None:
                 continue
@@ -175,7 +183,7 @@ def status(
                 f"bound on cost {bound.get('cost', 'n/a')}, on P(collision) {bound.get('collision', 'n/a')}"
             )
     if not found:
-        _fail(f"no coordinator answered on {connect or [bus.DEFAULT_LISTEN]} within {timeout}s", 1)
+        _fail(f"no coordinator answered on {connect or 'the default endpoint'} within {timeout}s", 1)
 
 
 @app.command()
@@ -184,6 +192,7 @@ def watch(
     run: Annotated[str, typer.Option("--run", help="Run id; default: every run on the bus.")] = "",
     as_json: Annotated[bool, typer.Option("--json", help="Print each progress record as a JSON line.")] = False,
     count: Annotated[int, typer.Option(help="Exit after this many records (0: never).")] = 0,
+    zenoh_config: ZenohConfigOpt = None,
 ) -> None:
     """Follow the progress of runs on the bus (any run, from any host that reaches a router)."""
     import queue
@@ -194,7 +203,7 @@ def watch(
     q: queue.SimpleQueue = queue.SimpleQueue()
     rows: dict[str, list] = {}
     seen = 0
-    with _client(connect) as session:
+    with _client(connect, zenoh_config) as session:
         sub = session.declare_subscriber(key, lambda s: q.put(s.payload.to_bytes()))
         try:
             while count == 0 or seen < count:
@@ -255,6 +264,7 @@ def evaluate(
     listen: Annotated[Optional[list[str]], typer.Option("--listen", "-l", help="Endpoint(s) of the embedded router (default tcp/127.0.0.1:7447).")] = None,
     connect: ConnectOpt = [],
     zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file (TLS, access control; see deploy/).")] = None,
+    worker_zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file of the local workers (their certificate, with a secure profile).")] = None,
     local_workers: Annotated[Optional[int], typer.Option(help="Worker processes on this machine, kept for every run (default: one per core).")] = None,
     report_only: Annotated[bool, typer.Option(help="Only recompute statistics, figures and report.md of a complete evaluation.")] = False,
 ) -> None:

@@ -12,7 +12,6 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from protocol.bus import DEFAULT_LISTEN
 from protocol.keys import check_id
 
 from .leases import LeasePolicy
@@ -44,9 +43,10 @@ class RunConfig:
     max_iterations: int = DEFAULT_MAX_ITERATIONS  # stop after this many batches
     run_id: str = ""  # key chunk of every message of this run ('' : generated)
     run_dir: str = ""  # where config, progress, checkpoints and the final policy go ('' : runs/<run_id>)
-    listen: tuple[str, ...] = (DEFAULT_LISTEN,)  # endpoints the embedded router listens on
+    listen: tuple[str, ...] = ()  # endpoints the embedded router listens on (() : the zenoh config's, else tcp/127.0.0.1:7447)
     connect: tuple[str, ...] = ()  # routers to join as a client instead of embedding one
     zenoh_config: str = ""  # a zenoh config file (TLS, access control; see deploy/)
+    worker_zenoh_config: str = ""  # the zenoh config file of the local workers (their credentials, with a secure profile)
     local_workers: int = -1  # worker processes started on this machine (-1: one per core)
     lease: LeasePolicy = field(default_factory=LeasePolicy)
     link_lease_ms: int = 3000  # zenoh link lease: how soon a silent worker's token is dropped

@@ -25,7 +25,11 @@ def make_config(
     multicast: bool = False,
     link_lease_ms: int | None = None,
 ) -> zenoh.Config:
-    """A zenoh config: from a file (deploy/ profiles, TLS, access control) plus explicit overrides."""
+    """A zenoh config: from a file (deploy/ profiles, TLS, access control) plus explicit overrides.
+
+    Endpoints given here win; else those of the file; else the local default (a router listens on
+    tcp/127.0.0.1:7447 and a client connects there), never zenoh's own default of every interface.
+    """
     if mode not in ("router", "peer", "client"):
         raise ValueError(f"zenoh mode must be router, peer or client, got {mode!r}")
     if config_file is not None:
@@ -38,20 +42,33 @@ def make_config(
             raise ValueError(f"zenoh rejected config file {path}: {e}") from None
     else:
         conf = zenoh.Config()
+    pristine = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     if config_file is None or not multicast:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    elif mode == "router" and conf.get_json("listen/endpoints") == pristine.get_json("listen/endpoints"):
+        conf.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    if mode == "client" and connect:
+    elif mode == "client" and conf.get_json("connect/endpoints") == pristine.get_json("connect/endpoints"):
+        conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_LISTEN]))
+    if mode == "client":
         # Keep retrying forever so a worker started before its coordinator just waits for it.
         conf.insert_json5("connect/timeout_ms", json.dumps(-1))
         conf.insert_json5("connect/exit_on_failure", json.dumps(False))
     if link_lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(link_lease_ms)))
     return conf
+
+
+def endpoints(conf: zenoh.Config, which: str) -> list[str]:
+    """The endpoints a config will listen on or connect to (`which`: 'listen' or 'connect')."""
+    value = json.loads(conf.get_json(f"{which}/endpoints"))
+    if isinstance(value, dict):  # per-mode form: {"router": [...], "peer": [...]}
+        value = value.get(json.loads(conf.get_json("mode")), [])
+    return list(value)
 
 
 def open_session(conf: zenoh.Config) -> zenoh.Session:

@@ -15,7 +15,7 @@ app = typer.Typer(add_completion=False, help=__doc__)
 
 @app.command()
 def serve(
-    connect: Annotated[list[str], typer.Option("--connect", "-c", help="Router endpoint(s) to join, e.g. tcp/10.0.0.5:7447 (repeatable).")] = ["tcp/127.0.0.1:7447"],
+    connect: Annotated[Optional[list[str]], typer.Option("--connect", "-c", help="Router endpoint(s) to join, e.g. tcp/10.0.0.5:7447 (repeatable); default: the --zenoh-config file's, else tcp/127.0.0.1:7447.")] = None,
     run: Annotated[str, typer.Option("--run", help="Run id to serve; default: the first coordinator found on the bus.")] = "",
     procs: Annotated[int, typer.Option("--procs", "-p", min=1, help="Simulation processes on this machine (spawned; one core each).")] = 1,
     worker_id: Annotated[str, typer.Option("--id", help="Worker id prefix (unique on the bus); default host-pid-random.")] = "",
@@ -30,7 +30,7 @@ def serve(
     """
     level = logging.DEBUG if verbose else logging.INFO
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    config = WorkerConfig(connect=tuple(connect), run=run, worker_id=worker_id, zenoh_config=zenoh_config or "", exit_when_done=exit_when_done)
+    config = WorkerConfig(connect=tuple(connect or ()), run=run, worker_id=worker_id, zenoh_config=zenoh_config or "", exit_when_done=exit_when_done)
     children = start_processes(config, procs, level)
 
     def forward(signum, _frame):

@@ -32,7 +32,7 @@ EXIT_SPEC_REFUSED = 3
 
 @dataclass(frozen=True)
 class WorkerConfig:
-    connect: tuple[str, ...] = (bus.DEFAULT_LISTEN,)  # routers (or the coordinator's embedded one)
+    connect: tuple[str, ...] = ()  # routers (or the coordinator's embedded one); () : the zenoh config's, else tcp/127.0.0.1:7447
     run: str = ""  # run id to serve; '' : the first coordinator found on the bus
     worker_id: str = ""  # '' : host-pid-random (must be unique on the bus)
     zenoh_config: str = ""  # a zenoh config file (TLS credentials, see deploy/)
@@ -75,6 +75,9 @@ class Worker:
             "client", connect=list(self.config.connect), config_file=self.config.zenoh_config or None,
             link_lease_ms=self.config.link_lease_ms,
         )
+        # The session open retries until a router answers; say so, since a wrong address or a
+        # refused certificate looks exactly like a router that is not up yet.
+        log.info("worker %s connecting to %s (retrying until a router accepts)", self.worker_id, bus.endpoints(conf, "connect"))
         return bus.open_session(conf)
 
     def _find_run(self, session) -> str | None:
@@ -110,17 +113,25 @@ class Worker:
             finally:
                 token.undeclare()
 
+    def _coordinator_alive(self, session, k: RunKeys) -> bool:
+        replies = session.liveliness().get(k.alive_coordinator, timeout=self.config.request_timeout_s)
+        return any(r.ok is not None for r in replies)
+
     def _serve(self, session, k: RunKeys) -> int:
-        backoff = 0.05
+        backoff, served = 0.05, False
         while not self.stop.is_set():
             req = LeaseRequest(run=k.run, it=self.cache.policy.it if self.cache.policy else 0, worker=self.worker_id, rate=self.cache.rate)
             got = self._ask(session, k.lease, req.encode())
+            if got is None and served and self.config.exit_when_done and not self._coordinator_alive(session, k):
+                # A throw-away worker whose coordinator is gone (it missed the "finished" reply).
+                log.info("the coordinator of run %s is gone; leaving", k.run)
+                return 0
             if got is None:
                 log.info("coordinator of run %s is not answering; retrying in %.1fs", k.run, backoff)
                 self.stop.wait(backoff)
                 backoff = min(2.0, backoff * 2)
                 continue
-            backoff = 0.05
+            backoff, served = 0.05, True
             try:
                 msg = decode(got[1], Lease, Wait, Reject)
             except ProtocolError as e:
