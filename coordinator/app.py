@@ -53,12 +53,12 @@ def start(
     attach: Callable[[Coordinator], None] | None = None,
 ) -> dict:
     """Run to the stopping rule (or until `stop` is set); returns the final record."""
-    coordinator = Coordinator(config, resume=resume, on_progress=on_progress)
+    cfg = config.resolved()
+    conf = session_config(cfg)
+    wcfg = local_worker_config(cfg, conf) if cfg.local_workers > 0 else None  # refuse before writing anything
+    coordinator = Coordinator(cfg, resume=resume, on_progress=on_progress)
     if attach is not None:
         attach(coordinator)
-    cfg = coordinator.config
-    conf = session_config(cfg)
-    wcfg = local_worker_config(cfg, conf) if cfg.local_workers > 0 else None
     workers = []
     with bus.open_session(conf) as session:
         try:
