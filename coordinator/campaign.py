@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import multiprocessing as mp
+import os
 import shutil
 import signal
 import threading
@@ -106,11 +107,19 @@ def follow(config: WorkerConfig, prefix: str, stop: threading.Event, poll_s: flo
     return 0
 
 
-def _follower_main(config: WorkerConfig, prefix: str, log_level: int) -> None:
+def _watch_parent(parent: int, stop: threading.Event) -> None:
+    # A follower whose campaign was killed outright (SIGKILL) must not poll the bus forever.
+    while not stop.wait(1.0):
+        if os.getppid() != parent:
+            stop.set()
+
+
+def _follower_main(config: WorkerConfig, prefix: str, log_level: int, parent: int) -> None:
     logging.basicConfig(level=log_level, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    threading.Thread(target=_watch_parent, args=(parent, stop), daemon=True).start()
     raise SystemExit(follow(config, prefix, stop))
 
 
@@ -120,7 +129,7 @@ def start_followers(config: WorkerConfig, prefix: str, procs: int, log_level: in
     out = []
     for p in range(procs):
         cfg = dataclasses.replace(config, worker_id=f"{base}-p{p}")
-        proc = ctx.Process(target=_follower_main, args=(cfg, prefix, log_level), name=f"props-follower-{p}", daemon=False)
+        proc = ctx.Process(target=_follower_main, args=(cfg, prefix, log_level, os.getpid()), name=f"props-follower-{p}", daemon=False)
         proc.start()
         out.append(proc)
     return out
