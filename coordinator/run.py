@@ -339,7 +339,6 @@ class Coordinator:
                 elif phase != "collect" or cur is None:
                     reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.02, reason=f"coordinator is in {phase}")
                 else:
-                    self.workers.add(req.worker)  # a lease request proves liveness even before the token shows
                     rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic())
                     if rec is None:
                         reply = Wait(run=self.keys.run, it=cur.it, retry_s=0.02, reason="batch fully leased")

@@ -22,7 +22,6 @@ EVENT_KINDS = (
     "worker_left",
     "lease_expired",
     "input_rejected",
-    "iteration_done",
     "run_finished",
 )
 
