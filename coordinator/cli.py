@@ -320,6 +320,9 @@ def evaluate(
 
         def on_run(done, total, text, state):
             label["text"] = text
+            if done == total:
+                bar.update(job, completed=done, detail="all runs done; statistics, figures, report")
+                return
             bar.update(job, completed=done, detail=f"{text} ({'skipped: done' if state == 'done' else 'resumed' if state == 'partial' else 'running'})")
 
         def on_progress(record):

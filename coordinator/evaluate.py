@@ -228,7 +228,9 @@ def prepare(eval_dir: Path, requested: dict) -> EvalConfig:
             raise EvalError(f"{path}: not an evaluation of this version (schema {saved.get('schema')!r})")
         ec = EvalConfig.from_dict(saved["config"])
         current = ec.to_dict()
-        differ = [k for k, v in EvalConfig.from_dict({**saved["config"], **requested}).to_dict().items() if v != current[k]]
+        # Where the hyperparameters were read from does not matter, only their values.
+        differ = [k for k, v in EvalConfig.from_dict({**saved["config"], **requested}).to_dict().items()
+                  if v != current[k] and k != "hyperparameters_source"]
         if differ:
             raise EvalError(
                 f"{eval_dir} holds an evaluation with other settings ({', '.join(f'{k}={current[k]!r}' for k in differ)}); "
