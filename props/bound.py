@@ -300,7 +300,9 @@ def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: floa
     c = float(np.log(1.0 / delta))
     lo = float(np.log(seed_alpha(log_s, delta)))
     j0 = float(data.value(log_l, log_s, lo, c))
-    hi = float(np.log(2.0 * data.N * j0) - log_s) if np.isfinite(j0) else lo
+    # In logs: 2 N J+(a0) overflows float64 when J+(a0) is finite but near its top (a policy far
+    # from the window), and an infinite bracket would crash the search instead of giving a value.
+    hi = float(np.log(2.0 * data.N) + np.log(j0) - log_s) if np.isfinite(j0) else lo
     if not hi > lo + 1e-9:
         return lo, j0
     grid = np.linspace(lo, hi, _ALPHA_GRID)
