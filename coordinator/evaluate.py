@@ -372,6 +372,7 @@ def analyze(eval_dir: Path, figures: bool = True) -> dict:
         "train_seeds": [ec.train_seed(t) for t in range(ec.trials)],
         "eval_seed": ec.eval_seed,
         "reference": ec.reference,
+        "b": float(training[ec.reference][0][0]["b"]),  # the task's declared cost bound
         "table1": st.cost_differences(costs, ec.reference) if len(ec.algorithms) > 1 else [],
         "table2": st.collision_table(collided, ec.reference),
         "algorithms": per_alg,
@@ -381,7 +382,7 @@ def analyze(eval_dir: Path, figures: bool = True) -> dict:
     ckpt.write_json(eval_dir / "results.json", _clean(results))
     paths = {}
     if figures:
-        paths = figs.all_figures(ec, eval_dir, curves, training, per_alg)
+        paths = figs.all_figures(ec, eval_dir, curves, training, per_alg, results["b"])
     results["figures"] = {k: str(Path(v).relative_to(eval_dir)) for k, v in paths.items()}
     (eval_dir / "report.md").write_text(report_markdown(ec, results))
     ckpt.write_json(eval_dir / "results.json", _clean(results))
@@ -524,7 +525,8 @@ Holm's step-down correction across the {max(len(ec.algorithms) - 1, 0)} comparis
 {algorithms_markdown(results)}
 
 The bounds during training are on the replay of the last L batches at delta/2 each (cost and collision
-claimed jointly). "Certificate on the test batch" is the same bound of the fixed final policy on its
+claimed jointly). A bound on cost at or above b = {results["b"]:g} (every cost is at most b), or on
+P(collision) at or above 1, is vacuous: it is reported, but it certifies nothing. "Certificate on the test batch" is the same bound of the fixed final policy on its
 K test samples alone: the policy was fixed before those samples were drawn, so it holds as stated.
 
 ## The bound as a predictor (the paper: never exceeded in 100 car iterations, once in 100 quadrotor iterations)

@@ -33,7 +33,7 @@ def _band(ax, x, values: np.ndarray, color: str, label: str) -> None:
     ax.fill_between(x, lo, hi, color=color, alpha=0.18, linewidth=0)
 
 
-def plot_convergence(ec, curves: dict, path: Path) -> Path:
+def plot_convergence(ec, curves: dict, path: Path, b: float | None = None) -> Path:
     """Fig. 6: one panel per quantity, one curve per algorithm (mean, min/max band over trials)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
@@ -47,12 +47,11 @@ def plot_convergence(ec, curves: dict, path: Path) -> Path:
         else:
             ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    # A baseline's bound can be orders of magnitude above the others: cap the axis at the
-    # task's cost bound b would hide nothing of PROPS and keep the others readable.
-    defined = [curves[a]["bound_cost"] for a in ec.algorithms]
-    finite = np.concatenate([d[np.isfinite(d)] for d in defined]) if defined else np.array([])
-    if finite.size:
-        axes[2].set_ylim(0, min(float(finite.max()) * 1.05, 3.0 * float(np.nanpercentile(finite, 90)) + 1e-12))
+    # A bound above b (cost) or 1 (probability) is vacuous: the axes stop there, a curve above
+    # leaves the top of the panel.
+    if b is not None:
+        axes[0].set_ylim(0, 1.02 * b)
+        axes[2].set_ylim(0, 1.02 * b)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{ec.task}: {ec.trials} trials, M = {ec.M}, L = {ec.L}, delta = {ec.delta} (gaps: bound undefined in some trial)")
     fig.tight_layout()
@@ -120,13 +119,14 @@ def plot_test(ec, results_algorithms: dict, path: Path) -> Path:
     return path
 
 
-def all_figures(ec, eval_dir: Path, curves: dict, training: dict, results_algorithms: dict | None = None) -> dict[str, Path]:
+def all_figures(ec, eval_dir: Path, curves: dict, training: dict, results_algorithms: dict | None = None,
+                b: float | None = None) -> dict[str, Path]:
     from .evaluate import train_dir
     from .plots import plot_trajectories
 
     out_dir = Path(eval_dir) / "figures"
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"convergence": plot_convergence(ec, curves, out_dir / "convergence.png")}
+    paths = {"convergence": plot_convergence(ec, curves, out_dir / "convergence.png", b)}
     bound = plot_bound(ec, training, out_dir / "bound.png")
     if bound is not None:
         paths["bound"] = bound

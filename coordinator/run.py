@@ -33,6 +33,7 @@ from .config import RunConfig
 from .leases import LeaseBook
 
 log = logging.getLogger("props.coordinator")
+MAX_REASON = 512  # characters of a refusal's reason (UTF-8: at most 2 KiB, under the 4 KiB string cap)
 
 def algorithm_config(config: RunConfig) -> dict:
     """The algorithm's hyperparameters: its own table, with M (and L, delta for PROPS) from the run."""
@@ -310,6 +311,10 @@ class Coordinator:
 
     # ---- callbacks (zenoh threads) ---------------------------------------------------------------
     def _reject(self, query: zenoh.Query, it: int, code: str, reason: str, count: bool = True) -> None:
+        # A reason may quote the offending input: keep it short, or a huge field would make a Reject
+        # over the message cap (no reply at all) or over the string cap (no reader could decode it).
+        if len(reason) > MAX_REASON:
+            reason = reason[: MAX_REASON - 20] + f"... ({len(reason)} chars)"
         if count:
             with self.lock:
                 self.rejected[code] += 1
@@ -437,17 +442,27 @@ class Coordinator:
 
     # ---- events ------------------------------------------------------------------------------------
     def _event(self, kind: str, **detail) -> None:
+        ckpt.append_line(self.run_dir / ckpt.EVENTS, self._publish_event(kind, detail))
+
+    def _publish_event(self, kind: str, detail: dict) -> bytes:
         it = self.current.it if getattr(self, "current", None) else self.iteration
         raw = records.event(self.keys.run, it, kind, **detail)
-        ckpt.append_line(self.run_dir / ckpt.EVENTS, raw)
         self.pub_events.put(raw)
+        return raw
 
     def _flush(self) -> None:
-        while True:
+        """Publish and write what the callbacks queued until now, with one fsync for all of it.
+
+        Only what is queued when called: under a flood of bad input the queue refills as fast as it
+        drains, and draining "until empty" kept the main loop here, the run stalled for good."""
+        lines = []
+        for _ in range(self.outbox.qsize()):
             try:
                 kind, detail = self.outbox.get_nowait()
             except queue.Empty:
-                return
+                break
             if kind == "input_rejected":
                 log.warning("rejected input: %s", detail["reason"])
-            self._event(kind, **detail)
+            lines.append(self._publish_event(kind, detail))
+        if lines:
+            ckpt.append_line(self.run_dir / ckpt.EVENTS, b"\n".join(lines))
