@@ -74,6 +74,8 @@ def unpack(raw) -> dict:
     if raw is None:
         raise ProtocolError("empty", "no payload")
     raw = bytes(raw)
+    if not raw:
+        raise ProtocolError("empty", "empty payload")
     if len(raw) > MAX_MESSAGE_BYTES:
         raise ProtocolError("oversized", f"payload of {len(raw)} bytes exceeds the limit {MAX_MESSAGE_BYTES}")
     try:

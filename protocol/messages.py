@@ -16,6 +16,7 @@ from .keys import check_id
 
 MAX_SAMPLES = 100_000  # M per batch or K per evaluation
 MAX_GAINS = 64
+MAX_RETRY_S = 3600.0  # a wait longer than this is not a wait
 
 
 def _is_int(v) -> bool:
@@ -122,6 +123,12 @@ class Policy(Message):
             )
         if self.b <= 0:
             raise ProtocolError("bad_field", f"policy.b must be > 0, got {self.b}")
+        # What a worker cannot sample from is refused here, not discovered inside its loop.
+        f = self.factor
+        if f.ndim == 1 and np.any(f <= 0):
+            raise ProtocolError("bad_field", "policy.factor (sigma) must be > 0")
+        if f.ndim == 2 and (np.any(np.triu(f, 1) != 0) or np.any(np.diag(f) <= 0)):
+            raise ProtocolError("bad_field", "policy.factor (n, n) must be lower-triangular with a positive diagonal")
 
 
 @dataclass(frozen=True)
@@ -163,6 +170,10 @@ class Wait(Message):
     retry_s: float
     reason: str
     finished: bool = False
+
+    def validate(self) -> None:
+        if not 0 <= self.retry_s <= MAX_RETRY_S:
+            raise ProtocolError("bad_field", f"wait.retry_s must be in [0, {MAX_RETRY_S}], got {self.retry_s}")
 
 
 @dataclass(frozen=True)
