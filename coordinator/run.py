@@ -170,12 +170,15 @@ class Coordinator:
         finally:
             if self.finished_reason:
                 self._linger(stop)
-            self._flush()
             for h in reversed(handles):
                 try:
                     h.undeclare()
                 except Exception:  # the session may already be closing
                     pass
+            # After the queryables are gone (and a callback already running has finished), so that no
+            # refusal is counted but never published or written.
+            time.sleep(0.05)
+            self._flush()
 
     def _linger(self, stop: threading.Event, grace_s: float = 5.0) -> None:
         """Keep answering "finished" for a moment so workers learn the run ended and leave cleanly."""
