@@ -197,7 +197,8 @@ def test_coordinator_sigkilled_mid_iteration_resumes_to_the_same_result(tmp_path
     run_id, run_dir = "f-" + uuid.uuid4().hex[:6], tmp_path / "run"
     toml = cli_toml(tmp_path, run_id, endpoint)
     coord = coordinator_cli("--config", str(toml), "--run-dir", str(run_dir))
-    procs = start_processes(WorkerConfig(connect=(endpoint,), run=run_id, exit_when_done=True, link_lease_ms=1000), 2)
+    # Long-lived workers (not throw-away ones, which leave when their coordinator is gone).
+    procs = start_processes(WorkerConfig(connect=(endpoint,), run=run_id, exit_when_done=False, link_lease_ms=1000), 2)
     observer = client()
     try:
         kills = []
@@ -219,8 +220,11 @@ def test_coordinator_sigkilled_mid_iteration_resumes_to_the_same_result(tmp_path
             coord = coordinator_cli("--resume", str(run_dir))
         out, err = finish(coord, 90)
         assert coord.returncode == 0, err[-3000:]
+        assert all(p.is_alive() for p in procs), "the same workers served the resumed run to its end"
+        for p in procs:
+            p.terminate()  # SIGTERM: a worker leaves cleanly
         stop_all(procs, 20)
-        assert all(p.exitcode == 0 for p in procs), "the same workers served the resumed run to its end"
+        assert all(p.exitcode == 0 for p in procs)
     finally:
         if coord.poll() is None:
             coord.kill()
