@@ -34,6 +34,7 @@ class LeasePolicy:
     max_size: int = 1024  # message-size guard (results travel as one message)
     min_deadline_s: float = 10.0  # never expire a lease sooner (first calls JIT-compile, machines stall)
     deadline_factor: float = 4.0  # deadline = max(min_deadline_s, factor * expected duration)
+    max_deadline_s: float = 3600.0  # ... and never later than this, whatever rate a request claims
 
 
 @dataclass
@@ -69,7 +70,9 @@ class LeaseBook:
 
     def _deadline(self, k: int, rate: float) -> float:
         expected = k / rate if rate > 0 else 0.0
-        return max(self.policy.min_deadline_s, self.policy.deadline_factor * expected)
+        # A tiny claimed rate (1e-310 samples/s) gave an infinite deadline: a lease that never expires
+        # (a hostile client pinning indices, and backups of them, for good) and a reply no worker decodes.
+        return min(self.policy.max_deadline_s, max(self.policy.min_deadline_s, self.policy.deadline_factor * expected))
 
     def grant(self, worker: str, rate: float, workers: int, now: float) -> LeaseRecord | None:
         """A new lease for `worker`, a backup of the oldest outstanding one, or None (nothing to do)."""
