@@ -674,6 +674,29 @@ def test_a_garbage_flood_does_not_stall_the_run(tmp_path, endpoint):
     assert written == refused  # every refusal still written, none lost by the snapshot flushes
 
 
+def test_a_lease_request_claiming_a_tiny_rate_gets_a_finite_deadline(tmp_path, endpoint):
+    # Regression: rate = 1e-310 made the deadline k / rate infinite: a lease that never expires (a
+    # client without a liveliness token could pin every index, and every backup, for good) and a
+    # Lease reply that no worker can decode (deadline_s must be finite).
+    cfg = run_config(tmp_path, endpoint, "z-" + uuid.uuid4().hex[:6])
+    run = RunInThread(cfg)
+    session = bus.open_session(bus.make_config("client", connect=[endpoint]))
+    try:
+        keys, got = RunKeys(cfg.run_id), None
+        deadline = time.monotonic() + 30
+        while got is None and time.monotonic() < deadline:
+            replies = ask(session, keys.lease, LeaseRequest(run=cfg.run_id, it=0, worker="slowpoke", rate=1e-310).encode(), timeout=1.0)
+            msg = decode(replies[0][1], Lease, Wait) if replies else None  # decodes: deadline_s is finite
+            got = msg if isinstance(msg, Lease) else None
+        assert got is not None and got.deadline_s <= LEASES.max_deadline_s
+        rec = run.coordinator.current.book.known(got.lease)
+        assert np.isfinite(rec.deadline) and rec.deadline - rec.issued <= LEASES.max_deadline_s
+    finally:
+        run.stop.set()
+        run.thread.join(15)
+        session.close()
+
+
 # ---- the decoders a worker relies on ---------------------------------------------------------------------
 def _wire_replies():
     task = {"name": "quadratic", "version": 1, "params": {"n": 4, "target": 1.0, "noise": 0.1, "bound": 50.0,
