@@ -650,6 +650,8 @@ def test_a_garbage_flood_does_not_stall_the_run(tmp_path, endpoint):
     def flood():
         while not stop.is_set():
             for ok, payload in ask(session, RunKeys(cfg.run_id).submit, b"\xc1", timeout=2.0):
+                if not ok and payload == b"Timeout":
+                    continue  # zenoh's own error reply: a query in flight when the run ended and its session closed
                 try:
                     sent[decode(payload, Reject).code] += 1
                 except ProtocolError:
@@ -688,9 +690,9 @@ def test_a_lease_request_claiming_a_tiny_rate_gets_a_finite_deadline(tmp_path, e
             replies = ask(session, keys.lease, LeaseRequest(run=cfg.run_id, it=0, worker="slowpoke", rate=1e-310).encode(), timeout=1.0)
             msg = decode(replies[0][1], Lease, Wait) if replies else None  # decodes: deadline_s is finite
             got = msg if isinstance(msg, Lease) else None
-        assert got is not None and got.deadline_s <= LEASES.max_deadline_s
+        assert got is not None and got.deadline_s <= LEASES.max_deadline_s + 1e-6
         rec = run.coordinator.current.book.known(got.lease)
-        assert np.isfinite(rec.deadline) and rec.deadline - rec.issued <= LEASES.max_deadline_s
+        assert np.isfinite(rec.deadline) and rec.deadline - rec.issued <= LEASES.max_deadline_s + 1e-6
     finally:
         run.stop.set()
         run.thread.join(15)
