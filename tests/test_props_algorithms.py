@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from props.algorithms import ALGORITHM_NAMES, PROPSConfig, config_class, make_algorithm
 from props.algorithms.lsfd import fit_gradient
-from props.algorithms.pgpe import mu_gradient, symmetric_pairs
+from props.algorithms.pgpe import symmetric_pairs
 from props.algorithms.reps import reps_weights
 from props.replay import Batch, Replay
 from props.sampling import SamplingPlan, draw_gains
@@ -263,17 +263,51 @@ def test_pgpe_plan_is_antithetic_and_matches_draw_gains_pairing():
     np.testing.assert_allclose(-r_minus, sphere(plan.mu - e))
 
 
-def test_pgpe_gradient_identity_on_a_linear_cost():
-    # J = c . xi: mean_k(e_k (r+ - r-)/2) = -mean_k(e_k e_k^T) c exactly, -sigma^2 c in expectation.
+def _pgpe_step(alg, state, cost, seed=0):
+    """One tell on a batch drawn from plan(state) with costs cost(xi): (new state, xi, costs)."""
+    plan = alg.plan(state)
+    xi = draw_gains(plan, seed, state.iteration, range(alg.config.M))
+    costs = cost(xi)
+    new, _ = alg.tell(state, Replay(1).push(Batch(plan, xi, costs, np.zeros(xi.shape[0], bool), 1e6)))
+    return new, xi, costs
+
+
+def test_pgpe_mean_step_on_a_linear_cost_is_minus_lr_times_sigma_squared_c():
+    # Unnormalized, J = c . xi: tell's mean step is lr_mu mean_k(e_k (r+ - r-)/2) = -lr_mu mean_k(e_k e_k^T) c
+    # exactly, -lr_mu sigma^2 c in expectation.
     c = np.array([1.0, -2.0, 0.5])
     sigma = np.array([0.5, 1.0, 2.0])
-    plan = SamplingPlan(np.array([0.3, 0.0, -1.0]), sigma, antithetic=True)
-    xi = draw_gains(plan, 0, 0, range(20_000))
-    e, r_plus, r_minus = symmetric_pairs(xi, xi @ c, plan.mu)
-    g = mu_gradient(e, r_plus, r_minus)
-    np.testing.assert_allclose(g, -(e.T @ e / e.shape[0]) @ c, rtol=1e-10)
-    se = np.sqrt(np.mean((e * (0.5 * (r_plus - r_minus))[:, None]) ** 2, axis=0) / e.shape[0])
-    assert np.all(np.abs(g - (-(sigma**2) * c)) < 5 * se)
+    mu0 = np.array([0.3, 0.0, -1.0])
+    alg = make_algorithm("pgpe", {"M": 20_000, "normalize": False, "lr_mu": 0.7, "lr_sigma": 0.0})
+    new, xi, _ = _pgpe_step(alg, alg.init(mu0, sigma), lambda x: x @ c + 100.0)  # kept inside [0, b]
+    e = xi[0::2] - mu0
+    step = new.mu - mu0
+    np.testing.assert_allclose(step, -0.7 * (e.T @ e / e.shape[0]) @ c, rtol=1e-10)
+    se = 0.7 * np.sqrt(np.mean((e * (e @ c)[:, None]) ** 2, axis=0) / e.shape[0])
+    assert np.all(np.abs(step - (-0.7 * sigma**2 * c)) < 5 * se)
+    np.testing.assert_array_equal(new.sigma, sigma)  # lr_sigma = 0
+
+
+def test_pgpe_tell_is_sehnkes_symmetric_update_with_pybrain_normalization():
+    # Three tells, each against the rule written out from Sehnke et al. 2010 (symmetric sampling,
+    # reward baseline, normalization by the best reward m seen so far), sigma clip and all.
+    cfg = {"M": 10, "lr_mu": 0.8, "lr_sigma": 0.3, "baseline_decay": 0.9, "max_sigma_change": 0.5}
+    alg = make_algorithm("pgpe", cfg)
+    state = alg.init(np.zeros(3), np.array([1.0, 0.5, 2.0]))
+    mu, sigma, b, m = state.mu.copy(), state.sigma.copy(), None, -np.inf
+    for _ in range(3):
+        state, xi, costs = _pgpe_step(alg, state, sphere)
+        e, r_p, r_m = xi[0::2] - mu, -costs[0::2], -costs[1::2]
+        b = np.mean((r_p + r_m) / 2) if b is None else b
+        m = max(m, r_p.max(), r_m.max())
+        r_t = (r_p - r_m) / 2 / (2 * m - r_p - r_m)
+        r_s = ((r_p + r_m) / 2 - b) / (m - b)
+        mu = mu + 0.8 * np.mean(r_t[:, None] * e, axis=0)
+        sigma = np.clip(sigma + 0.3 * np.mean(r_s[:, None] * (e**2 - sigma**2) / sigma, axis=0), 0.5 * sigma, 1.5 * sigma)
+        b = 0.9 * b + 0.1 * np.mean((r_p + r_m) / 2)
+        np.testing.assert_allclose(state.mu, mu, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(state.sigma, sigma, rtol=1e-12)
+        assert state.baseline == pytest.approx(b, rel=1e-12) and state.best == m
 
 
 # -- LSFD -----------------------------------------------------------------------------------------

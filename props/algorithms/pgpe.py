@@ -62,11 +62,6 @@ def symmetric_pairs(xi: np.ndarray, costs: np.ndarray, mu: np.ndarray):
     return e, -costs[0::2], -costs[1::2]
 
 
-def mu_gradient(e: np.ndarray, r_plus: np.ndarray, r_minus: np.ndarray) -> np.ndarray:
-    """The unnormalized symmetric estimate mean_k(e_k (r+ - r-)/2): (n,)."""
-    return (0.5 * (r_plus - r_minus)) @ e / e.shape[0]
-
-
 class PGPE(Algorithm):
     name = "pgpe"
     config_class = PGPEConfig
