@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from props.algorithms import ALGORITHM_NAMES, PROPSConfig, config_class, make_algorithm
+from props.algorithms.base import weighted_mle
 from props.algorithms.lsfd import fit_gradient
 from props.algorithms.pgpe import symmetric_pairs
 from props.algorithms.reps import reps_weights
@@ -221,6 +222,46 @@ def test_a_baseline_whose_sigma_grows_past_sqrt2_reports_the_bound_undefined():
     assert np.any(new.sigma >= math.sqrt(2.0) * state.sigma)
     cost, collision = alg.certify(new, replay)
     assert cost.value is None and collision.value is None and "D2" in cost.reason
+
+
+# -- RWR and the weighted MLE --------------------------------------------------------------------
+
+def test_weighted_mle_is_the_weighted_mean_and_variance_with_the_ess_guard():
+    rng = np.random.default_rng(4)
+    xi = rng.normal(size=(30, 3))
+    # Uniform weights: the sample mean and the variance with ddof = 1 (unbiased) or ddof = 0.
+    p = np.full(30, 1 / 30)
+    mu, sigma, ess = weighted_mle(xi, p, True, 1e-6)
+    np.testing.assert_allclose(mu, xi.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(sigma, xi.std(axis=0, ddof=1), rtol=1e-12)
+    assert ess == pytest.approx(30)
+    np.testing.assert_allclose(weighted_mle(xi, p, False, 1e-6)[1], xi.std(axis=0), rtol=1e-12)
+    # Below ESS 1.5 the unbiased Z = 1 - sum p^2 -> 0 is ill-posed: the biased form is used.
+    p = np.r_[0.9, np.full(29, 0.1 / 29)]
+    assert weighted_mle(xi, p, True, 1e-6)[2] < 1.5
+    np.testing.assert_array_equal(weighted_mle(xi, p, True, 1e-6)[1], weighted_mle(xi, p, False, 1e-6)[1])
+    # One sample takes all the weight: sigma' = 0, floored.
+    p = np.r_[1.0, np.zeros(29)]
+    np.testing.assert_array_equal(weighted_mle(xi, p, True, 0.01)[1], 0.01)
+
+
+@pytest.mark.parametrize("cfg", [{"h": 10.0}, {"beta": 0.5, "unbiased": False}])
+def test_rwr_tell_is_the_weighted_mle_with_exponential_cost_weights(cfg):
+    # d_j = exp(-beta (J_j - min J)), beta = h / (max J - min J) unless fixed; then the weighted MLE.
+    alg = make_algorithm("rwr", {"M": 25, **cfg})
+    state = alg.init(np.zeros(3), np.array([1.0, 0.5, 2.0]))
+    plan = alg.plan(state)
+    xi = draw_gains(plan, 2, 0, range(25))
+    costs = sphere(xi)
+    new, info = alg.tell(state, Replay(1).push(Batch(plan, xi, costs, np.zeros(25, bool), 1e3)))
+    beta = cfg.get("beta") or cfg["h"] / (costs.max() - costs.min())
+    d = np.exp(-beta * (costs - costs.min()))
+    p = d / d.sum()
+    mu = p @ xi
+    var = p @ (xi - mu) ** 2 / ((1 - np.sum(p**2)) if alg.config.unbiased else 1.0)
+    np.testing.assert_allclose(new.mu, mu, rtol=1e-12)
+    np.testing.assert_allclose(new.sigma, np.sqrt(var), rtol=1e-12)
+    assert info["rwr/beta"] == pytest.approx(beta, rel=1e-12) and info["rwr/ess"] == pytest.approx(1 / np.sum(p**2))
 
 
 # -- REPS -----------------------------------------------------------------------------------------
