@@ -393,6 +393,33 @@ def test_cmaes_full_and_separable_run_and_are_deterministic(separable):
 
 
 @pytest.mark.parametrize("separable", [False, True])
+def test_cmaes_tell_with_our_samples_is_pycmas_own_ask_tell_loop(separable):
+    # pycma run the usual way (its own ask draws the samples) and our CMAES told those same samples:
+    # the same states, to the bit, so the plan/tell split changes nothing in pycma's update.
+    import warnings
+
+    import cma
+
+    n, m, sigma0 = 4, 12, [1.0, 2.0, 0.5, 1.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        es = cma.CMAEvolutionStrategy([0.0] * n, 1.0, {"popsize": m, "CMA_stds": sigma0, "CMA_diagonal": separable,
+                                                        "seed": 3, "verbose": -9, "verb_log": 0, "verb_disp": 0})
+    alg = make_algorithm("cmaes", {"M": m, "separable": separable})
+    state = alg.init(np.zeros(n), np.array(sigma0))
+    for _ in range(25):
+        x = np.array(es.ask())
+        costs = sphere(x)
+        plan = alg.plan(state)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            es.tell(list(x), costs.tolist())
+        state, _ = alg.tell(state, Replay(1).push(Batch(plan, x, costs, np.zeros(m, bool), 1e6)))
+        np.testing.assert_array_equal(state.mu, es.mean)
+        assert pickle.loads(state.es).sigma == es.sigma
+
+
+@pytest.mark.parametrize("separable", [False, True])
 def test_cmaes_plan_is_pycmas_own_sampling_distribution(separable):
     # The published plan must be what pycma's ask would sample from: compare with pycma's samples.
     _, states, _ = run("cmaes", {"M": 20, "separable": separable}, iterations=15, seed=1, n=3)
