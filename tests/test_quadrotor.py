@@ -207,6 +207,32 @@ def test_gyroscopic_avoidance_steers_around_a_sphere_that_the_plain_controller_h
     np.testing.assert_allclose(pos[-1], p.goal, atol=1e-2)
 
 
+def test_costs_are_the_documented_sum_saturated_at_b():
+    """J = 1/2 sum_k (r_thrust (u_k - m g0)^2 + r_torque |tau_k|^2) dt + 1/2 (qf_p |p_N - p_f|^2 + qf_v |v_N|^2),
+    recomputed from the trajectory and the controller (noise-free, so each step's inputs are a
+    function of its state), then min(J, b); a collided rollout costs b."""
+    ball = one(SPHERE, (5.0, 0.0, 2.0), (0.5, 0.5, 0.5))
+    xi = np.r_[GOOD[:8], 6.0]  # some avoidance, so the gyroscopic term is in the inputs too
+    for b in (50.0, 0.1):
+        task = quiet_task(cost_bound=b)
+        p = task.params
+        starts = np.stack([Q.hover_state(p, (0.0, 1.0, 2.0)), Q.hover_state(p, (1.0, -2.0, 1.5), (0.5, 0.0, 0.2), 0.4),
+                           Q.hover_state(p, (0.0, 0.0, 2.0)), Q.hover_state(p, (3.0, 0.0, 2.0), (3.0, 0.0, 0.0))])
+        res = fly(task, xi, starts, [ball] * 4)
+        assert res.collided.any() and not res.collided.all()
+        np.testing.assert_array_equal(res.costs[res.collided], b)
+        T = task.n_steps
+        for i in np.flatnonzero(~res.collided):
+            x = res.trajectories[i]
+            _, inputs, _ = task.step(x[:-1], np.tile(xi, (T, 1)), np.zeros((T, 3)), [ball] * T)
+            thrust = x[:-1, qm.IU] - p.mass * p.gravity
+            run = 0.5 * p.dt * np.sum(p.r_thrust * thrust**2 + p.r_torque * np.sum(inputs[:, 1:] ** 2, axis=1))
+            e, v = x[-1, qm.IP:qm.IP + 3] - np.asarray(p.goal), x[-1, qm.IV:qm.IV + 3]
+            terminal = 0.5 * (p.qf_position * e @ e + p.qf_velocity * v @ v)
+            assert run > 0 and terminal > 0
+            assert res.costs[i] == pytest.approx(min(run + terminal, b), rel=1e-9)
+
+
 # -- collisions ------------------------------------------------------------------------------------
 
 
