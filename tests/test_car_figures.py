@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from props.sampling import SamplingPlan, context_seeds, draw_gains
 from rollout_worker.tasks import default_task
 from rollout_worker.tasks.figures import plot_rollouts
 
@@ -18,7 +19,12 @@ def test_car_rollouts_figure_is_a_png_with_the_collision_rate(tmp_path):
     mu, sigma = task.default_policy()
     out = plot_rollouts(task, mu, sigma, 12, tmp_path / "fig2.png", seed=3)
     assert _is_png(out["path"]) and out["n"] == 12
-    assert 0.0 <= out["collision_rate"] <= 1.0 and 0.0 <= out["mean_cost"] <= task.cost_bound
+    # The numbers are those of the rollouts drawn: gains from N(mu, sigma^2) and contexts by the
+    # figure's seed, on the static obstacle set (the default policy collides there often, not always).
+    drawn = task.with_static_obstacles().simulate(draw_gains(SamplingPlan(mu, sigma), 3, 0, range(12)),
+                                                  context_seeds(3, 0, range(12)))
+    assert out["collision_rate"] == drawn.collided.mean() and 0.0 < out["collision_rate"] < 1.0
+    assert out["mean_cost"] == drawn.costs.mean()
     # The same seed draws the same rollouts: the figure's numbers are reproducible.
     again = plot_rollouts(task, mu, sigma, 12, tmp_path / "again.png", seed=3)
     assert again["collision_rate"] == out["collision_rate"] and again["mean_cost"] == out["mean_cost"]
@@ -29,6 +35,8 @@ def test_figure_takes_explicit_gains_or_a_deterministic_mean(tmp_path):
     gains = np.array([[0.72, 0.75, 7.0, 8.1], [0.5, 1.0, 0.0, 0.0]])
     out = plot_rollouts(task, gains=gains, path=tmp_path / "g.png")
     assert out["n"] == 2 and _is_png(out["path"])
+    drawn = task.with_static_obstacles().simulate(gains, context_seeds(0, 0, range(2)))
+    assert out["collision_rate"] == drawn.collided.mean() and out["mean_cost"] == drawn.costs.mean()
     out = plot_rollouts(task, mu=gains[0], n_rollouts=3, path=tmp_path / "m.png", static=False)
     assert out["n"] == 3
     with pytest.raises(ValueError, match="mu"):
