@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from rollout_worker.tasks import car_model as cm
 from rollout_worker.tasks.car import CarTask
-from rollout_worker.tasks.collision import Shape, broad_phase, check_poses, collide, rotation_z, spheres_overlap
+from rollout_worker.tasks.collision import Shape, broad_phase, check_poses, collide, rotation_z
 from rollout_worker.tasks.contexts import BOX, CYLINDER, SPHERE, ObstacleSet
 
 CAR = Shape(BOX, (0.29, 0.155, 0.1))  # the car body: half length, width, height
@@ -137,7 +137,6 @@ def test_bounding_sphere_broad_phase_never_misses_an_fcl_contact(bk, bs, pos, qu
     p = np.array(pos) * scale
     if collide(body, p, _random_rotation(quat), obs):
         assert broad_phase(p, body.bounding_radius, obs.center, obs.bounding_radius)[0, 0]
-        assert spheres_overlap(*p, body.bounding_radius, *obs.center[0], obs.bounding_radius[0])
 
 
 @settings(max_examples=400, deadline=None)

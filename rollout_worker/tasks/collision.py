@@ -10,7 +10,6 @@ API (3D throughout; a planar task puts everything at z = 0 and uses rotation_z):
     broad_phase(positions (n,3), body_radius, centers (n,K,3) | (K,3), radii (n,K) | (K,))
         -> (n, K) bool                        bounding spheres overlap: never False where fcl
                                               finds contact (property-tested)
-    spheres_overlap(p, r, c, rc)              the same test for one pair, numba-callable
     collide(body, position (3,), rotation (3,3), obstacles, candidates=None, stats=None) -> bool
                                               exact fcl test of the body at that pose against the
                                               obstacles (or only the candidate indices)
@@ -31,7 +30,6 @@ from dataclasses import dataclass
 
 import fcl
 import numpy as np
-from numba import njit
 
 from .contexts import BOX, CYLINDER, NONE, SPHERE, ObstacleSet, bounding_radius
 
@@ -94,14 +92,6 @@ def broad_phase(positions, body_radius: float, centers, radii) -> np.ndarray:
     return (reach >= 0.0) & (d2 <= reach * reach)
 
 
-@njit(cache=True)
-def spheres_overlap(px, py, pz, r, cx, cy, cz, rc):  # pragma: no cover - compiled
-    """One pair of the broad phase, for numba kernels: same rule as broad_phase."""
-    reach = r + rc
-    dx, dy, dz = px - cx, py - cy, pz - cz
-    return reach >= 0.0 and dx * dx + dy * dy + dz * dz <= reach * reach
-
-
 def _obstacle_object(obstacles: ObstacleSet, j: int) -> "fcl.CollisionObject":
     kind = int(obstacles.kind[j])
     geom = fcl_geometry(kind, obstacles.size[j])
@@ -151,4 +141,4 @@ def check_poses(body: Shape, positions, rotations, obstacles, stats: dict | None
     return out
 
 
-__all__ = ["Shape", "fcl_geometry", "rotation_z", "broad_phase", "spheres_overlap", "collide", "check_poses"]
+__all__ = ["Shape", "fcl_geometry", "rotation_z", "broad_phase", "collide", "check_poses"]

@@ -13,7 +13,7 @@ Obstacle representation (ObstacleSet, K obstacles):
 
 API:
     ObstacleSet(kind, center, size, yaw)      one set (validated, read-only); .bounding_radius (K,),
-                                              .planar_radius (K,) (x-y footprint), .subset, .concat
+                                              .planar_radius (K,) (x-y footprint)
     ObstacleBatch(kind, center, size, yaw)    B sets padded to (B, K, ...); batch[b] -> ObstacleSet
                                               (padding dropped); .stack(sets), .repeat(set, B)
     Context(start, goal, obstacles)           one rollout's environment; ContextBatch(start (B, d),
@@ -38,7 +38,6 @@ from typing import Callable
 import numpy as np
 
 NONE, SPHERE, BOX, CYLINDER = -1, 0, 1, 2
-KIND_NAMES = {SPHERE: "sphere", BOX: "box", CYLINDER: "cylinder"}
 
 
 @dataclass(frozen=True)
@@ -88,18 +87,6 @@ class ObstacleSet:
     def planar_radius(self) -> np.ndarray:
         """(K,) radius of the smallest circle about the centre's x-y that contains the shape's x-y footprint."""
         return planar_radius(self.kind, self.size)
-
-    def subset(self, index) -> "ObstacleSet":
-        return ObstacleSet(self.kind[index], self.center[index], self.size[index], self.yaw[index])
-
-    @staticmethod
-    def concat(sets: "list[ObstacleSet]") -> "ObstacleSet":
-        return ObstacleSet(
-            np.concatenate([s.kind for s in sets]),
-            np.concatenate([s.center for s in sets]).reshape(-1, 3),
-            np.concatenate([s.size for s in sets]).reshape(-1, 3),
-            np.concatenate([s.yaw for s in sets]),
-        )
 
 
 def bounding_radius(kind: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -375,7 +362,7 @@ def static_obstacle_set(name: str) -> ObstacleSet:
 
 
 __all__ = [
-    "NONE", "SPHERE", "BOX", "CYLINDER", "KIND_NAMES", "ObstacleSet", "ObstacleBatch", "ObstacleSampler",
+    "NONE", "SPHERE", "BOX", "CYLINDER", "ObstacleSet", "ObstacleBatch", "ObstacleSampler",
     "Context", "ContextBatch", "generators", "bounding_radius", "planar_radius", "clear_of", "first_accepted",
     "rejection_sample", "static_obstacle_set", "STATIC_SET_NAMES",
 ]
