@@ -157,8 +157,9 @@ class CarTask(Task):
         return self._n_steps
 
     def default_policy(self):
-        """mu_0, sigma_0: goal-seeking with weak, short-sighted avoidance. About 70% of its rollouts
-        collide (the paper's iteration 1: 75.7%); gains near (0.5, 1.5, 8, 9) collide in ~7%."""
+        """mu_0, sigma_0: goal-seeking with weak, short-sighted avoidance. About 73% of its rollouts
+        collide on random contexts (the paper's iteration 1: 75.7%); gains near (0.72, 0.75, 7.0, 8.1)
+        collide in about 6% (1000 contexts), so learning has somewhere to get (docs/vehicles.md)."""
         return np.array([0.5, 1.0, 1.0, 2.0]), np.array([0.3, 0.5, 1.0, 1.5])
 
     GAIN_MAX = 1e6  # beyond this every input saturates anyway; the cap keeps k1 * k2 finite

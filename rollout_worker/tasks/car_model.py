@@ -19,9 +19,6 @@ from numba import njit
  SXR, SYF, SYR, DT, HL, HW, EPSV2, DMIN, RD, RF, BODYR, MARGIN) = range(28)
 N_P = 28
 
-
-
-
 # Rollout status codes.
 RUNNING, PENDING, DONE, COLLIDED = 0, 1, 2, 3
 
