@@ -96,8 +96,7 @@ class GaussianPolicy:
         xi = np.atleast_2d(np.asarray(xi, dtype=np.float64))
         if xi.ndim != 2 or xi.shape[1] != self.n:
             raise ValueError(f"xi must have shape (B, {self.n}), got {xi.shape}")
-        z = (xi - self.mu) / self.sigma
-        return -0.5 * np.sum(z * z, axis=1) - np.sum(np.log(self.sigma)) - 0.5 * self.n * np.log(2.0 * np.pi)
+        return self.to_plan().log_pdf(xi)
 
     def renyi_d2(self, other: "GaussianPolicy | SamplingPlan") -> float:
         """D2(self || other); raises DomainError outside the domain. See `renyi_d2`."""
