@@ -139,7 +139,13 @@ def pure_throughput(policies, seed: int, M: int, W: int, chunk: int, repeats: in
 def part_a(args) -> dict:
     print(f"\n(a) efficiency: car, M = {args.M}, {args.iterations} iterations, W = {args.workers} local workers")
     tmp = Path(tempfile.mkdtemp(prefix="props-rt-"))
+    # A short run first only to learn the run's policies; then pure / end to end / pure, so that a
+    # shared machine's changing load shows as the spread of the two pure figures.
     run = run_coordinator(args, tmp / "run")
+    prog = run["progress"]
+    policies = [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in prog]
+    before = pure_throughput(policies, args.seed, args.M, args.workers, args.M, args.repeats)
+    run = run_coordinator(args, tmp / "run2")
     prog = run["progress"]
     K, M = len(prog), args.M
     batch = [r["batch_wall_s"] for r in prog]
@@ -152,16 +158,18 @@ def part_a(args) -> dict:
     leases_per_batch = np.diff([0] + [r["leases"]["issued"] - r["leases"]["backup"] for r in prog])
     backups_per_batch = np.diff([0] + [r["leases"]["backup"] for r in prog])
     mean_lease = M / float(np.mean(leases_per_batch))
-    policies = [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in prog]
+    assert policies == [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in prog]  # same seed, same run
 
     e2e = K * M / run["wall"]
     in_run = K * M / (elapsed[-1] + 0.0)
     in_batches = K * M / sum(batch)
     print(f"  props-coord start: {run['wall']:.2f} s wall for {K * M} rollouts = {e2e:.0f} rollouts/s end to end; "
           f"{in_run:.0f}/s from the first policy to the last report; {in_batches:.0f}/s inside batches")
-    pure = pure_throughput(policies, args.seed, M, args.workers, M, args.repeats)
-    print(f"  pure simulation, {args.workers} processes, M-sized batches of the same rollouts: {pure['rollouts_per_s']:.0f} rollouts/s "
-          f"({pure['rollouts']} rollouts in {pure['wall_s']:.2f} s)")
+    after = pure_throughput(policies, args.seed, M, args.workers, M, args.repeats)
+    pure = {"rollouts_per_s": 0.5 * (before["rollouts_per_s"] + after["rollouts_per_s"]),
+            "cpu_s_per_rollout": 0.5 * (sum(before["per_process_cpu_s"]) / before["rollouts"] + sum(after["per_process_cpu_s"]) / after["rollouts"])}
+    print(f"  pure simulation, {args.workers} processes, M-sized batches of the same rollouts: {before['rollouts_per_s']:.0f} rollouts/s "
+          f"before the run, {after['rollouts_per_s']:.0f} after, mean {pure['rollouts_per_s']:.0f} ({after['rollouts']} rollouts each time)")
     chunk = max(1, int(round(mean_lease)))
     pure_lease = pure_throughput(policies, args.seed, M, args.workers, chunk, args.repeats)
     print(f"  pure simulation in lease-sized batches ({chunk} rollouts, the run's mean lease): {pure_lease['rollouts_per_s']:.0f} rollouts/s")
@@ -189,11 +197,14 @@ def part_a(args) -> dict:
           f"{breakdown['of_which_smaller_batches_s']:.2f} s, leases/submissions/tail {breakdown['of_which_bus_leases_tail_s']:.2f} s; "
           f"first batch {batch[0]:.2f} s incl. JIT loading], updates {sum(updates):.2f} s ({1e3 * np.mean(updates):.0f} ms each: "
           f"report, certificate, PROPS update, checkpoint, next policy), shutdown {shutdown:.2f} s")
+    cpu_eff = pure["cpu_s_per_rollout"] * K * M / run["coordinator_cpu_s"]
     print(f"  leases per batch {np.mean(leases_per_batch):.1f} (mean {mean_lease:.0f} rollouts each) + {np.mean(backups_per_batch):.1f} backups; "
-          f"coordinator CPU {run['coordinator_cpu_s']:.2f} s (its local workers included: they are its children)")
+          f"CPU of the run {run['coordinator_cpu_s']:.2f} s (coordinator and its local workers) against {pure['cpu_s_per_rollout'] * K * M:.2f} s "
+          f"for the same rollouts simulated alone: CPU efficiency {100 * cpu_eff:.1f}% (less sensitive to the machine's other load)")
     return {"W": args.workers, "M": M, "iterations": K, "wall_s": run["wall"], "rollouts_per_s_end_to_end": e2e,
             "rollouts_per_s_first_policy_to_last_report": in_run, "rollouts_per_s_in_batches": in_batches,
-            "pure_rollouts_per_s": pure["rollouts_per_s"], "pure_lease_sized_rollouts_per_s": pure_lease["rollouts_per_s"],
+            "pure_rollouts_per_s": pure["rollouts_per_s"], "pure_before_after": [before["rollouts_per_s"], after["rollouts_per_s"]],
+            "cpu_efficiency": cpu_eff, "pure_lease_sized_rollouts_per_s": pure_lease["rollouts_per_s"],
             "lease_size": chunk, "efficiency": ratio, "efficiency_without_startup_shutdown": in_run / pure["rollouts_per_s"],
             "efficiency_in_batches": in_batches / pure["rollouts_per_s"], "efficiency_steady_cycle": cycle / pure["rollouts_per_s"],
             "efficiency_in_batches_after_first": steady / pure["rollouts_per_s"], "breakdown_s": breakdown,
