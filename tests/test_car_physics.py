@@ -15,6 +15,7 @@ from types import SimpleNamespace as NS
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from scipy.stats import kstest
 
 from rollout_worker.tasks import car_model as cm
 from rollout_worker.tasks.car import CarParams, CarTask
@@ -184,6 +185,9 @@ def test_wheel_force_noise_is_standard_gaussian_scaled_and_counter_based():
     std = np.asarray(CarParams().noise_force)
     assert np.all(np.abs(draws.mean(axis=0)) < 4 * std / math.sqrt(len(draws)))
     np.testing.assert_allclose(draws.std(axis=0), std, rtol=0.03)
+    # Gaussian in shape, not only in its first two moments (the polar method's tail and its fallback).
+    for k in range(3):
+        assert kstest(draws[:, k] / std[k], "norm").pvalue > 1e-3
     assert abs(np.corrcoef(draws.T)[0, 1]) < 0.03 and abs(np.corrcoef(draws[:-1, 0], draws[1:, 0])[0, 1]) < 0.03
     # Step k's noise is a function of (seed, k) alone.
     assert cm.wheel_noise(key, 777, P) == tuple(draws[777])
