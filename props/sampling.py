@@ -71,6 +71,7 @@ class SamplingPlan:
             z = d / self.factor
             log_det = 2.0 * np.sum(np.log(self.factor))
         else:
+            # Imported here: workers import this module for draw_gains and never evaluate a density.
             from scipy.linalg import solve_triangular
 
             z = solve_triangular(self.factor, d.T, lower=True).T
