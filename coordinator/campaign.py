@@ -19,6 +19,7 @@ so the result is the same).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import multiprocessing as mp
@@ -71,6 +72,19 @@ def _alive_runs(session, prefix: str, timeout: float = 2.0) -> list[str]:
     return sorted(runs)
 
 
+class _SessionWorker(Worker):
+    """A worker on the follower's one session. A zenoh router keeps memory of every client session it
+    has seen carry traffic (about 16 MB per run of M = 300 in our measurements), so a follower does
+    not open a session per run as a plain worker would."""
+
+    def __init__(self, session, config: WorkerConfig, stop: threading.Event) -> None:
+        super().__init__(config, stop)
+        self._shared = session
+
+    def _session(self):
+        return contextlib.nullcontext(self._shared)
+
+
 def follow(config: WorkerConfig, prefix: str, stop: threading.Event, poll_s: float = 0.1) -> int:
     """Serve the campaign's runs one after another until `stop`; returns an exit code."""
     served: set[str] = set()
@@ -98,7 +112,7 @@ def follow(config: WorkerConfig, prefix: str, stop: threading.Event, poll_s: flo
 
             watcher = threading.Thread(target=watch, daemon=True)
             watcher.start()
-            code = Worker(dataclasses.replace(config, run=run, exit_when_done=True), run_stop).run()
+            code = _SessionWorker(session, dataclasses.replace(config, run=run, exit_when_done=True), run_stop).run()
             run_stop.set()
             watcher.join()
             served.add(run)
