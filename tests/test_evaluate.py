@@ -190,3 +190,13 @@ def test_reduced_evaluation_runs_on_the_bus_resumes_and_its_statistics_match_sci
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["evaluate", "--eval-dir", str(eval_dir), "--trials", "3"])
     assert r.exit_code == 2 and "other settings" in " ".join(r.output.split())
+
+
+def test_evaluate_and_follow_commands_are_wired():
+    runner = CliRunner()
+    for cmd in ("evaluate", "follow"):
+        r = runner.invoke(app, [cmd, "--help"])
+        assert r.exit_code == 0, r.output
+    assert "--test-contexts" in runner.invoke(app, ["evaluate", "--help"]).output
+    r = runner.invoke(app, ["evaluate", "--task", "car", "--algorithms", "props,nope", "--eval-dir", "/nonexistent/x"])
+    assert r.exit_code == 2 and "nope" in r.output
