@@ -365,6 +365,9 @@ def analyze(eval_dir: Path, figures: bool = True) -> dict:
             "bound_undefined_fraction": float(np.mean(np.isnan(last["bound_cost"]))),
             "train_wall_s": [float(recs[-1]["elapsed_s"]) if recs else None for recs in training[alg]],
             "exceedance": st.bound_exceedance(training[alg]) if any(r.get("predicted_bound") is not None for recs in training[alg] for r in recs) else None,
+            # The bound predicted for the final policy against its mean cost on the K test contexts
+            # (a far more precise estimate of its expected cost than one batch of M).
+            "final_predicted_bound": last["predicted_bound"][:, -1].tolist(),
         }
     results = {
         "schema": "props.evaluation-results/1",
@@ -404,13 +407,13 @@ def _pct(x) -> str:
     return f"{100 * x:.1f}%"
 
 
-def _range(values, spec=".3g", pct=False) -> str:
+def _range(values, spec=".3g", pct=False, center=np.mean) -> str:
     vals = [v for v in values if v is not None and np.isfinite(v)]
     if not vals:
         return "undefined"
     f = _pct if pct else (lambda v: format(v, spec))
     und = len(values) - len(vals)
-    return f"{f(float(np.mean(vals)))} [{f(min(vals))}, {f(max(vals))}]" + (f" ({und} undefined)" if und else "")
+    return f"{f(float(center(vals)))} [{f(min(vals))}, {f(max(vals))}]" + (f" ({und} undefined)" if und else "")
 
 
 def table1_markdown(results: dict) -> str:
@@ -446,14 +449,14 @@ def table2_markdown(results: dict) -> str:
 
 def algorithms_markdown(results: dict) -> str:
     lines = [
-        "| algorithm | test cost: mean [min, max] over trials | final training batch cost | PAC bound on cost, last iteration "
-        "| PAC bound on P(collision), last iteration | bound undefined (share of iterations) | certificate on the test batch: cost | train wall s per run |",
+        "| algorithm | test cost: mean [min, max] over trials | final training batch cost: mean [min, max] | PAC bound on cost, last iteration: median [min, max] "
+        "| PAC bound on P(collision), last iteration: median [min, max] | bound undefined (share of iterations) | certificate on the test batch: cost, median [min, max] | train wall s per run |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for alg, a in results["algorithms"].items():
         lines.append(
-            f"| {alg.upper()} | {_range(a['test_cost_per_trial'])} | {_range(a['final_train_cost'])} | {_range(a['final_bound_cost'])} "
-            f"| {_range(a['final_bound_collision'])} | {_pct(a['bound_undefined_fraction'])} | {_range(a['test_bound_cost'])} "
+            f"| {alg.upper()} | {_range(a['test_cost_per_trial'])} | {_range(a['final_train_cost'])} | {_range(a['final_bound_cost'], center=np.median)} "
+            f"| {_range(a['final_bound_collision'], center=np.median)} | {_pct(a['bound_undefined_fraction'])} | {_range(a['test_bound_cost'], center=np.median)} "
             f"| {_range(a['train_wall_s'], '.0f')} |"
         )
     return "\n".join(lines)
@@ -465,6 +468,14 @@ def exceedance_markdown(results: dict) -> str:
         e = a.get("exceedance")
         if not e or not e["checked"]:
             continue
+        pairs = [(p, c) for p, c in zip(a["final_predicted_bound"], a["test_cost_per_trial"]) if p is not None and np.isfinite(p)]
+        if pairs:
+            over = sum(c > p for p, c in pairs)
+            out.append(
+                f"- {alg.upper()}, final policy: its predicted bound was exceeded by its mean cost on the "
+                f"{results['config']['test_contexts']} test contexts in **{over} of {len(pairs)}** trials "
+                f"(predicted minus test cost: {_range([p - c for p, c in pairs], '.3g')})."
+            )
         per = ", ".join(f"{p['exceeded']}/{p['checked']}" for p in e["per_run"])
         out.append(
             f"- {alg.upper()}: the empirical mean cost of the fresh batch exceeded the bound predicted for its policy in "
@@ -482,7 +493,7 @@ def report_markdown(ec: EvalConfig, results: dict) -> str:
     hp = "\n".join(f"- {alg}: `{json.dumps(v, sort_keys=True)}`" for alg, v in ec.hyperparameters.items()) or "- every algorithm at its defaults"
     fig_lines = []
     captions = {
-        "convergence": "Convergence during training (paper Fig. 6): empirical cost, collision probability, PAC bound on cost and on P(collision) per iteration; line: mean over trials, band: min to max; a gap where the bound is undefined in some trial",
+        "convergence": "Convergence during training (paper Fig. 6): empirical cost, collision probability, PAC bound on cost and on P(collision) per iteration; line: mean over trials, band: min to max; a gap where the bound is undefined in some trial; a bound above b (or 1) is drawn at b (or 1), the trivial bound it is no better than",
         "bound": f"{ec.reference.upper()}'s bound predicted for each new policy against the empirical cost of the batch it then drew (paper Figs. 3 and 5); trial 0 bold, the others faint",
         "trajectories_first": f"{ec.reference.upper()}, trial 0: rollouts of the first policy on the static obstacle set (paper Figs. 2 and 4); red: collided",
         "trajectories_last": f"{ec.reference.upper()}, trial 0: rollouts of the final policy",

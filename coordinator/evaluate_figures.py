@@ -38,22 +38,28 @@ def plot_convergence(ec, curves: dict, path: Path, b: float | None = None) -> Pa
     plt = _plt()
     fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
     x = np.arange(ec.iterations)
+    # A bound above b (cost) or 1 (probability) says no more than the trivial bound: it is drawn as
+    # that, so one vacuous trial (LSFD's reach 1e16) does not swamp the mean of the others.
+    cap = {"bound_cost": b, "bound_collision": 1.0}
     for ax, (key, title, ylabel) in zip(axes, PANELS):
         for alg in ec.algorithms:
-            _band(ax, x, curves[alg][key], COLORS.get(alg, "k"), alg.upper())
+            values = curves[alg][key]
+            if cap.get(key) is not None:
+                values = np.minimum(values, cap[key])  # NaN (undefined) stays NaN
+            _band(ax, x, values, COLORS.get(alg, "k"), alg.upper())
         ax.set(title=title, xlabel="iteration", ylabel=ylabel)
         if ylabel == "probability":
             ax.set_ylim(0, 1.02)
         else:
             ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    # A bound above b (cost) or 1 (probability) is vacuous: the axes stop there, a curve above
-    # leaves the top of the panel.
     if b is not None:
         axes[0].set_ylim(0, 1.02 * b)
         axes[2].set_ylim(0, 1.02 * b)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"{ec.task}: {ec.trials} trials, M = {ec.M}, L = {ec.L}, delta = {ec.delta} (gaps: bound undefined in some trial)")
+    fig.suptitle(f"{ec.task}: {ec.trials} trials, M = {ec.M}, L = {ec.L}, delta = {ec.delta}; mean, min-max band; "
+                 f"gaps: bound undefined in some trial; bounds above b = {b:g} (or 1) drawn at b (or 1)" if b is not None else
+                 f"{ec.task}: {ec.trials} trials (gaps: bound undefined in some trial)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
