@@ -70,7 +70,7 @@ def pct(xs, q):
 def run_coordinator(args, run_dir: Path) -> dict:
     """props-coord start, timed from launch; each progress line stamped when it arrives."""
     port = free_port()
-    cmd = [sys.executable, "-m", "coordinator.cli", "start", "--task", "car", "-M", str(args.M), "--max-iterations",
+    cmd = [sys.executable, "-m", "coordinator.cli", "start", "--task", args.task, "-M", str(args.M), "--max-iterations",
            str(args.iterations), "--seed", str(args.seed), "--local-workers", str(args.workers), "--listen",
            f"tcp/127.0.0.1:{port}", "--run-dir", str(run_dir), "--run-id", "rt-" + uuid.uuid4().hex[:6], "--no-display"]
     t0 = time.monotonic()
@@ -89,12 +89,12 @@ def run_coordinator(args, run_dir: Path) -> dict:
     return {"wall": wall, "arrivals": arrivals, "progress": progress, "coordinator_cpu_s": ru.ru_utime + ru.ru_stime}
 
 
-def simulate_process(policies, seed: int, M: int, chunk: int, repeats: int, ready, go, out) -> None:
+def simulate_process(task_name: str, policies, seed: int, M: int, chunk: int, repeats: int, ready, go, out) -> None:
     """One pure simulation process: the run's batches, `chunk` rollouts per simulate call."""
     from props.sampling import SamplingPlan, context_seeds, draw_gains
     from rollout_worker.tasks import default_task
 
-    task = default_task("car")
+    task = default_task(task_name)
     jobs = []
     for it, mu, factor in policies:
         plan = SamplingPlan(np.asarray(mu), np.asarray(factor))
@@ -120,7 +120,7 @@ def simulate_process(policies, seed: int, M: int, chunk: int, repeats: int, read
 def pure_throughput(policies, seed: int, M: int, W: int, chunk: int, repeats: int) -> dict:
     ctx = mp.get_context("spawn")
     ready, out, go = ctx.Queue(), ctx.Queue(), ctx.Event()
-    procs = [ctx.Process(target=simulate_process, args=(policies, seed, M, chunk, repeats, ready, go, out)) for _ in range(W)]
+    procs = [ctx.Process(target=simulate_process, args=(TASK, policies, seed, M, chunk, repeats, ready, go, out)) for _ in range(W)]
     for p in procs:
         p.start()
     for _ in procs:
@@ -137,7 +137,7 @@ def pure_throughput(policies, seed: int, M: int, W: int, chunk: int, repeats: in
 
 
 def part_a(args) -> dict:
-    print(f"\n(a) efficiency: car, M = {args.M}, {args.iterations} iterations, W = {args.workers} local workers")
+    print(f"\n(a) efficiency: {args.task}, M = {args.M}, {args.iterations} iterations, W = {args.workers} local workers")
     tmp = Path(tempfile.mkdtemp(prefix="props-rt-"))
     # A short run first only to learn the run's policies; then pure / end to end / pure, so that a
     # shared machine's changing load shows as the spread of the two pure figures.
@@ -340,11 +340,15 @@ def part_b(args) -> dict:
             "lease_rtt_under_load_ms": {"n": len(under_load), "p50": pct(under_load, 50), "p99": pct(under_load, 99)}}
 
 
+TASK = "car"  # (a)'s scenario, set from --task (read by the pure simulation processes' launcher)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--part", choices=["a", "b", "both"], default="both")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="W: local workers and pure simulation processes")
     ap.add_argument("-M", type=int, default=300)
+    ap.add_argument("--task", choices=["car", "quadrotor"], default="car", help="(a) the scenario run end to end")
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="passes of the pure simulation over the run's batches")
@@ -352,6 +356,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=4, help="(b) submitting threads (sessions) per process")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
+    global TASK
+    TASK = args.task
     print(f"machine: {machine()}")
     fig = {"machine": machine()}
     if args.part in ("a", "both"):

@@ -20,6 +20,7 @@ class LeaseRecord:
     stop: int
     issued: float
     deadline: float
+    due: float = 0.0  # when it should be in at the worker's measured rate; a backup only after that
     backup_of: int | None = None  # the lease this one duplicates (tail of a batch)
     has_backup: bool = False
     open: bool = True
@@ -35,6 +36,7 @@ class LeasePolicy:
     min_deadline_s: float = 10.0  # never expire a lease sooner (first calls JIT-compile, machines stall)
     deadline_factor: float = 4.0  # deadline = max(min_deadline_s, factor * expected duration)
     max_deadline_s: float = 3600.0  # ... and never later than this, whatever rate a request claims
+    backup_factor: float = 1.5  # a lease is a straggler, worth a backup, this many expected durations after issue
 
 
 @dataclass
@@ -84,8 +86,10 @@ class LeaseBook:
             run = free[start : start + k]
             stop = start + (int(np.argmin(run)) if not run.all() else len(run))
             return self._issue(worker, start, stop, rate, now)
+        # Backups only of stragglers: a copy of a lease that is on time just burns a core that the next
+        # batch could use (measured: most early backups lost the race and were thrown away).
         for rec in sorted(self.leases.values(), key=lambda r: r.issued):
-            if rec.open and rec.backup_of is None and not rec.has_backup and rec.worker != worker:
+            if rec.open and rec.backup_of is None and not rec.has_backup and rec.worker != worker and now >= rec.due:
                 todo = np.flatnonzero(~self.filled[rec.start : rec.stop])
                 if todo.size:
                     rec.has_backup = True
@@ -93,7 +97,10 @@ class LeaseBook:
         return None
 
     def _issue(self, worker, start, stop, rate, now, backup_of=None) -> LeaseRecord:
-        rec = LeaseRecord(self.next_id, worker, start, stop, now, now + self._deadline(stop - start, rate), backup_of=backup_of)
+        k = stop - start
+        expected = k / rate if rate > 0 else 0.0
+        due = now + min(self.policy.backup_factor * expected, self.policy.max_deadline_s)
+        rec = LeaseRecord(self.next_id, worker, start, stop, now, now + self._deadline(k, rate), due=due, backup_of=backup_of)
         self.next_id += 1
         self.leases[rec.lease] = rec
         self.cover[start:stop] += 1

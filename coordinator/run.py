@@ -55,6 +55,7 @@ class IterationState:
     book: LeaseBook
     started: float
     done: threading.Event = field(default_factory=threading.Event)
+    wall: float = 0.0  # seconds from publication to the last sample in
 
 
 class Coordinator:
@@ -153,18 +154,24 @@ class Coordinator:
         ]
         try:
             self._event("run_started", config=self.config.to_dict(), resumed_at=self.iteration)
+            self.publish(self.iteration, self.alg.plan(self.alg_state))
             while True:
-                self.publish(self.iteration)
                 if not self.collect(stop):
-                    self._flush()
                     return {"interrupted": True, "iteration": self.iteration}
-                record = self.report()
+                done = self.close_batch()
+                ahead = self.tell_ahead()
+                if ahead is not None:
+                    # Workers start on the next batch while this one is certified and reported. If
+                    # the stopping rule then fires, that batch is abandoned: wasted, never wrong.
+                    self.publish(self.iteration + 1, self.alg.plan(ahead[0]))
+                record = self.report(done)
                 reasons = check_termination(
                     self.iteration + 1, record["bound"]["cost"], self._termination_config(), record["bound"]["collision"]
                 )
-                if any(reasons.values()):
-                    return self.finish(record, reasons)
-                self.tell()
+                if any(reasons.values()) or ahead is None:
+                    return self.finish(done, record, reasons)
+                self.alg_state, info = ahead
+                self.history_predicted = info.get("bound") if isinstance(info, dict) else None
                 self.iteration += 1
                 self._checkpoint()
         finally:
@@ -199,8 +206,7 @@ class Coordinator:
         )
 
     # publish: a new lease book and the policy of iteration `it`
-    def publish(self, it: int) -> None:
-        plan = self.alg.plan(self.alg_state)
+    def publish(self, it: int, plan: SamplingPlan) -> None:
         policy = Policy(
             run=self.keys.run, it=it, job="train", task=self.task.spec, algorithm=self.config.algorithm,
             M=self.config.M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
@@ -225,19 +231,34 @@ class Coordinator:
         self._flush()
         return True
 
-    # report: the batch joins the replay; the bound of the current policy is certified and published
-    def report(self) -> dict:
+    # close the batch: it joins the replay
+    def close_batch(self) -> IterationState:
         cur = self.current
         with self.lock:
             self.phase = "update"
             book = cur.book
             for name, v in book.counts.items():
                 self.lease_counts[name] += v
+        cur.wall = time.monotonic() - cur.started
         batch = Batch(plan=cur.plan, xi=book.xi.copy(), costs=book.costs.copy(), collided=book.collided.copy(), b=float(self.task.cost_bound))
         self.replay = self.replay.push(batch)
-        with threadpool_limits(limits=1):  # see tell()
+        return cur
+
+    # tell, ahead of the report: the algorithm's update from the replay (None when the run ends anyway)
+    def tell_ahead(self):
+        if self.iteration + 1 >= self.config.max_iterations:
+            return None
+        # One BLAS thread: L-BFGS-B's small products gain nothing from threads, and an OpenBLAS
+        # thread spinning beside the local workers made updates 5-8x slower on 2 cores.
+        with threadpool_limits(limits=1):
+            return self.alg.tell(self.alg_state, self.replay)
+
+    # report: the bound of the policy that drew the batch is certified and published
+    def report(self, cur: IterationState) -> dict:
+        batch = self.replay.newest
+        with threadpool_limits(limits=1):  # see tell_ahead()
             cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta)
-        wall = time.monotonic() - cur.started
+        wall = cur.wall
         policy = self.alg.policy(self.alg_state)
         record = {
             "algorithm": self.config.algorithm,
@@ -276,20 +297,12 @@ class Coordinator:
         self.on_progress(self.latest)
         return record
 
-    # tell: the algorithm's update from the replay
-    def tell(self) -> None:
-        # One BLAS thread: L-BFGS-B's small products gain nothing from threads, and an OpenBLAS
-        # thread spinning beside the local workers made updates 5-8x slower on 2 cores.
-        with threadpool_limits(limits=1):
-            self.alg_state, info = self.alg.tell(self.alg_state, self.replay)
-        self.history_predicted = info.get("bound") if isinstance(info, dict) else None
-
-    def finish(self, record: dict, reasons: dict) -> dict:
+    def finish(self, cur: IterationState, record: dict, reasons: dict) -> dict:
         self.finished_reason = reasons
         policy = self.alg.policy(self.alg_state)
         final = {
             "run": self.keys.run,
-            "iteration": self.current.it,
+            "iteration": cur.it,
             "task": self.task.spec,
             "algorithm": self.config.algorithm,
             "gain_names": list(self.task.gain_names),
@@ -345,11 +358,12 @@ class Coordinator:
                 if phase == "finished":
                     reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
                 elif phase != "collect" or cur is None:
-                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.02, reason=f"coordinator is in {phase}")
+                    # Workers also subscribe to the policy, so the next one wakes them before this.
+                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.25, reason=f"coordinator is in {phase}")
                 else:
                     rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic())
                     if rec is None:
-                        reply = Wait(run=self.keys.run, it=cur.it, retry_s=0.02, reason="batch fully leased")
+                        reply = Wait(run=self.keys.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
                     else:
                         reply = Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop, deadline_s=rec.deadline - rec.issued)
             query.reply(self.keys.lease, reply.encode(), encoding=bus.MSGPACK)

@@ -67,6 +67,8 @@ class Worker:
         self.worker_id = keys.check_id(config.worker_id or default_worker_id(), "worker id")
         self.stop = stop or threading.Event()
         self.cache = _Cache()
+        self._pushed: Policy | None = None  # newest policy received by subscription
+        self._wake = threading.Event()
         self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0}
 
     # ---- bus -------------------------------------------------------------------------------------
@@ -105,13 +107,27 @@ class Worker:
                 return 0
             k = RunKeys(run)
             token = session.liveliness().declare_token(k.alive_worker(self.worker_id))
+            # Policies are pushed too: a worker told to wait wakes as soon as the next one is out.
+            pushed = session.declare_subscriber(k.policy, self._on_policy_push)
             try:
                 return self._serve(session, k)
             except SpecRefused as e:
                 log.error("%s", e)
                 return EXIT_SPEC_REFUSED
             finally:
+                pushed.undeclare()
                 token.undeclare()
+
+    def _on_policy_push(self, sample) -> None:
+        """Zenoh thread: keep the newest decodable policy and wake the loop (no bus calls here)."""
+        try:
+            policy = decode(sample.payload.to_bytes(), Policy)
+        except ProtocolError as e:
+            log.warning("ignoring an unreadable pushed policy: %s", e)
+            return
+        if self._pushed is None or policy.it > self._pushed.it:
+            self._pushed = policy
+        self._wake.set()
 
     def _coordinator_alive(self, session, k: RunKeys) -> bool:
         replies = session.liveliness().get(k.alive_coordinator, timeout=self.config.request_timeout_s)
@@ -145,7 +161,8 @@ class Worker:
             if isinstance(msg, Wait):
                 if msg.finished and self.config.exit_when_done:
                     return 0
-                self.stop.wait(msg.retry_s)
+                self._wake.wait(msg.retry_s)
+                self._wake.clear()
                 continue
             self._work(session, k, msg)
         return 0
@@ -153,14 +170,16 @@ class Worker:
     def _policy_for(self, session, k: RunKeys, it: int) -> bool:
         if self.cache.policy is not None and self.cache.policy.it == it:
             return True
-        got = self._ask(session, k.policy, b"")
-        if got is None or not got[0]:
-            return False
-        try:
-            policy = decode(got[1], Policy)
-        except ProtocolError as e:
-            log.error("unreadable policy (%s)", e)
-            return False
+        policy = self._pushed
+        if policy is None or policy.it != it or policy.run != k.run:
+            got = self._ask(session, k.policy, b"")  # a late joiner, or a push not arrived yet
+            if got is None or not got[0]:
+                return False
+            try:
+                policy = decode(got[1], Policy)
+            except ProtocolError as e:
+                log.error("unreadable policy (%s)", e)
+                return False
         if policy.it != it:
             return False  # the coordinator moved on meanwhile; ask for a new lease
         spec_json = json.dumps(policy.task, sort_keys=True)

@@ -102,3 +102,12 @@ def test_any_interleaving_fills_each_index_at_most_once_and_can_always_finish(op
         if rec is not None:
             book.accept(rec, rec.start, *results(rec, n=1))
     assert book.complete
+
+
+def test_backups_only_of_stragglers():
+    book = LeaseBook(M=4, n=1, policy=LeasePolicy(first_size=4, max_size=4, backup_factor=1.5, min_deadline_s=10.0))
+    a = book.grant("w1", 8.0, 1, now=0.0)  # 2 samples at 8/s: expected 0.25 s, a straggler after 0.375 s
+    b = book.grant("w1", 8.0, 1, now=0.0)
+    assert book.grant("w2", 8.0, 2, now=0.3) is None  # on time: no copy burns w2's core
+    backup = book.grant("w2", 8.0, 2, now=0.4)
+    assert backup is not None and backup.backup_of == a.lease and b.lease != a.lease
