@@ -5,7 +5,6 @@ import json
 import logging
 import os
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -286,7 +285,7 @@ def evaluate(
     out = eval_dir or Path("runs") / f"evaluate-{task_name}"
     try:
         if report_only:
-            results = ev.analyze(out)
+            ev.analyze(out)
             console.print(f"wrote {out / 'report.md'}")
             return
         existing = (out / ev.EVALUATION).is_file()

@@ -6,7 +6,7 @@ Every message is a msgpack map carrying `v` (schema version), `type`, `run` and 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np

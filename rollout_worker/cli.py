@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import logging
 import signal
-import sys
 from typing import Annotated, Optional
 
 import typer

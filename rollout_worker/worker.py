@@ -15,13 +15,12 @@ import socket
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from props.sampling import SamplingPlan, context_seeds, draw_gains
 from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, bus, decode, keys
-from protocol.records import decode_record
 
 from .tasks import Task, TaskSpecError, make_task
 

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from coordinator.cli import app
-from coordinator.config import ConfigError, RunConfig
+from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
 from rollout_worker.worker import EXIT_SPEC_REFUSED, Worker, WorkerConfig, start_processes
 

@@ -18,7 +18,6 @@ import json
 import multiprocessing as mp
 import os
 import random
-import shutil
 import signal
 import subprocess
 import sys
@@ -32,10 +31,10 @@ import pytest
 from coordinator.checkpoint import read_progress
 from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
-from protocol import bus, keys
+from protocol import keys
 from protocol.records import decode_record
 from rollout_worker.worker import WorkerConfig, start_processes
-from tests.conftest import RunInThread, free_port
+from tests.conftest import RunInThread, _ip, free_port, policies, stop_all
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -52,21 +51,6 @@ def run_config(tmp: Path, endpoint: str, **kw) -> RunConfig:
                 lease=FAST, link_lease_ms=1000)
     base.update(kw)
     return RunConfig(**base)
-
-
-def policies(records) -> list:
-    return [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in records]
-
-
-def stop_all(procs, timeout=15) -> None:
-    """Let workers leave on their own (the run told them it finished), then insist."""
-    end = time.monotonic() + timeout
-    for p in procs:
-        p.join(max(0.0, end - time.monotonic()))
-    for p in procs:
-        if p.is_alive():
-            p.kill()
-            p.join(5)
 
 
 @pytest.fixture(autouse=True)
@@ -240,42 +224,6 @@ def test_coordinator_sigkilled_mid_iteration_resumes_to_the_same_result(tmp_path
 
 
 # ---- a worker host cut off from the network, then healed ---------------------------------------------
-def _ip(*args, check=True):
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
-
-
-@pytest.fixture
-def two_hosts():
-    """(coordinator ns, worker ns, coordinator address, worker-side link); only our namespaces, removed after."""
-    if shutil.which("ip") is None:
-        pytest.skip("the 'ip' command (iproute2) is not installed")
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
-    tag = uuid.uuid4().hex[:6]
-    ns_c, ns_w = f"props-fc-{tag}", f"props-fw-{tag}"
-    veth_c, veth_w = f"fc{tag}", f"fw{tag}"
-    octet = int(tag[:2], 16) % 250
-    addr_c, addr_w = f"198.18.{octet}.5", f"198.18.{octet}.6"  # benchmarking range, never routed
-    made = []
-    try:
-        for ns in (ns_c, ns_w):
-            r = _ip("netns", "add", ns, check=False)
-            if r.returncode != 0:
-                pytest.skip(f"cannot make network namespaces here: {r.stderr.strip()}")
-            made.append(ns)
-        _ip("link", "add", veth_c, "type", "veth", "peer", "name", veth_w)
-        _ip("link", "set", veth_c, "netns", ns_c)
-        _ip("link", "set", veth_w, "netns", ns_w)
-        for ns, dev, addr in ((ns_c, veth_c, addr_c), (ns_w, veth_w, addr_w)):
-            _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
-        yield ns_c, ns_w, addr_c, veth_w
-    finally:
-        for ns in made:
-            _ip("netns", "del", ns, check=False)
-
-
 # A worker of the test: the real Worker with two hooks. It announces its n-th computed lease and waits
 # for a line on stdin before submitting it (n = argv[4]; so a result is in hand when the test acts),
 # and it prints every answer to a submission (or that none came).

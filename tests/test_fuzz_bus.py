@@ -42,7 +42,7 @@ from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, Ru
 from protocol.codec import MAX_MESSAGE_BYTES, MAX_STR, encode_array
 from protocol.records import decode_record
 from rollout_worker.worker import WorkerConfig, start_processes
-from tests.conftest import RunInThread, free_port
+from tests.conftest import RunInThread, free_port, policies, stop_all
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -57,20 +57,6 @@ def run_config(tmp: Path, endpoint: str, run_id: str, **kw) -> RunConfig:
                 run_id=run_id, run_dir=str(tmp / "run"), listen=(endpoint,), local_workers=0, lease=LEASES, link_lease_ms=1000)
     base.update(kw)
     return RunConfig(**base)
-
-
-def policies(records) -> list:
-    return [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in records]
-
-
-def stop_all(procs, timeout=15) -> None:
-    end = time.monotonic() + timeout
-    for p in procs:
-        p.join(max(0.0, end - time.monotonic()))
-    for p in procs:
-        if p.is_alive():
-            p.kill()
-            p.join(5)
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
 import uuid
@@ -13,45 +11,8 @@ import pytest
 pytestmark = pytest.mark.timeout(240)
 
 
-def _ip(*args, check=True):
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
-
-
-@pytest.fixture
-def two_hosts():
-    """(coordinator ns, worker ns, coordinator address); only namespaces this test made, removed after."""
-    if shutil.which("ip") is None:
-        pytest.skip("the 'ip' command (iproute2) is not installed: cannot make network namespaces")
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
-    tag = uuid.uuid4().hex[:6]
-    ns_c, ns_w = f"props-c-{tag}", f"props-w-{tag}"
-    veth_c, veth_w = f"pc{tag}", f"pw{tag}"
-    # A /30 from the benchmarking-reserved 198.18.0.0/15 range: never routed, only inside our namespaces.
-    octet = int(tag[:2], 16) % 250
-    addr_c, addr_w = f"198.18.{octet}.1", f"198.18.{octet}.2"
-    made = []
-    try:
-        for ns in (ns_c, ns_w):
-            r = _ip("netns", "add", ns, check=False)
-            if r.returncode != 0:
-                pytest.skip(f"cannot make network namespaces here: {r.stderr.strip()}")
-            made.append(ns)
-        _ip("link", "add", veth_c, "type", "veth", "peer", "name", veth_w)
-        _ip("link", "set", veth_c, "netns", ns_c)
-        _ip("link", "set", veth_w, "netns", ns_w)
-        for ns, dev, addr in ((ns_c, veth_c, addr_c), (ns_w, veth_w, addr_w)):
-            _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
-        yield ns_c, ns_w, addr_c
-    finally:
-        for ns in made:
-            _ip("netns", "del", ns, check=False)
-
-
 def test_run_completes_with_the_worker_on_another_host(tmp_path, two_hosts):
-    ns_c, ns_w, addr_c = two_hosts
+    ns_c, ns_w, addr_c, _ = two_hosts
     run_id = "mh-" + uuid.uuid4().hex[:6]
     run_dir = tmp_path / "run"
     coord = subprocess.Popen(

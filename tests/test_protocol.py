@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, decode
-from protocol.codec import MAX_MESSAGE_BYTES, SCHEMA_VERSION, decode_array, encode_array, pack
+from protocol.codec import MAX_MESSAGE_BYTES, SCHEMA_VERSION, encode_array, pack
 from protocol.records import PROGRESS, decode_record, encode_record
 
 

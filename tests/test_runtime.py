@@ -8,15 +8,14 @@ import subprocess
 import sys
 import textwrap
 import time
-from pathlib import Path
 
-import numpy as np
 import pytest
 
 from coordinator.checkpoint import read_progress
 from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
 from rollout_worker.worker import WorkerConfig, start_processes
+from tests.conftest import policies, stop_all
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -33,18 +32,6 @@ def quadratic(tmp_path, endpoint, **kw):
 
 def workers(endpoint, run_id, n, **kw):
     return start_processes(WorkerConfig(connect=(endpoint,), run=run_id, exit_when_done=True, link_lease_ms=1000, **kw), n)
-
-
-def stop_all(procs):
-    for p in procs:
-        p.join(15)
-        if p.is_alive():
-            p.kill()
-            p.join(5)
-
-
-def policies(records):
-    return [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in records]
 
 
 def test_run_with_two_workers_stops_on_its_rule_and_writes_its_run_directory(tmp_path, endpoint, run_in_thread):
