@@ -19,7 +19,7 @@ def serve(
     procs: Annotated[int, typer.Option("--procs", "-p", min=1, help="Simulation processes on this machine (spawned; one core each).")] = 1,
     worker_id: Annotated[str, typer.Option("--id", help="Worker id prefix (unique on the bus); default host-pid-random.")] = "",
     zenoh_config: Annotated[Optional[str], typer.Option("--zenoh-config", help="Zenoh config file (TLS, credentials; see deploy/).")] = None,
-    exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes instead of waiting for the next.")] = False,
+    exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes (or its coordinator is gone) instead of waiting for it to come back; for an evaluation's many runs use props-coord follow.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
 ) -> None:
     """Pull leases of sample indices, simulate them, and submit the costs until acknowledged.
