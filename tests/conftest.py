@@ -100,6 +100,10 @@ def stop_all(procs, timeout=15) -> None:
     end = time.monotonic() + timeout
     for p in procs:
         p.join(max(0.0, end - time.monotonic()))
+    for p in procs:  # e.g. one that started after the run ended waits for a coordinator, as designed
+        if p.is_alive():
+            p.terminate()  # SIGTERM: a worker leaves cleanly (exit code 0)
+            p.join(10)
     for p in procs:
         if p.is_alive():
             p.kill()
