@@ -118,14 +118,13 @@ class RunConfig:
             raise ConfigError(f"{where}: {e}") from None
 
 
-def load_toml(path: str | Path) -> dict:
-    """A TOML file's settings: the RunConfig names at top level, tables [task_params],
-    [algorithm_config] and [lease] for the nested ones (see deploy/example-run.toml)."""
+def load_toml(path: str | Path, option: str = "--config") -> dict:
+    """A TOML file as a dict, or ConfigError naming the option and the file. For --config: the
+    RunConfig names at top level and tables [task_params], [algorithm_config], [lease] (README)."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"--config {p}: no such file")
+        raise ConfigError(f"{option} {p}: no such file")
     try:
-        data = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"--config {p}: not valid TOML: {e}") from None
-    return data
+        raise ConfigError(f"{option} {p}: not valid TOML: {e}") from None

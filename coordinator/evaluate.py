@@ -39,7 +39,6 @@ import platform
 import secrets
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -52,7 +51,7 @@ from protocol.records import _clean
 from . import checkpoint as ckpt
 from . import evaluate_stats as st
 from .campaign import BusConfig, Campaign, run_done
-from .config import DEFAULT_BOUND_THRESHOLD, RunConfig
+from .config import DEFAULT_BOUND_THRESHOLD, ConfigError, RunConfig, load_toml
 
 log = logging.getLogger("props.evaluate")
 
@@ -151,12 +150,10 @@ def load_hyperparameters(path: str | Path, task: str, M: int = 300) -> dict:
     from rollout_worker.tasks import TASK_NAMES
 
     p = Path(path)
-    if not p.is_file():
-        raise EvalError(f"--algorithm-config {p}: no such file")
     try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise EvalError(f"--algorithm-config {p}: not valid TOML: {e}") from None
+        data = load_toml(p, "--algorithm-config")
+    except ConfigError as e:
+        raise EvalError(str(e)) from None
     out: dict[str, dict] = {}
     for key, table in data.items():
         if key in ALGORITHM_NAMES:
