@@ -50,6 +50,8 @@ class RunDisplay:
         cur = getattr(c, "current", None) if c else None
         if cur is None:
             return Text("waiting for workers...", style="dim")
+        if c.phase == "finished":
+            return Text("run finished", style="green")
         n, m = cur.book.n_filled, cur.book.M
         bar = "#" * int(30 * n / m) + "-" * (30 - int(30 * n / m))
         return Text(f"iteration {cur.it}: [{bar}] {n}/{m} samples, {len(c.workers)} workers, phase {c.phase}", style="cyan")
