@@ -12,9 +12,9 @@ variance term weighted by its size. For nu and a fixed before the data, J(nu) <=
 probability >= 1 - delta.
 
 Choices made here (docs/algorithms.md, "The bound"):
-- float64, in log space: log x = log a + log J + log pi_nu - log pi_i, psi through logaddexp, and
-  the variance term as logsumexp of log(M_i b_i^2) + D2_i, so nothing overflows before the bound
-  itself would exceed float64.
+- float64, in log space: log x = log a + log J + log pi_nu - log pi_i, psi from exp(log x) (its
+  asymptote beyond x = e^300), and the variance term as logsumexp of log(M_i b_i^2) + D2_i, so
+  nothing overflows before the bound itself would exceed float64.
 - "Undefined" is a value, not an exception: `BoundResult(value=None, reason=...)` when the replay is
   empty or D2(nu || nu_i) is infinite for some batch in the window (nu outside the domain).
 - Antithetic batches (PGPE: rows 2k, 2k+1 = mu +- e_k) are not i.i.d. samples, so each pair counts as
@@ -86,14 +86,26 @@ class BoundResult:
         return {"value": self.value, "alpha": self.alpha, "reason": self.reason, "delta": self.delta, "kind": self.kind}
 
 
+# Above this log x, x^2 would overflow float64; there psi(x) = 2 log x - log 2 + log1p(2/x + 2/x^2)
+# and the log1p term (< 1e-130) is below float64's resolution, so the asymptote is exact.
+_LX_BIG = 300.0
+
+
 def _psi_log(lx: np.ndarray) -> np.ndarray:
-    """psi(x) = log(1 + x + x^2/2) from lx = log x (lx may be -inf)."""
-    return np.logaddexp(np.logaddexp(0.0, lx), 2.0 * lx - _LOG2)
+    """psi(x) = log(1 + x + x^2/2) from lx = log x (lx may be -inf).
+
+    One exp and one log1p per element (both vectorized by numpy): the bound's alpha search
+    evaluates this on (grid, units) arrays, and two nested logaddexp were 2-4x slower."""
+    lx = np.asarray(lx, dtype=np.float64)
+    x = np.exp(np.minimum(lx, _LX_BIG))
+    return np.where(lx > _LX_BIG, 2.0 * lx - _LOG2, np.log1p(x * (1.0 + 0.5 * x)))
 
 
-def _x_dpsi(lx: np.ndarray, psi: np.ndarray) -> np.ndarray:
-    """x psi'(x) = (x + x^2) / (1 + x + x^2/2), in (0, 2), from lx and psi(x)."""
-    return np.exp(np.logaddexp(lx, 2.0 * lx) - psi)
+def _x_dpsi(lx: np.ndarray) -> np.ndarray:
+    """x psi'(x) = (x + x^2) / (1 + x + x^2/2), in [0, 2), from lx = log x."""
+    lx = np.asarray(lx, dtype=np.float64)
+    x = np.exp(np.minimum(lx, _LX_BIG))
+    return np.where(lx > _LX_BIG, 2.0, x * (1.0 + x) / (1.0 + x * (1.0 + 0.5 * x)))
 
 
 def _as_plan(policy: GaussianPolicy | SamplingPlan) -> SamplingPlan:
@@ -244,7 +256,7 @@ class BoundData:
             log_l = np.logaddexp.reduceat(t, self.starts)
         lx = log_alpha + log_l
         psi = _psi_log(lx)
-        w_u = _x_dpsi(lx, psi) / aN
+        w_u = _x_dpsi(lx) / aN
         w = w_u if self.starts is None else w_u[self.unit] * np.exp(t - log_l[self.unit])
         sum_psi = float(psi.sum())
         # einsum, not @: a BLAS gemv here is multi-threaded by OpenBLAS, and on a loaded machine its

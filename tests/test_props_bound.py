@@ -332,3 +332,22 @@ def test_bound_is_not_vacuous_mean_margin_over_the_true_cost():
     print(f"mean margin of the bound over the true cost: {margin:.4f} (cap {cap:.4f}, true cost {truth:.4f}, b = 1)")
     assert 0 < margin < 0.15
     assert margin < cap + 3 * se
+
+
+def test_psi_and_its_derivative_match_high_precision_across_the_float64_range():
+    """psi(x) = log(1 + x + x^2/2) and x psi'(x) from log x, on both sides of the switch to the
+    asymptote (log x = 300) and at the ends of float64, against 60-digit arithmetic."""
+    import mpmath
+
+    from props.bound import _psi_log, _x_dpsi
+
+    mpmath.mp.dps = 60
+    lx = np.r_[np.linspace(-745.0, 709.0, 4001), -40.0, -1e-9, 0.0, 1e-9, 299.999, 300.0, 300.001, 1e4, 1e300]
+    psi, xdpsi = _psi_log(lx), _x_dpsi(lx)
+    for k, v in enumerate(lx):
+        x = mpmath.exp(mpmath.mpf(float(v)))
+        want = mpmath.log(1 + x + x**2 / 2)
+        want_d = (x + x**2) / (1 + x + x**2 / 2)
+        assert abs(psi[k] - float(want)) <= 4e-16 * max(1.0, abs(float(want))) + 1e-300, (v, psi[k], want)
+        assert abs(xdpsi[k] - float(want_d)) <= 4e-16 * max(1.0, float(want_d)), (v, xdpsi[k], want_d)
+    assert _psi_log(np.array([-np.inf]))[0] == 0.0 and _x_dpsi(np.array([-np.inf]))[0] == 0.0
