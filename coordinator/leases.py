@@ -63,11 +63,15 @@ class LeaseBook:
     def n_filled(self) -> int:
         return int(self.filled.sum())
 
-    def _size(self, rate: float, workers: int) -> int:
+    def _size(self, rate: float, workers: int, pool_rate: float) -> int:
         k = self.policy.first_size if rate <= 0 else max(1, round(rate * self.policy.target_s))
-        # Leave work for the others: at most an even share of what a batch has, so that a fast
-        # worker's single lease does not serialize the batch.
+        # Leave work for the others: at most this worker's share of the batch by measured speed (one
+        # lease per batch for equal workers: a lease and a submit round trip were a sixth of a car
+        # batch's time), so that a fast worker's single lease does not serialize the batch behind a
+        # slow one. Never less than half an even share, whatever rate another worker claims.
         share = math.ceil(self.M / max(1, 2 * workers))
+        if rate > 0 and pool_rate > 0:
+            share = max(share, math.ceil(self.M * min(1.0, rate / pool_rate)))
         return int(min(k, share, self.policy.max_size))
 
     def _deadline(self, k: int, rate: float) -> float:
@@ -76,12 +80,15 @@ class LeaseBook:
         # (a hostile client pinning indices, and backups of them, for good) and a reply no worker decodes.
         return min(self.policy.max_deadline_s, max(self.policy.min_deadline_s, self.policy.deadline_factor * expected))
 
-    def grant(self, worker: str, rate: float, workers: int, now: float) -> LeaseRecord | None:
-        """A new lease for `worker`, a backup of the oldest outstanding one, or None (nothing to do)."""
+    def grant(self, worker: str, rate: float, workers: int, now: float, pool_rate: float = 0.0) -> LeaseRecord | None:
+        """A new lease for `worker`, a backup of the oldest outstanding one, or None (nothing to do).
+
+        rate: the worker's measured samples/s (0: unknown, a small first lease); workers: how many are
+        live; pool_rate: their summed rate, this one's included (0: unknown, even shares)."""
         free = ~self.filled & (self.cover == 0)
         if free.any():
             start = int(np.argmax(free))
-            k = self._size(rate, workers)
+            k = self._size(rate, workers, pool_rate)
             # A contiguous run of free indices from `start`, at most k long.
             run = free[start : start + k]
             stop = start + (int(np.argmin(run)) if not run.all() else len(run))

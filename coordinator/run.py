@@ -7,6 +7,7 @@ thread drains, so no callback ever blocks on the bus.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -72,6 +73,7 @@ class Coordinator:
         self.lock = threading.Lock()
         self.outbox: queue.SimpleQueue = queue.SimpleQueue()
         self.workers: set[str] = set()
+        self.rates: dict[str, float] = {}  # each worker's last measured samples/s (lease sizes)
         self.rejected: Counter = Counter()
         self.lease_counts: Counter = Counter()
         self.phase = "starting"  # starting | collect | update | finished
@@ -361,12 +363,23 @@ class Coordinator:
                     # Workers also subscribe to the policy, so the next one wakes them before this.
                     reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.25, reason=f"coordinator is in {phase}")
                 else:
-                    rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic())
+                    rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic(), self._pool_rate(req.worker, req.rate))
                     if rec is None:
                         reply = Wait(run=self.keys.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
                     else:
                         reply = Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop, deadline_s=rec.deadline - rec.issued)
             query.reply(self.keys.lease, reply.encode(), encoding=bus.MSGPACK)
+
+    def _pool_rate(self, worker: str, rate: float) -> float:
+        """The live workers' summed speed (under the lock), a worker not measured yet counted at the
+        mean of those that are: lease shares follow speed."""
+        if rate > 0 and math.isfinite(rate):
+            self.rates[worker] = rate
+        pool = self.workers | {worker}
+        known = [self.rates[w] for w in pool if w in self.rates]
+        if not known:
+            return 0.0
+        return sum(known) * len(pool) / len(known)
 
     def _on_submit(self, query: zenoh.Query) -> None:
         with query:
@@ -451,6 +464,7 @@ class Coordinator:
         else:
             with self.lock:
                 self.workers.discard(worker)
+                self.rates.pop(worker, None)
                 cur = getattr(self, "current", None)
                 dropped = cur.book.drop_worker(worker) if cur else []
             self.outbox.put(("worker_left", {"worker": worker}))

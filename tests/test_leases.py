@@ -71,6 +71,24 @@ def test_lease_size_follows_the_worker_rate_and_leaves_a_share_for_others():
     assert book.grant("w", 1e6, 3, 0.0).stop == 50  # an even share of 300 over 2 * 3 workers
 
 
+def test_lease_shares_follow_measured_speed_with_a_floor_against_liars():
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    # Two equal workers: one lease each covers the batch.
+    a = book.grant("a", 1e4, 2, 0.0, pool_rate=2e4)
+    b = book.grant("b", 1e4, 2, 0.0, pool_rate=2e4)
+    assert (a.start, a.stop, b.start, b.stop) == (0, 150, 150, 300)
+    # A worker twice as fast as the other takes two thirds.
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    assert book.grant("fast", 2e4, 2, 0.0, pool_rate=3e4).stop == 200
+    # A claimed huge rate takes at most the batch, and an honest worker still gets half an even share.
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    assert book.grant("honest", 1e4, 2, 0.0, pool_rate=1e300).stop == 75
+    assert book.grant("liar", 1e300, 2, 0.0, pool_rate=1e300).stop == 300
+    # The worker's own rate still caps the lease at about target_s of its work.
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    assert book.grant("slow", 40.0, 1, 0.0, pool_rate=40.0).stop == 10
+
+
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from(["grant", "accept", "expire", "drop"]), st.integers(0, 3), st.floats(0, 200)), max_size=80))
 def test_any_interleaving_fills_each_index_at_most_once_and_can_always_finish(ops):
