@@ -79,30 +79,66 @@ class SamplingPlan:
         return -0.5 * (np.sum(z * z, axis=1) + log_det + self.n * np.log(2.0 * np.pi))
 
 
+def _words(value: int) -> list[int]:
+    """A non-negative int as SeedSequence reads it: its little-endian 32-bit words, at least one."""
+    value = int(value)
+    if value < 0:
+        raise ValueError(f"seed words must be >= 0, got {value}")
+    out = [value & 0xFFFFFFFF]
+    value >>= 32
+    while value:
+        out.append(value & 0xFFFFFFFF)
+        value >>= 32
+    return out
+
+
+def _seed_sequence(prefix: list[int], index: int, stream: int) -> np.random.SeedSequence:
+    """np.random.SeedSequence([seed_root, iteration, index, stream]), given its words: the same
+    sequence (SeedSequence coerces a list of ints to exactly these words; tested), but 3x faster,
+    which matters since every sample of every batch is drawn here by a worker and again by the
+    coordinator to check it."""
+    return np.random.SeedSequence(np.array(prefix + _words(index) + _words(stream), dtype=np.uint32))
+
+
 def sample_rng(seed_root: int, iteration: int, index: int, stream: int) -> np.random.Generator:
-    """The generator of one sample, independent of every other (SeedSequence hashing)."""
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed_root, iteration, index, stream])))
+    """The generator of one sample, independent of every other (SeedSequence hashing of
+    [seed_root, iteration, index, stream])."""
+    return np.random.Generator(np.random.PCG64(_seed_sequence(_words(seed_root) + _words(iteration), index, stream)))
 
 
-def draw_gains(plan: SamplingPlan, seed_root: int, iteration: int, indices) -> np.ndarray:
-    """Gains xi: (len(indices), n) for the given sample indices of an iteration."""
+def standard_draws(seed_root: int, iteration: int, indices, n: int, antithetic: bool = False) -> np.ndarray:
+    """z: (len(indices), n) standard normals of the given sample indices: what draw_gains scales.
+    They do not depend on the policy, so a worker can draw them before the policy is out."""
     indices = np.asarray(indices, dtype=np.int64).reshape(-1)
     if np.any(indices < 0):
         raise ValueError(f"sample indices must be >= 0, got min {indices.min()}")
-    z = np.empty((indices.size, plan.n))
+    prefix = _words(seed_root) + _words(iteration)
+    z = np.empty((indices.size, int(n)))
     for row, j in enumerate(indices):
-        k, sign = (int(j) // 2, 1.0 - 2.0 * (int(j) % 2)) if plan.antithetic else (int(j), 1.0)
-        z[row] = sign * sample_rng(seed_root, iteration, k, _GAINS_STREAM).standard_normal(plan.n)
+        k, sign = (int(j) // 2, 1.0 - 2.0 * (int(j) % 2)) if antithetic else (int(j), 1.0)
+        rng = np.random.Generator(np.random.PCG64(_seed_sequence(prefix, k, _GAINS_STREAM)))
+        z[row] = sign * rng.standard_normal(int(n))
+    return z
+
+
+def gains_from_draws(plan: SamplingPlan, z: np.ndarray) -> np.ndarray:
+    """xi = mu + F z for standard draws z (B, n)."""
     if plan.is_diagonal:
         return plan.mu + z * plan.factor
     # Row by row so the result does not depend on how a BLAS blocks a batch.
     return plan.mu + np.einsum("ij,bj->bi", plan.factor, z)
 
 
+def draw_gains(plan: SamplingPlan, seed_root: int, iteration: int, indices) -> np.ndarray:
+    """Gains xi: (len(indices), n) for the given sample indices of an iteration."""
+    return gains_from_draws(plan, standard_draws(seed_root, iteration, indices, plan.n, plan.antithetic))
+
+
 def context_seeds(seed_root: int, iteration: int, indices) -> np.ndarray:
     """Context seeds: (len(indices),) uint64, one per sample index (start state, obstacles, noise)."""
     indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+    prefix = _words(seed_root) + _words(iteration)
     return np.array(
-        [np.random.SeedSequence([seed_root, iteration, int(j), _CONTEXT_STREAM]).generate_state(1, np.uint64)[0] for j in indices],
+        [_seed_sequence(prefix, int(j), _CONTEXT_STREAM).generate_state(1, np.uint64)[0] for j in indices],
         dtype=np.uint64,
     )
