@@ -41,6 +41,7 @@ def local_worker_config(config: RunConfig, conf) -> WorkerConfig:
     return WorkerConfig(
         connect=tuple(targets), run=config.run_id, worker_id=f"local-{config.run_id}",
         zenoh_config=config.worker_zenoh_config, exit_when_done=True, link_lease_ms=config.link_lease_ms,
+        warm_up=config.task,
     )
 
 
@@ -56,23 +57,30 @@ def start(
     cfg = config.resolved()
     conf = session_config(cfg)
     wcfg = local_worker_config(cfg, conf) if cfg.local_workers > 0 else None  # refuse before writing anything
-    coordinator = Coordinator(cfg, resume=resume, on_progress=on_progress)
+    # Local workers start first: their interpreters, imports and kernels load while the coordinator
+    # builds its task and opens the router (they retry until it listens).
+    workers = start_processes(wcfg, cfg.local_workers, logging.WARNING) if wcfg is not None else []
+    try:
+        coordinator = Coordinator(cfg, resume=resume, on_progress=on_progress)
+    except BaseException:
+        _stop_workers(workers, finished=False)
+        raise
     if attach is not None:
         attach(coordinator)
-    workers = []
     with bus.open_session(conf) as session:
         try:
-            if wcfg is not None:
-                workers = start_processes(wcfg, cfg.local_workers, logging.WARNING)
             result = coordinator.run(session, stop)
         finally:
-            # Local workers see "finished" and leave; give them a moment to undeclare, then insist.
-            finished = coordinator.phase == "finished"
-            for w in workers:
-                w.join(timeout=10 if finished else 0.1)
-            for w in workers:
-                if w.is_alive():
-                    w.terminate()
-                    w.join(timeout=5)
+            _stop_workers(workers, finished=coordinator.phase == "finished")
     result["run_dir"] = cfg.run_dir
     return result
+
+
+def _stop_workers(workers, finished: bool) -> None:
+    """Local workers see "finished" and leave; give them a moment to undeclare, then insist."""
+    for w in workers:
+        w.join(timeout=10 if finished else 0.1)
+    for w in workers:
+        if w.is_alive():
+            w.terminate()
+            w.join(timeout=5)

@@ -3,6 +3,11 @@
 Pure state, no bus: the coordinator calls it under its lock. Invariants: a sample index is filled
 at most once (the first valid result wins); an index is re-leased only when no live lease covers
 it; at the tail, idle workers get one backup copy of the oldest outstanding lease.
+
+Affinity: a book may be given each worker's first range of the previous iteration; a worker is then
+offered that same range again when it is free and still about its size, and others take it only
+once nothing else is free. The range is a worker's guess for the next iteration: it prepares the
+seed-only work of it (contexts, draws) while the coordinator updates the policy.
 """
 from __future__ import annotations
 
@@ -10,6 +15,16 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+
+def _first_run(mask: np.ndarray, k: int) -> tuple[int, int]:
+    """[start, stop) of at most k indices where mask holds: the lowest run at least k long, else the
+    longest run (so that scattered reservations do not cut every lease short)."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(np.int8), 0]))
+    starts, stops = edges[0::2], edges[1::2]
+    long_enough = np.flatnonzero(stops - starts >= k)
+    i = int(long_enough[0]) if long_enough.size else int(np.argmax(stops - starts))
+    return int(starts[i]), int(min(stops[i], starts[i] + k))
 
 
 @dataclass
@@ -44,6 +59,10 @@ class LeaseBook:
     M: int
     n: int
     policy: LeasePolicy = field(default_factory=LeasePolicy)
+    affinity: dict[str, tuple[int, int]] = field(default_factory=dict)  # worker -> [start, stop) it expects
+
+    # An affine range is offered while its size is within this factor of the lease the worker would get.
+    AFFINITY_SLACK = 1.25
 
     def __post_init__(self) -> None:
         self.xi = np.zeros((self.M, self.n))
@@ -53,7 +72,13 @@ class LeaseBook:
         self.cover = np.zeros(self.M, dtype=np.int64)  # live leases covering each index
         self.leases: dict[int, LeaseRecord] = {}
         self.next_id = 1
-        self.counts = {"issued": 0, "backup": 0, "expired": 0, "accepted": 0, "duplicates": 0}
+        self.counts = {"issued": 0, "backup": 0, "expired": 0, "accepted": 0, "duplicates": 0, "affine": 0}
+        self.affinity = {w: (int(a), int(b)) for w, (a, b) in self.affinity.items() if 0 <= a < b <= self.M}
+        # owner[j]: which worker's affine range holds index j (-1: none), so others leave it for last.
+        self._ids = {w: i for i, w in enumerate(self.affinity)}
+        self._owner = np.full(self.M, -1, dtype=np.int64)
+        for w, (a, b) in self.affinity.items():
+            self._owner[a:b] = self._ids[w]
 
     @property
     def complete(self) -> bool:
@@ -87,11 +112,16 @@ class LeaseBook:
         live; pool_rate: their summed rate, this one's included (0: unknown, even shares)."""
         free = ~self.filled & (self.cover == 0)
         if free.any():
-            start = int(np.argmax(free))
             k = self._size(rate, workers, pool_rate)
-            # A contiguous run of free indices from `start`, at most k long.
-            run = free[start : start + k]
-            stop = start + (int(np.argmin(run)) if not run.all() else len(run))
+            pref = self.affinity.get(worker)
+            if pref is not None and free[pref[0] : pref[1]].all() and k / self.AFFINITY_SLACK <= pref[1] - pref[0] <= k * self.AFFINITY_SLACK:
+                self.counts["affine"] += 1
+                return self._issue(worker, pref[0], pref[1], rate, now)
+            if pref is not None:  # not taken now: this worker's range is nobody's any more
+                self._owner[self._owner == self._ids[worker]] = -1
+            # Other workers' affine ranges are left for when nothing else is free.
+            open_ = free & (self._owner < 0)
+            start, stop = _first_run(open_ if open_.any() else free, k)
             return self._issue(worker, start, stop, rate, now)
         # Backups only of stragglers: a copy of a lease that is on time just burns a core that the next
         # batch could use (measured: most early backups lost the race and were thrown away).
@@ -154,6 +184,14 @@ class LeaseBook:
         for rec in out:
             self._close(rec)
             self.counts["expired"] += 1
+        return out
+
+    def first_ranges(self) -> dict[str, tuple[int, int]]:
+        """Each worker's first (non-backup) lease of this book: the next book's affinity."""
+        out: dict[str, tuple[int, int]] = {}
+        for rec in sorted(self.leases.values(), key=lambda r: r.lease):
+            if rec.backup_of is None and rec.worker not in out:
+                out[rec.worker] = (rec.start, rec.stop)
         return out
 
     def outstanding(self) -> int:

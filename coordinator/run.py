@@ -154,6 +154,10 @@ class Coordinator:
             session.declare_queryable(k.status, self._on_status_query, complete=True),
             session.liveliness().declare_subscriber(k.alive_workers, self._on_liveliness, history=True),
         ]
+        # One BLAS thread for the whole run: L-BFGS-B's small products gain nothing from threads, an
+        # OpenBLAS thread spinning beside the local workers made updates 5-8x slower on 2 cores, and
+        # setting the limit per update cost 0.5-4 ms each time (threadpoolctl scans the libraries).
+        blas = threadpool_limits(limits=1)
         try:
             self._event("run_started", config=self.config.to_dict(), resumed_at=self.iteration)
             self.publish(self.iteration, self.alg.plan(self.alg_state))
@@ -177,6 +181,7 @@ class Coordinator:
                 self.iteration += 1
                 self._checkpoint()
         finally:
+            blas.restore_original_limits()
             if self.finished_reason:
                 self._linger(stop)
             for h in reversed(handles):
@@ -215,7 +220,11 @@ class Coordinator:
             b=float(self.task.cost_bound),
         )
         with self.lock:
-            self.current = IterationState(it, plan, policy, LeaseBook(self.config.M, self.task.n, self.config.lease), time.monotonic())
+            prev = getattr(self, "current", None)
+            # Workers are offered their previous range again: they prepared its seed-only work.
+            affinity = prev.book.first_ranges() if prev is not None else {}
+            book = LeaseBook(self.config.M, self.task.n, self.config.lease, affinity)
+            self.current = IterationState(it, plan, policy, book, time.monotonic())
             self.phase = "collect"
         self.pub_policy.put(policy.encode())
 
@@ -250,16 +259,12 @@ class Coordinator:
     def tell_ahead(self):
         if self.iteration + 1 >= self.config.max_iterations:
             return None
-        # One BLAS thread: L-BFGS-B's small products gain nothing from threads, and an OpenBLAS
-        # thread spinning beside the local workers made updates 5-8x slower on 2 cores.
-        with threadpool_limits(limits=1):
-            return self.alg.tell(self.alg_state, self.replay)
+        return self.alg.tell(self.alg_state, self.replay)
 
     # report: the bound of the policy that drew the batch is certified and published
     def report(self, cur: IterationState) -> dict:
         batch = self.replay.newest
-        with threadpool_limits(limits=1):  # see tell_ahead()
-            cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta)
+        cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta)
         wall = cur.wall
         policy = self.alg.policy(self.alg_state)
         record = {

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from props.sampling import SamplingPlan, context_seeds, draw_gains
+from props.sampling import SamplingPlan, context_seeds, gains_from_draws, standard_draws
 from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, bus, decode, keys
 
 from .tasks import Task, TaskSpecError, make_task
@@ -38,6 +38,8 @@ class WorkerConfig:
     exit_when_done: bool = False  # exit when the run finishes (local workers) instead of waiting for the next
     request_timeout_s: float = 5.0
     link_lease_ms: int = 3000
+    prepare_ahead: bool = True  # told to wait, prepare the seed-only work of the lease expected next
+    warm_up: str = ""  # a task name: load its kernels and measure a rate before the first lease (local workers)
 
 
 def default_worker_id() -> str:
@@ -60,6 +62,19 @@ class _Cache:
     rate: float = 0.0  # samples/s measured on the last lease
 
 
+@dataclass
+class _Prepared:
+    """The seed-only work of a lease expected next: `key` says for what (run, task spec, seed root,
+    gain count, antithetic, iteration, start, stop); standard draws, context seeds, the task's
+    prepared part, and the seconds that took (counted in the measured rate)."""
+
+    key: tuple
+    z: np.ndarray
+    seeds: np.ndarray
+    prepared: object
+    seconds: float
+
+
 class Worker:
     def __init__(self, config: WorkerConfig, stop: threading.Event | None = None) -> None:
         self.config = config
@@ -68,7 +83,9 @@ class Worker:
         self.cache = _Cache()
         self._pushed: Policy | None = None  # newest policy received by subscription
         self._wake = threading.Event()
-        self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0}
+        self._first_lease: tuple | None = None  # (run, it, start, stop) of this iteration's first lease
+        self._prepared: _Prepared | None = None
+        self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0, "prepared_used": 0}
 
     # ---- bus -------------------------------------------------------------------------------------
     def _session(self):
@@ -93,8 +110,25 @@ class Worker:
         """A query; None when nobody answered (coordinator away). Decoding errors raise."""
         return bus.request(session, key, payload, self.config.request_timeout_s)
 
+    def _warm_up(self, name: str, batch: int = 16) -> None:
+        """Load the expected task's compiled kernels now, while the coordinator starts, and time a
+        small batch, so that the first lease request carries a measured rate (a full-size lease at
+        once instead of a 4-sample probe). A task of another spec is simply built again later."""
+        from .tasks import default_task
+
+        task = default_task(name)
+        mu, _ = task.default_policy()
+        gains, seeds = np.tile(mu, (batch, 1)), np.arange(batch, dtype=np.uint64)
+        task.simulate(gains[:1], seeds[:1])
+        t = time.perf_counter()
+        task.simulate(gains, seeds)
+        self.cache.task, self.cache.spec_json = task, json.dumps(task.spec, sort_keys=True)
+        self.cache.rate = batch / max(time.perf_counter() - t, 1e-6)
+
     def run(self) -> int:
         """Serve until stopped (or the run finishes, with exit_when_done). Returns an exit code."""
+        if self.config.warm_up:
+            self._warm_up(self.config.warm_up)
         with self._session() as session:
             run = self.config.run
             while not run and not self.stop.is_set():
@@ -160,6 +194,8 @@ class Worker:
             if isinstance(msg, Wait):
                 if msg.finished and self.config.exit_when_done:
                     return 0
+                if not msg.finished and self.config.prepare_ahead:
+                    self._prepare_next(msg.it)
                 self._wake.wait(msg.retry_s)
                 self._wake.clear()
                 continue
@@ -192,15 +228,52 @@ class Worker:
         self.cache.plan = SamplingPlan(policy.mu, policy.factor, policy.antithetic)
         return True
 
+    def _prepare_next(self, it: int) -> None:
+        """Told to wait in iteration `it` (its batch is leased out, or the policy is being updated):
+        do now the seed-only work of the lease expected in iteration it + 1. The coordinator offers a
+        worker the range of its first lease of the previous iteration when that range is free
+        (coordinator/leases.py), so that is the guess; a wrong guess costs only this idle time."""
+        first, policy, plan, task = self._first_lease, self.cache.policy, self.cache.plan, self.cache.task
+        if first is None or policy is None or task is None or first[:2] != (policy.run, it):
+            return
+        start, stop = first[2], first[3]
+        key = self._prepared_key(policy, plan, it + 1, start, stop)
+        if self._prepared is not None and self._prepared.key == key:
+            return
+        t = time.perf_counter()
+        idx = np.arange(start, stop)
+        seeds = context_seeds(policy.seed, it + 1, idx)
+        z = standard_draws(policy.seed, it + 1, idx, plan.n, plan.antithetic)
+        self._prepared = _Prepared(key, z, seeds, task.prepare(seeds), time.perf_counter() - t)
+
+    def _prepared_key(self, policy: Policy, plan: SamplingPlan, it: int, start: int, stop: int) -> tuple:
+        return (policy.run, policy.job, self.cache.spec_json, policy.seed, plan.n, plan.antithetic, it, start, stop)
+
+    def _take_prepared(self, lease: Lease, policy: Policy, plan: SamplingPlan) -> _Prepared | None:
+        """The prepared work if it is exactly this lease's (same run, task, seeds and indices), else None."""
+        p, self._prepared = self._prepared, None
+        if p is None or p.key != self._prepared_key(policy, plan, lease.it, lease.start, lease.stop):
+            return None
+        return p
+
     def _work(self, session, k: RunKeys, lease: Lease) -> None:
         if not self._policy_for(session, k, lease.it):
             return
         policy, plan, task = self.cache.policy, self.cache.plan, self.cache.task
+        if self._first_lease is None or self._first_lease[:2] != (lease.run, lease.it):
+            self._first_lease = (lease.run, lease.it, lease.start, lease.stop)
         idx = np.arange(lease.start, lease.stop)
         t = time.perf_counter()
-        xi = draw_gains(plan, policy.seed, lease.it, idx)
-        result = task.simulate(xi, context_seeds(policy.seed, lease.it, idx))
-        sim_s = time.perf_counter() - t
+        ready = self._take_prepared(lease, policy, plan)
+        if ready is not None:
+            xi = gains_from_draws(plan, ready.z)
+            result = task.simulate(xi, ready.seeds, prepared=ready.prepared)
+            self.stats["prepared_used"] += 1
+        else:
+            xi = gains_from_draws(plan, standard_draws(policy.seed, lease.it, idx, plan.n, plan.antithetic))
+            result = task.simulate(xi, context_seeds(policy.seed, lease.it, idx))
+        # The rate counts the preparation too: leases are sized and timed by the whole work they take.
+        sim_s = time.perf_counter() - t + (ready.seconds if ready is not None else 0.0)
         self.cache.rate = len(idx) / max(sim_s, 1e-6)
         self.stats["leases"] += 1
         sub = Submit(

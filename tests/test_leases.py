@@ -89,6 +89,41 @@ def test_lease_shares_follow_measured_speed_with_a_floor_against_liars():
     assert book.grant("slow", 40.0, 1, 0.0, pool_rate=40.0).stop == 10
 
 
+def test_affinity_offers_each_worker_its_previous_range_and_others_leave_it_for_last():
+    prev = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    a = prev.grant("a", 1e4, 2, 0.0, pool_rate=2e4)
+    b = prev.grant("b", 1e4, 2, 0.0, pool_rate=2e4)
+    prev.grant("c", 1e4, 3, 10.0)  # nothing free: a backup of a straggler, never an affine range
+    assert prev.first_ranges() == {"a": (a.start, a.stop), "b": (b.start, b.stop)}
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity=prev.first_ranges())
+    # b asks first but gets its own range, then a gets its own: each prepared exactly that.
+    assert (lambda r: (r.start, r.stop))(book.grant("b", 1e4, 2, 0.0, pool_rate=2e4)) == (150, 300)
+    assert (lambda r: (r.start, r.stop))(book.grant("a", 1e4, 2, 0.0, pool_rate=2e4)) == (0, 150)
+    assert book.counts["affine"] == 2
+    # A newcomer takes what no one expects before anyone's range.
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (0, 100)})
+    r = book.grant("new", 1e4, 2, 0.0, pool_rate=2e4)
+    assert (r.start, r.stop) == (100, 250)
+    r = book.grant("new", 1e4, 2, 0.0, pool_rate=2e4)
+    assert (r.start, r.stop) == (250, 300)
+    r = book.grant("new", 1e4, 2, 0.0, pool_rate=2e4)  # only a's range is left: taken, a is not waited for
+    assert (r.start, r.stop) == (0, 100)
+    assert book.grant("a", 1e4, 2, 0.0, pool_rate=2e4) is None and book.counts["affine"] == 0
+
+
+def test_affinity_is_not_offered_when_taken_or_far_from_the_lease_size():
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (0, 150), "b": (150, 300)})
+    book.grant("c", 1e4, 3, 0.0, pool_rate=3e4)  # c takes [0, 100): nothing else was unexpected
+    r = book.grant("a", 1e4, 3, 0.0, pool_rate=3e4)
+    assert r.start == 100 and book.counts["affine"] == 0  # a's range is no longer whole
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (0, 150)})
+    r = book.grant("a", 40.0, 1, 0.0, pool_rate=40.0)  # a's rate now gives 10-sample leases
+    assert (r.start, r.stop) == (0, 10) and book.counts["affine"] == 0
+    # Out-of-range affinity (another M) is ignored.
+    book = LeaseBook(M=100, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (50, 150)})
+    assert book.grant("a", 1e4, 1, 0.0, pool_rate=1e4).start == 0
+
+
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from(["grant", "accept", "expire", "drop"]), st.integers(0, 3), st.floats(0, 200)), max_size=80))
 def test_any_interleaving_fills_each_index_at_most_once_and_can_always_finish(ops):

@@ -171,3 +171,35 @@ def test_a_worker_started_before_its_coordinator_waits_for_it(tmp_path, endpoint
     final = run.join(120)
     stop_all(procs)
     assert final["stopped_by"]["max_iterations"] and procs[0].exitcode == 0
+
+
+def test_workers_prepare_their_next_lease_and_the_run_is_unchanged(tmp_path, endpoint, run_in_thread):
+    """Told to wait, a worker prepares the seed-only work of the range it expects next; the
+    coordinator's affinity gives it that range, and the result is the same as without preparing."""
+    import threading
+
+    from rollout_worker.worker import Worker
+    from tests.conftest import free_port
+
+    outcome = {}
+    for ahead in (True, False):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        cfg = quadratic(tmp_path / str(ahead), ep, task="car", M=120, L=3, max_iterations=8,
+                        lease=LeasePolicy(target_s=0.25, first_size=4, max_size=1024, min_deadline_s=3.0))
+        run = run_in_thread(cfg)
+        # One worker, in this process so that its counters can be read: its lease is the whole batch.
+        ws = [Worker(WorkerConfig(connect=(ep,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000, prepare_ahead=ahead))]
+        threads = [threading.Thread(target=w.run, daemon=True) for w in ws]
+        for t in threads:
+            t.start()
+        run.join(180)
+        for w, t in zip(ws, threads):
+            t.join(30)
+            w.stop.set()
+        outcome[ahead] = (policies(run.records), [r["cost"]["mean"] for r in run.records], sum(w.stats["prepared_used"] for w in ws),
+                          run.records[-1]["leases"]["affine"])
+    assert outcome[True][:2] == outcome[False][:2]
+    # Prepared leases were used, and only when asked for. (A worker prepares only when it is told to
+    # wait; on a loaded machine the next policy may beat its lease request, so not every time.)
+    assert outcome[True][2] >= 1 and outcome[False][2] == 0
+    assert outcome[True][3] >= 3  # the coordinator gave the worker its range again

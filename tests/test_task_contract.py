@@ -87,3 +87,14 @@ def test_wrong_specs_are_refused(task):
         make_task({**spec, "extra": 1})
     with pytest.raises(TaskSpecError, match="mapping"):
         make_task([spec])
+
+
+def test_prepared_simulation_equals_the_plain_one_bit_for_bit(task):
+    """A worker prepares a lease's seed-only work (contexts, noise) before the policy is out; the
+    result must be exactly that of simulate() from the seeds alone."""
+    gains, seeds = sample(task)
+    plain = task.simulate(gains, seeds)
+    prepared = task.simulate(gains, seeds, prepared=task.prepare(seeds))
+    assert np.array_equal(plain.costs, prepared.costs) and np.array_equal(plain.collided, prepared.collided)
+    if task.name != "quadratic":  # the quadratic has nothing to prepare
+        assert task.prepare(seeds) is not None

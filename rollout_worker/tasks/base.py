@@ -124,8 +124,14 @@ class Task(ABC):
         """The initial policy (mu_0, sigma_0), each (n,)."""
 
     @abstractmethod
-    def simulate(self, gains: np.ndarray, seeds: np.ndarray, *, trajectories: bool = False) -> SimResult:
-        """gains: (B, n) float64, seeds: (B,) uint64 -> SimResult. Row b depends on (gains[b], seeds[b]) only."""
+    def simulate(self, gains: np.ndarray, seeds: np.ndarray, *, trajectories: bool = False, prepared: Any = None) -> SimResult:
+        """gains: (B, n) float64, seeds: (B,) uint64 -> SimResult. Row b depends on (gains[b], seeds[b]) only.
+        prepared: what prepare(seeds) returned for these very seeds (the same result, sooner)."""
+
+    def prepare(self, seeds: np.ndarray) -> Any:
+        """The part of simulate() that depends on the seeds alone (contexts, noise), computed ahead:
+        a worker prepares its next lease while the coordinator updates the policy. Default: nothing."""
+        return None
 
     def check_inputs(self, gains: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         gains = np.asarray(gains, dtype=np.float64)

@@ -215,10 +215,18 @@ class CarTask(Task):
         return c
 
     # -- simulation ----------------------------------------------------------------------------
-    def simulate(self, gains, seeds, *, trajectories: bool = False, contexts: ContextBatch | None = None) -> SimResult:
+    def prepare(self, seeds) -> ContextBatch:
+        """The seeded contexts: all of a rollout that does not depend on the gains but its noise keys."""
+        return self.contexts(np.asarray(seeds, dtype=np.uint64))
+
+    def simulate(self, gains, seeds, *, trajectories: bool = False, contexts: ContextBatch | None = None,
+                 prepared: ContextBatch | None = None) -> SimResult:
         """gains (B, 4) as sampled, seeds (B,) uint64 -> SimResult. The seed gives the context and the
-        noise; `contexts` (tests, hand-built scenes) replaces the seeded contexts, the seed still the noise."""
+        noise; `contexts` (tests, hand-built scenes) replaces the seeded contexts, the seed still the
+        noise; `prepared` is prepare(seeds), the seeded contexts computed ahead."""
         gains, seeds = self.check_inputs(gains, seeds)
+        if contexts is None:
+            contexts = prepared
         ctxs = self.contexts(seeds) if contexts is None else contexts
         if len(ctxs) != len(seeds):
             raise ValueError(f"car: {len(seeds)} seeds but {len(ctxs)} contexts")

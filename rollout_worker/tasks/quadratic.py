@@ -49,7 +49,7 @@ class QuadraticTask(Task):
         n = self.params.n
         return np.zeros(n), np.ones(n)
 
-    def simulate(self, gains, seeds, *, trajectories=False):
+    def simulate(self, gains, seeds, *, trajectories=False, prepared=None):
         gains, seeds = self.check_inputs(gains, seeds)
         p = self.params
         noise = np.array([np.random.default_rng(int(s)).standard_normal() for s in seeds])

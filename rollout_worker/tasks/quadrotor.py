@@ -330,13 +330,28 @@ class QuadrotorTask(Task):
         """The context of one seed: exactly row 0 of contexts([seed])."""
         return self.contexts([seed])[0]
 
-    def simulate(self, gains, seeds, *, trajectories: bool = False, contexts: ContextBatch | None = None) -> SimResult:
-        """gains: (B, 9), seeds: (B,) uint64 -> SimResult; `contexts` overrides the seeded ones (figures)."""
+    def prepare(self, seeds) -> tuple[ContextBatch, np.ndarray]:
+        """(the seeded contexts, the (B, T, 3) external force): all of a rollout but the gains."""
+        seeds = np.asarray(seeds, dtype=np.uint64)
+        return self.contexts(seeds), self._noise(seeds)
+
+    def _noise(self, seeds) -> np.ndarray:
+        return np.stack([force_noise(self.params, int(s)) for s in seeds]) if len(seeds) else np.zeros((0, self.n_steps, 3))
+
+    def simulate(self, gains, seeds, *, trajectories: bool = False, contexts: ContextBatch | None = None,
+                 prepared: tuple[ContextBatch, np.ndarray] | None = None) -> SimResult:
+        """gains: (B, 9), seeds: (B,) uint64 -> SimResult; `contexts` overrides the seeded ones (figures);
+        `prepared` is prepare(seeds), computed ahead."""
         gains, seeds = self.check_inputs(gains, seeds)
-        ctxs = self.contexts(seeds) if contexts is None else contexts
-        if len(ctxs) != len(seeds):
-            raise ValueError(f"quadrotor: {len(seeds)} seeds but {len(ctxs)} contexts")
-        noise = np.stack([force_noise(self.params, int(s)) for s in seeds]) if len(seeds) else np.zeros((0, self.n_steps, 3))
+        if prepared is not None:
+            ctxs, noise = prepared
+            if contexts is not None:
+                ctxs = contexts
+        else:
+            ctxs = self.contexts(seeds) if contexts is None else contexts
+            noise = self._noise(seeds)
+        if len(ctxs) != len(seeds) or noise.shape[0] != len(seeds):
+            raise ValueError(f"quadrotor: {len(seeds)} seeds but {len(ctxs)} contexts and {noise.shape[0]} noise rows")
         return self.rollout(gains, ctxs.start, ctxs.obstacles, noise, trajectories=trajectories)
 
     def step(self, X, gains, force, obstacles=None):
