@@ -74,6 +74,7 @@ class Coordinator:
         self.outbox: queue.SimpleQueue = queue.SimpleQueue()
         self.workers: set[str] = set()
         self.rates: dict[str, float] = {}  # each worker's last measured samples/s (lease sizes)
+        self.alpha_hints: tuple = (None, None)  # the last certified (cost, collision) alphas
         self.rejected: Counter = Counter()
         self.lease_counts: Counter = Counter()
         self.phase = "starting"  # starting | collect | update | finished
@@ -119,6 +120,7 @@ class Coordinator:
         self.rejected = Counter(state["rejected"])
         self.lease_counts = Counter(state["lease_counts"])
         self.history_predicted = state["predicted"]
+        self.alpha_hints = tuple(state.get("alpha_hints", (None, None)))
         self.elapsed_before = state["elapsed"]
         ckpt.truncate_progress(self.run_dir / ckpt.PROGRESS, self.iteration)
 
@@ -133,6 +135,7 @@ class Coordinator:
                 "rejected": dict(self.rejected),
                 "lease_counts": dict(self.lease_counts),
                 "predicted": self.history_predicted,
+                "alpha_hints": self.alpha_hints,
                 "elapsed": self.elapsed_before + time.monotonic() - self.t0,
             },
         )
@@ -264,7 +267,11 @@ class Coordinator:
     # report: the bound of the policy that drew the batch is certified and published
     def report(self, cur: IterationState) -> dict:
         batch = self.replay.newest
-        cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta)
+        # The searches for alpha start from the last iteration's (checkpointed, so a resumed run
+        # certifies exactly as an uninterrupted one).
+        cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta,
+                                              alpha_hints=self.alpha_hints)
+        self.alpha_hints = (cost_bound.alpha, collision_bound.alpha)
         wall = cur.wall
         policy = self.alg.policy(self.alg_state)
         record = {
@@ -424,12 +431,18 @@ class Coordinator:
                 return
             with self.lock:
                 if self.current is not cur:  # the batch moved on while we checked
-                    accepted, dup = 0, sub.stop - sub.start
+                    accepted, dup, complete = 0, sub.stop - sub.start, False
                 else:
                     accepted, dup = cur.book.accept(rec, sub.start, expected, sub.costs, sub.collided)
-                    if cur.book.complete:
-                        cur.done.set()
-            query.reply(self.keys.submit, Ack(run=self.keys.run, it=sub.it, lease=sub.lease, accepted=accepted, duplicates=dup).encode(), encoding=bus.MSGPACK)
+                    complete = cur.book.complete
+            # The batch is announced complete after the reply: the main thread wakes into the update
+            # and holds the GIL for milliseconds; an ack sent after that reached its worker up to
+            # 7 ms late (measured), and that worker then prepared its next lease late.
+            try:
+                query.reply(self.keys.submit, Ack(run=self.keys.run, it=sub.it, lease=sub.lease, accepted=accepted, duplicates=dup).encode(), encoding=bus.MSGPACK)
+            finally:
+                if complete:
+                    cur.done.set()
 
     def _on_policy_query(self, query: zenoh.Query) -> None:
         with query:

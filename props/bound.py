@@ -51,6 +51,7 @@ _LOG2PI = float(np.log(2.0 * np.pi))
 # a large finite value with a descent direction, never inf; the reported bound never uses it.
 _LOG_EXTEND = 60.0
 _ALPHA_GRID = 24
+_HINT_HALF_WIDTH = 1.0  # the bracket around a hinted log alpha
 
 
 @dataclass(frozen=True)
@@ -307,8 +308,13 @@ def seed_alpha(log_s: float, delta: float) -> float:
     return float(np.exp(0.5 * (np.log(2.0 * np.log(1.0 / delta)) - log_s)))
 
 
-def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: float) -> tuple[float, float]:
-    """(log alpha*, J+ at it) for fixed nu: grid on the bracket [a0, 2 N J+(a0) / S], then Brent."""
+def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: float,
+                   hint: float | None = None) -> tuple[float, float]:
+    """(log alpha*, J+ at it) for fixed nu: grid on the bracket [a0, 2 N J+(a0) / S], then Brent.
+
+    hint: a log alpha believed near the optimum (the optimizer's own, or the last iteration's). Then
+    Brent runs on [hint - 1, hint + 1] first, and the grid only when the minimum found there sits on
+    that bracket's edge: 10-15 evaluations instead of about 45 when the hint is good."""
     c = float(np.log(1.0 / delta))
     lo = float(np.log(seed_alpha(log_s, delta)))
     j0 = float(data.value(log_l, log_s, lo, c))
@@ -317,20 +323,30 @@ def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: floa
     hi = float(np.log(2.0 * data.N) + np.log(j0) - log_s) if np.isfinite(j0) else lo
     if not hi > lo + 1e-9:
         return lo, j0
+    value = lambda la: float(data.value(log_l, log_s, la, c))  # noqa: E731
+    if hint is not None and np.isfinite(hint):
+        a, b = max(lo, hint - _HINT_HALF_WIDTH), min(hi, hint + _HINT_HALF_WIDTH)
+        if b > a + 1e-9:
+            res = minimize_scalar(value, bounds=(a, b), method="bounded", options={"xatol": 1e-7})
+            edge = 1e-4 * (b - a)
+            interior = (res.x > a + edge or a <= lo) and (res.x < b - edge or b >= hi)
+            if interior and np.isfinite(res.fun):
+                at_hint = value(hint) if lo <= hint <= hi else np.inf
+                return (float(res.x), float(res.fun)) if res.fun <= at_hint else (float(hint), float(at_hint))
     grid = np.linspace(lo, hi, _ALPHA_GRID)
     values = data.value(log_l, log_s, grid, c)
     k = int(np.argmin(values))
     a, b = grid[max(k - 1, 0)], grid[min(k + 1, _ALPHA_GRID - 1)]
-    res = minimize_scalar(lambda la: float(data.value(log_l, log_s, la, c)), bounds=(a, b), method="bounded",
-                          options={"xatol": 1e-7})
+    res = minimize_scalar(value, bounds=(a, b), method="bounded", options={"xatol": 1e-7})
     if res.fun <= values[k]:
         return float(res.x), float(res.fun)
     return float(grid[k]), float(values[k])
 
 
 def pac_bound(policy: GaussianPolicy | SamplingPlan, replay: Replay | BoundData, delta: float,
-              kind: str = "cost", alpha: float | None = None) -> BoundResult:
-    """J+(nu, alpha) of eq. (5) on the replay: at the given alpha, or minimised over alpha (None).
+              kind: str = "cost", alpha: float | None = None, alpha_hint: float | None = None) -> BoundResult:
+    """J+(nu, alpha) of eq. (5) on the replay: at the given alpha, or minimised over alpha (None),
+    the search starting near alpha_hint when given (best_log_alpha).
 
     policy: nu (diagonal GaussianPolicy or SamplingPlan, or a full-covariance SamplingPlan).
     kind: "cost" (J = costs, b = batch.b) or "collision" (J = 1{collided}, b = 1).
@@ -342,7 +358,8 @@ def pac_bound(policy: GaussianPolicy | SamplingPlan, replay: Replay | BoundData,
         return undefined
     delta = float(delta)
     if alpha is None:
-        la, value = best_log_alpha(data, log_l, log_s, delta)
+        hint = float(np.log(alpha_hint)) if alpha_hint is not None and alpha_hint > 0 else None
+        la, value = best_log_alpha(data, log_l, log_s, delta, hint)
     else:
         alpha = float(alpha)
         if not (np.isfinite(alpha) and alpha > 0):
@@ -363,15 +380,17 @@ def collision_bound(policy, replay: Replay, delta: float, alpha: float | None = 
 
 
 def certify(policy: GaussianPolicy | SamplingPlan, replay: Replay, delta: float,
-            joint: bool = True) -> tuple[BoundResult, BoundResult]:
+            joint: bool = True, alpha_hints: tuple[float | None, float | None] = (None, None)) -> tuple[BoundResult, BoundResult]:
     """(cost bound, collision bound) of nu on the replay, each minimised over its own alpha.
 
     joint=True (the default, what progress publishes): both claims hold together with probability
     >= 1 - delta, so each bound is computed at delta / 2 (union bound). joint=False: each at delta.
+    alpha_hints: (cost, collision) alphas to start the searches from (the last iteration's).
     """
     delta = _check_delta(delta)
     d = delta / 2.0 if joint else delta
-    return pac_bound(policy, replay, d, "cost"), pac_bound(policy, replay, d, "collision")
+    return (pac_bound(policy, replay, d, "cost", alpha_hint=alpha_hints[0]),
+            pac_bound(policy, replay, d, "collision", alpha_hint=alpha_hints[1]))
 
 
 def bound_grad(policy: GaussianPolicy, replay: Replay, alpha: float, delta: float, kind: str = "cost"):

@@ -86,6 +86,19 @@ def test_best_alpha_is_the_minimum_over_a_dense_grid():
     assert best.value == pytest.approx(_bound_by_loop(mu, sigma, best.alpha, GOLDEN, delta), rel=1e-12)
 
 
+@pytest.mark.parametrize("hint", [None, 0.5, 1.0, 2.0, 1e-3, 1e3])
+def test_a_hinted_alpha_search_finds_the_same_minimum_and_a_bad_hint_falls_back_to_the_grid(hint):
+    replay = _golden_replay()
+    mu, sigma, delta = [0.1, 0.05], [0.9, 1.0], 0.05
+    grid = np.exp(np.linspace(math.log(1e-4), math.log(10.0), 4001))
+    best_on_grid = min(_bound_by_loop(mu, sigma, a, GOLDEN, delta) for a in grid)
+    nu = GaussianPolicy(np.array(mu), np.array(sigma))
+    plain, hinted = pac_bound(nu, replay, delta), pac_bound(nu, replay, delta, alpha_hint=hint)
+    # Near the optimum or far from it (the minimum then lies on the hint's bracket edge): the same bound.
+    assert hinted.value == pytest.approx(plain.value, rel=1e-9) and hinted.value <= best_on_grid + 1e-12
+    assert hinted.value == pytest.approx(_bound_by_loop(mu, sigma, hinted.alpha, GOLDEN, delta), rel=1e-12)
+
+
 def test_bound_with_no_positive_cost_is_the_closed_form_margin():
     # All J = 0: J+ = min_a [a S / (2N) + log(1/delta) / (a N)] = sqrt(2 log(1/delta) S) / N, and on
     # policy (D2 = 0, one batch) that is b sqrt(2 log(1/delta) / M): twice Hoeffding's margin.

@@ -126,7 +126,8 @@ def minimize_bound(replay: Replay, mu_c, sigma_c, config: PROPSConfig, alpha0: f
     if reason is not None:  # the box keeps every iterate inside the domain: this is a bug
         raise RuntimeError(f"PROPS: the optimizer left the domain: {reason}")
     log_s = float(np.logaddexp.reduce(data.log_mb2 + d2))
-    la, value = best_log_alpha(data, data.log_l(plan), log_s, config.delta)
+    # The optimizer's own alpha is the hint: the 1-D search then needs a dozen evaluations, not 45.
+    la, value = best_log_alpha(data, data.log_l(plan), log_s, config.delta, hint=float(x[2 * n]))
     return PROPSStep(mu, sigma, math.exp(la), float(value), int(res.nit), int(res.nfev), bool(res.success), float(f0 * scale))
 
 
