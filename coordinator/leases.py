@@ -17,14 +17,39 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-def _first_run(mask: np.ndarray, k: int) -> tuple[int, int]:
-    """[start, stop) of at most k indices where mask holds: the lowest run at least k long, else the
-    longest run (so that scattered reservations do not cut every lease short)."""
+# A lease leaves no remainder of a run of free indices smaller than this share of its size: such
+# crumbs cost a whole lease and submit round trip (and a tail) for a few samples.
+CRUMB = 0.25
+
+
+def _first_run(mask: np.ndarray, k: int, cap: int) -> tuple[int, int]:
+    """[start, stop) of about k indices where mask holds: the lowest run at least k long, else the
+    longest run (so that scattered reservations do not cut every lease short); a remainder of the
+    run under CRUMB * k is taken too, up to cap indices in all."""
     edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(np.int8), 0]))
     starts, stops = edges[0::2], edges[1::2]
     long_enough = np.flatnonzero(stops - starts >= k)
     i = int(long_enough[0]) if long_enough.size else int(np.argmax(stops - starts))
-    return int(starts[i]), int(min(stops[i], starts[i] + k))
+    start, end = int(starts[i]), int(stops[i])
+    stop = min(end, start + k)
+    if end - stop <= CRUMB * k:
+        stop = min(end, start + cap)
+    return start, stop
+
+
+def _heal(ranges: dict[str, tuple[int, int]], M: int) -> dict[str, tuple[int, int]]:
+    """Affine ranges with the small gaps between them (and to 0 and M) closed: the previous
+    iteration's crumbs become part of a neighbour's range instead of a lease of their own."""
+    order = sorted(ranges.items(), key=lambda kv: kv[1])
+    out = {}
+    for k, (w, (a, b)) in enumerate(order):
+        if k == 0 and 0 < a <= CRUMB * (b - a):
+            a = 0
+        nxt = order[k + 1][1][0] if k + 1 < len(order) else M
+        if b < nxt and nxt - b <= CRUMB * (b - a):
+            b = nxt
+        out[w] = (a, b)
+    return out
 
 
 @dataclass
@@ -73,7 +98,7 @@ class LeaseBook:
         self.leases: dict[int, LeaseRecord] = {}
         self.next_id = 1
         self.counts = {"issued": 0, "backup": 0, "expired": 0, "accepted": 0, "duplicates": 0, "affine": 0}
-        self.affinity = {w: (int(a), int(b)) for w, (a, b) in self.affinity.items() if 0 <= a < b <= self.M}
+        self.affinity = _heal({w: (int(a), int(b)) for w, (a, b) in self.affinity.items() if 0 <= a < b <= self.M}, self.M)
         # owner[j]: which worker's affine range holds index j (-1: none), so others leave it for last.
         self._ids = {w: i for i, w in enumerate(self.affinity)}
         self._owner = np.full(self.M, -1, dtype=np.int64)
@@ -121,7 +146,7 @@ class LeaseBook:
                 self._owner[self._owner == self._ids[worker]] = -1
             # Other workers' affine ranges are left for when nothing else is free.
             open_ = free & (self._owner < 0)
-            start, stop = _first_run(open_ if open_.any() else free, k)
+            start, stop = _first_run(open_ if open_.any() else free, k, self.policy.max_size)
             return self._issue(worker, start, stop, rate, now)
         # Backups only of stragglers: a copy of a lease that is on time just burns a core that the next
         # batch could use (measured: most early backups lost the race and were thrown away).

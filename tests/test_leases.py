@@ -124,6 +124,18 @@ def test_affinity_is_not_offered_when_taken_or_far_from_the_lease_size():
     assert book.grant("a", 1e4, 1, 0.0, pool_rate=1e4).start == 0
 
 
+def test_no_crumbs_a_small_remainder_joins_the_lease_and_affine_gaps_are_closed():
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    a = book.grant("a", 1.4e4, 2, 0.0, pool_rate=3e4)  # share 140
+    b = book.grant("b", 1.5e4, 2, 0.0, pool_rate=3e4)  # share 150: 10 would be left, so it takes them
+    assert (a.start, a.stop, b.start, b.stop) == (0, 140, 140, 300)
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (3, 140), "b": (150, 290)})
+    assert book.affinity == {"a": (0, 150), "b": (150, 300)}
+    # The cap holds however small the remainder.
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=100))
+    assert book.grant("a", 1e6, 1, 0.0, pool_rate=1e6).stop == 100
+
+
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from(["grant", "accept", "expire", "drop"]), st.integers(0, 3), st.floats(0, 200)), max_size=80))
 def test_any_interleaving_fills_each_index_at_most_once_and_can_always_finish(ops):
