@@ -88,6 +88,7 @@ class LeaseBook:
 
     # An affine range is offered while its size is within this factor of the lease the worker would get.
     AFFINITY_SLACK = 1.25
+    EVEN_BAND = 0.25
 
     def __post_init__(self) -> None:
         self.xi = np.zeros((self.M, self.n))
@@ -119,9 +120,13 @@ class LeaseBook:
         # lease per batch for equal workers: a lease and a submit round trip were a sixth of a car
         # batch's time), so that a fast worker's single lease does not serialize the batch behind a
         # slow one. Never less than half an even share, whatever rate another worker claims.
-        share = math.ceil(self.M / max(1, 2 * workers))
+        even = self.M / max(1, workers)
+        share = math.ceil(even / 2)
         if rate > 0 and pool_rate > 0:
-            share = max(share, math.ceil(self.M * min(1.0, rate / pool_rate)))
+            by_speed = self.M * min(1.0, rate / pool_rate)
+            # Speeds within EVEN_BAND of each other count as equal: measured rates jitter, and a
+            # share that moves with them moves the ranges workers prepared ahead.
+            share = max(share, math.ceil(even if abs(by_speed - even) <= self.EVEN_BAND * even else by_speed))
         return int(min(k, share, self.policy.max_size))
 
     def _deadline(self, k: int, rate: float) -> float:

@@ -85,6 +85,7 @@ class Worker:
         self._wake = threading.Event()
         self._first_lease: tuple | None = None  # (run, it, start, stop) of this iteration's first lease
         self._prepared: _Prepared | None = None
+        self._rates: list[float] = []  # samples/s of the last leases (or of the warm-up batch)
         self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0, "prepared_used": 0}
 
     # ---- bus -------------------------------------------------------------------------------------
@@ -123,7 +124,7 @@ class Worker:
         t = time.perf_counter()
         task.simulate(gains, seeds)
         self.cache.task, self.cache.spec_json = task, json.dumps(task.spec, sort_keys=True)
-        self.cache.rate = batch / max(time.perf_counter() - t, 1e-6)
+        self._record_rate(batch / max(time.perf_counter() - t, 1e-6))
 
     def run(self) -> int:
         """Serve until stopped (or the run finishes, with exit_when_done). Returns an exit code."""
@@ -274,13 +275,19 @@ class Worker:
             result = task.simulate(xi, context_seeds(policy.seed, lease.it, idx))
         # The rate counts the preparation too: leases are sized and timed by the whole work they take.
         sim_s = time.perf_counter() - t + (ready.seconds if ready is not None else 0.0)
-        self.cache.rate = len(idx) / max(sim_s, 1e-6)
+        self._record_rate(len(idx) / max(sim_s, 1e-6))
         self.stats["leases"] += 1
         sub = Submit(
             run=k.run, it=lease.it, lease=lease.lease, worker=self.worker_id, start=lease.start, stop=lease.stop,
             xi=xi, costs=np.asarray(result.costs, dtype=np.float64), collided=np.asarray(result.collided, dtype=bool), sim_s=sim_s,
         ).encode()
         self._submit(session, k, sub)
+
+    def _record_rate(self, rate: float) -> None:
+        """The rate a lease request reports: the median of the last three leases, so that one lease
+        slowed by a stall (or sped up by a cache) does not move this worker's share of the batch."""
+        self._rates = (self._rates + [rate])[-3:]
+        self.cache.rate = float(np.median(self._rates))
 
     def _submit(self, session, k: RunKeys, payload: bytes) -> None:
         """Retry until acknowledged (or refused): a result is never silently lost."""

@@ -77,6 +77,9 @@ def test_lease_shares_follow_measured_speed_with_a_floor_against_liars():
     a = book.grant("a", 1e4, 2, 0.0, pool_rate=2e4)
     b = book.grant("b", 1e4, 2, 0.0, pool_rate=2e4)
     assert (a.start, a.stop, b.start, b.stop) == (0, 150, 150, 300)
+    # Rates that jitter around equal give equal shares (a 140 / 160 split would move every range).
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    assert book.grant("a", 1.4e4, 2, 0.0, pool_rate=3e4).stop == 150
     # A worker twice as fast as the other takes two thirds.
     book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
     assert book.grant("fast", 2e4, 2, 0.0, pool_rate=3e4).stop == 200
@@ -126,9 +129,9 @@ def test_affinity_is_not_offered_when_taken_or_far_from_the_lease_size():
 
 def test_no_crumbs_a_small_remainder_joins_the_lease_and_affine_gaps_are_closed():
     book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
-    a = book.grant("a", 1.4e4, 2, 0.0, pool_rate=3e4)  # share 140
-    b = book.grant("b", 1.5e4, 2, 0.0, pool_rate=3e4)  # share 150: 10 would be left, so it takes them
-    assert (a.start, a.stop, b.start, b.stop) == (0, 140, 140, 300)
+    a = book.grant("a", 1.0e4, 2, 0.0, pool_rate=3e4)  # share 100
+    b = book.grant("b", 1.9e4, 2, 0.0, pool_rate=3e4)  # share 190: 10 would be left, so it takes them
+    assert (a.start, a.stop, b.start, b.stop) == (0, 100, 100, 300)
     book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (3, 140), "b": (150, 290)})
     assert book.affinity == {"a": (0, 150), "b": (150, 300)}
     # The cap holds however small the remainder.
