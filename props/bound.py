@@ -39,6 +39,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.special import logsumexp
 
+from .bound_kernel import psi_sums
 from .policy import DomainError, GaussianPolicy, d2_diag, d2_full
 from .replay import Replay
 from .sampling import SamplingPlan
@@ -165,7 +166,7 @@ class BoundData:
             keep = cost > 0
             if np.any(keep):
                 xi = batch.xi[keep]
-                log_pi_i = batch.plan.log_pdf(xi) + 0.5 * batch.n * _LOG2PI
+                log_pi_i = batch.log_pdf_own[keep] + 0.5 * batch.n * _LOG2PI
                 xs.append(xi)
                 cs.append(np.log(cost[keep] / size[keep]) - log_pi_i)
                 units.append(n_units + unit[keep])
@@ -248,22 +249,26 @@ class BoundData:
         aN = alpha * self.N
         log_sigma = np.log(sigma)
         s = sigma * sigma
-        z = (self.xi - mu) / sigma
-        z2 = z * z
-        t = self.log_c - 0.5 * z2.sum(axis=1) - log_sigma.sum()
-        if self.starts is None:
-            log_l = t
+        if self.starts is None and self.xi.shape[0]:
+            # i.i.d. samples: the fused loop (props/bound_kernel.py), same sums as the lines below.
+            sum_psi, sum_xd, gz, gz2 = psi_sums(self.xi, self.log_c, mu, sigma, float(log_alpha))
+            sum_w = sum_xd / aN
+            g_mu = gz / (aN * sigma)
+            g_ls = gz2 / aN - sum_w
         else:
-            log_l = np.logaddexp.reduceat(t, self.starts)
-        lx = log_alpha + log_l
-        psi = _psi_log(lx)
-        w_u = _x_dpsi(lx) / aN
-        w = w_u if self.starts is None else w_u[self.unit] * np.exp(t - log_l[self.unit])
-        sum_psi = float(psi.sum())
-        # einsum, not @: a BLAS gemv here is multi-threaded by OpenBLAS, and on a loaded machine its
-        # spinning threads made the whole update 5x slower (bench/bench_props_update.py).
-        g_mu = np.einsum("s,sk->k", w, z) / sigma
-        g_ls = np.einsum("s,sk->k", w, z2) - w.sum()
+            z = (self.xi - mu) / sigma
+            z2 = z * z
+            t = self.log_c - 0.5 * z2.sum(axis=1) - log_sigma.sum()
+            log_l = t if self.starts is None else np.logaddexp.reduceat(t, self.starts)
+            lx = log_alpha + log_l
+            psi = _psi_log(lx)
+            w_u = _x_dpsi(lx) / aN
+            w = w_u if self.starts is None else w_u[self.unit] * np.exp(t - log_l[self.unit])
+            sum_psi, sum_w = float(psi.sum()), float(w_u.sum())
+            # einsum, not @: a BLAS gemv here is multi-threaded by OpenBLAS, and on a loaded machine its
+            # spinning threads made the whole update 5x slower (bench/bench_props_update.py).
+            g_mu = np.einsum("s,sk->k", w, z) / sigma
+            g_ls = np.einsum("s,sk->k", w, z2) - w.sum()
         # Variance term, per batch: a/(2N) M_i b_i^2 exp(D2_i).
         u = 2.0 * self.sigma_i**2 - s
         delta = mu - self.mu_i
@@ -277,7 +282,7 @@ class BoundData:
         value = (sum_psi + log_inv_delta) / aN + term.sum()
         g_mu = g_mu + np.einsum("i,ik->k", coef, 2.0 * delta / u)
         g_ls = g_ls + np.einsum("i,ik->k", coef, 2.0 * delta**2 * s / u**2 + s / u - 1.0)
-        g_la = w_u.sum() - (sum_psi + log_inv_delta) / aN + coef.sum()
+        g_la = sum_w - (sum_psi + log_inv_delta) / aN + coef.sum()
         return float(value), g_mu, g_ls, float(g_la)
 
 

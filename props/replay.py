@@ -11,6 +11,8 @@ bound averages each pair (see props.bound).
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,6 +96,12 @@ class Batch:
     @property
     def M(self) -> int:
         return int(self.xi.shape[0])
+
+    @functools.cached_property
+    def log_pdf_own(self) -> np.ndarray:
+        """(M,) log pi_i(xi_j) under the batch's own plan, computed once: every bound over a window
+        needs it, and a batch stays in L windows (read-only, like the batch)."""
+        return _frozen(self.plan.log_pdf(self.xi))
 
     @property
     def n(self) -> int:

@@ -364,3 +364,24 @@ def test_psi_and_its_derivative_match_high_precision_across_the_float64_range():
         assert abs(psi[k] - float(want)) <= 4e-16 * max(1.0, abs(float(want))) + 1e-300, (v, psi[k], want)
         assert abs(xdpsi[k] - float(want_d)) <= 4e-16 * max(1.0, float(want_d)), (v, xdpsi[k], want_d)
     assert _psi_log(np.array([-np.inf]))[0] == 0.0 and _x_dpsi(np.array([-np.inf]))[0] == 0.0
+
+
+@pytest.mark.parametrize("log_alpha", [-40.0, -5.0, 0.0, 5.0, 320.0])
+def test_fused_kernel_sums_equal_the_numpy_expressions(log_alpha):
+    """props.bound_kernel.psi_sums against the numpy formulas it replaces, across the switch to psi's
+    asymptote (log x > 300 at the largest alpha)."""
+    from props.bound import _psi_log, _x_dpsi
+    from props.bound_kernel import psi_sums
+
+    rng = np.random.default_rng(5)
+    U, n = 3000, 4
+    xi = rng.normal(0.3, 1.2, (U, n))
+    log_c = rng.normal(-1.0, 2.0, U)
+    mu, sigma = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.8, 1.1, 0.9, 1.3])
+    z = (xi - mu) / sigma
+    lx = log_alpha + log_c - 0.5 * (z * z).sum(axis=1) - np.log(sigma).sum()
+    xd = _x_dpsi(lx)
+    want = (_psi_log(lx).sum(), xd.sum(), np.einsum("s,sk->k", xd, z), np.einsum("s,sk->k", xd, z * z))
+    got = psi_sums(xi, log_c, mu, sigma, log_alpha)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-300)
