@@ -60,6 +60,11 @@ def make_config(
         conf.insert_json5("connect/exit_on_failure", json.dumps(False))
     if link_lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", json.dumps(int(link_lease_ms)))
+    if (mode == "router" and not multicast and not endpoints(conf, "connect")
+            and conf.get_json("scouting/delay") == pristine.get_json("scouting/delay")):
+        # A router that scouts nothing and joins no other router has nobody to wait for: zenoh's
+        # default scouting delay made every open take 500 ms (a third of props-coord start's startup).
+        conf.insert_json5("scouting/delay", json.dumps(0))
     return conf
 
 

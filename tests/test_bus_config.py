@@ -37,3 +37,19 @@ def test_local_workers_on_a_tls_endpoint_need_their_own_profile(tmp_path):
                                  "--run-dir", str(tmp_path / "r"), "--no-display"], env={"COLUMNS": "200"})
     assert r.exit_code == 2 and "--worker-zenoh-config" in r.output, r.output
     assert not (tmp_path / "r").exists()  # refused before anything was written
+
+
+def test_a_lone_router_opens_without_zenoh_s_scouting_delay(tmp_path):
+    from tests.conftest import free_port
+
+    # (zenoh's default delay made each open take 0.5 s; bench/bench_runtime.py shows the startup.)
+    lone = bus.make_config("router", listen=[f"tcp/127.0.0.1:{free_port()}"])
+    assert json.loads(lone.get_json("scouting/delay")) == 0
+    with bus.open_session(lone):  # and zenoh accepts it
+        pass
+    # A router joining others, or a file that says otherwise, keeps the delay it was given.
+    meshed = bus.make_config("router", listen=["tcp/127.0.0.1:1"], connect=["tcp/127.0.0.1:2"])
+    assert json.loads(meshed.get_json("scouting/delay")) is None
+    f = tmp_path / "z.json5"
+    f.write_text("{ scouting: { delay: 250 } }")
+    assert json.loads(bus.make_config("router", config_file=f).get_json("scouting/delay")) == 250
