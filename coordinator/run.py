@@ -419,7 +419,9 @@ class Coordinator:
                     reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
                 elif phase != "collect" or cur is None:
                     # Workers also subscribe to the policy, so the next one wakes them before this.
-                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.25, reason=f"coordinator is in {phase}")
+                    # Short: the push of the next policy normally wakes them sooner, but the run may
+                    # end instead, and a worker that asks again soon learns it and leaves at once.
+                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.05, reason=f"coordinator is in {phase}")
                 else:
                     rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic(), self._pool_rate(req.worker, req.rate))
                     if rec is None:
