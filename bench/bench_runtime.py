@@ -73,6 +73,8 @@ def run_coordinator(args, run_dir: Path) -> dict:
     cmd = [sys.executable, "-m", "coordinator.cli", "start", "--task", args.task, "-M", str(args.M), "--max-iterations",
            str(args.iterations), "--seed", str(args.seed), "--local-workers", str(args.workers), "--listen",
            f"tcp/127.0.0.1:{port}", "--run-dir", str(run_dir), "--run-id", "rt-" + uuid.uuid4().hex[:6], "--no-display"]
+    if args.bound_threshold is not None:
+        cmd += ["--bound-threshold", str(args.bound_threshold)]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     arrivals = []
@@ -137,7 +139,7 @@ def pure_throughput(policies, seed: int, M: int, W: int, chunk: int, repeats: in
 
 
 def part_a(args) -> dict:
-    print(f"\n(a) efficiency: {args.task}, M = {args.M}, {args.iterations} iterations, W = {args.workers} local workers")
+    print(f"\n(a) efficiency: {args.task}, M = {args.M}, at most {args.iterations} iterations, W = {args.workers} local workers")
     tmp = Path(tempfile.mkdtemp(prefix="props-rt-"))
     # A short run first only to learn the run's policies; then pure / end to end / pure, so that a
     # shared machine's changing load shows as the spread of the two pure figures.
@@ -163,7 +165,7 @@ def part_a(args) -> dict:
     e2e = K * M / run["wall"]
     in_run = K * M / (elapsed[-1] + 0.0)
     in_batches = K * M / sum(batch)
-    print(f"  props-coord start: {run['wall']:.2f} s wall for {K * M} rollouts = {e2e:.0f} rollouts/s end to end; "
+    print(f"  props-coord start: {K} iterations, {run['wall']:.2f} s wall for {K * M} rollouts = {e2e:.0f} rollouts/s end to end; "
           f"{in_run:.0f}/s from the first policy to the last report; {in_batches:.0f}/s inside batches")
     after = pure_throughput(policies, args.seed, M, args.workers, M, args.repeats)
     pure = {"rollouts_per_s": 0.5 * (before["rollouts_per_s"] + after["rollouts_per_s"]),
@@ -349,7 +351,10 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="W: local workers and pure simulation processes")
     ap.add_argument("-M", type=int, default=300)
     ap.add_argument("--task", choices=["car", "quadrotor"], default="car", help="(a) the scenario run end to end")
-    ap.add_argument("--iterations", type=int, default=20)
+    ap.add_argument("--iterations", type=int, default=20, help="(a) --max-iterations of the run")
+    ap.add_argument("--bound-threshold", type=float, default=None,
+                    help="(a) the run's --bound-threshold (default: the task's, so the run is the quick start's; "
+                         "1e-9 runs all --iterations)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="passes of the pure simulation over the run's batches")
     ap.add_argument("--submitters", type=int, default=4, help="(b) submitter processes")
