@@ -369,5 +369,17 @@ def follow(
         stop_followers(procs_)
 
 
+def main() -> None:
+    """The console script: the typer app, then a fast exit (see rollout_worker.worker.exit_process)."""
+    from rollout_worker.worker import exit_process
+
+    try:
+        app()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    exit_process(code)
+
+
 if __name__ == "__main__":
-    app()
+    main()

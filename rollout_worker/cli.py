@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .worker import EXIT_SPEC_REFUSED, WorkerConfig, start_processes
+from .worker import EXIT_SPEC_REFUSED, WorkerConfig, exit_process, start_processes
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
@@ -49,7 +49,12 @@ def serve(
 
 
 def main() -> None:
-    app()
+    try:
+        app()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    exit_process(code)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import multiprocessing as mp
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 import uuid
@@ -315,13 +316,31 @@ class Worker:
             delay = min(2.0, delay * 2)
 
 
+def exit_process(code) -> None:
+    """Leave the process now, its work done and its session closed: flush the output and skip the
+    interpreter's teardown, which took 0.15-0.3 s with numba, scipy and zenoh loaded (a local
+    worker's exit is waited for at the end of every props-coord start)."""
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        print(code, file=sys.stderr)
+        code = 1
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # a closed pipe: nothing more to say
+            pass
+    os._exit(code)
+
+
 def _process_main(config: WorkerConfig, log_level: int) -> None:
     """Entry of a spawned simulation process: its own session, token and signal handling."""
     logging.basicConfig(level=log_level, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    raise SystemExit(Worker(config, stop).run())
+    exit_process(Worker(config, stop).run())
 
 
 def start_processes(config: WorkerConfig, procs: int, log_level: int = logging.INFO) -> list[mp.Process]:

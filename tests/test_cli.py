@@ -90,6 +90,15 @@ def test_start_from_a_config_file_runs_to_completion_then_plot(tmp_path):
         assert (tmp_path / "run" / name).stat().st_size > 10_000
 
 
+def test_the_console_entry_keeps_exit_codes_and_messages_through_its_fast_exit(tmp_path):
+    for module, args, code, text in (("coordinator.cli", ["start", "--task", "nope", "--no-display"], 2, "unknown task 'nope'"),
+                                      ("coordinator.cli", ["--help"], 0, "start"),
+                                      ("rollout_worker.cli", ["--help"], 0, "--procs")):
+        p = subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=60,
+                           env={**os.environ, "COLUMNS": "200"})
+        assert p.returncode == code and text in p.stdout + p.stderr, (module, args, p.returncode, p.stdout[-500:], p.stderr[-500:])
+
+
 def test_status_and_watch_read_a_live_run(tmp_path, endpoint, run_in_thread):
     cfg = RunConfig(task="quadratic", M=20, L=2, max_iterations=4, run_id="cli-" + os.urandom(3).hex(),
                     run_dir=str(tmp_path / "run"), listen=(endpoint,), local_workers=0, link_lease_ms=1000,

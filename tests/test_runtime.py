@@ -157,8 +157,15 @@ def test_worker_leaves_cleanly_on_sigterm_and_its_token_goes(tmp_path, endpoint,
     while time.monotonic() < deadline and "polite" in run.coordinator.workers:
         time.sleep(0.05)
     assert "polite" not in run.coordinator.workers
-    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
-    assert any(e["event"] == "worker_left" and e["detail"]["worker"] == "polite" for e in events)
+
+    def left():  # the event is written by the main loop's next flush (every 50 ms)
+        events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+        return any(e["event"] == "worker_left" and e["detail"]["worker"] == "polite" for e in events)
+
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and not left():
+        time.sleep(0.05)
+    assert left()
     run.stop.set()
 
 
