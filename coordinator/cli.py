@@ -370,15 +370,10 @@ def follow(
 
 
 def main() -> None:
-    """The console script: the typer app, then a fast exit (see rollout_worker.worker.exit_process)."""
-    from rollout_worker.worker import exit_process
+    """The console script: the typer app, then a fast exit (rollout_worker.worker.exit_process)."""
+    from rollout_worker.worker import run_then_exit
 
-    try:
-        app()
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    exit_process(code)
+    run_then_exit(app)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .worker import EXIT_SPEC_REFUSED, WorkerConfig, exit_process, start_processes
+from .worker import EXIT_SPEC_REFUSED, WorkerConfig, run_then_exit, start_processes
 
 app = typer.Typer(add_completion=False, help=__doc__)
 
@@ -49,12 +49,7 @@ def serve(
 
 
 def main() -> None:
-    try:
-        app()
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    exit_process(code)
+    run_then_exit(app)
 
 
 if __name__ == "__main__":

@@ -334,6 +334,16 @@ def exit_process(code) -> None:
     os._exit(code)
 
 
+def run_then_exit(main) -> None:
+    """A console script's entry: run `main` (a typer app), then exit_process with its exit code."""
+    try:
+        main()
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    exit_process(code)
+
+
 def _process_main(config: WorkerConfig, log_level: int) -> None:
     """Entry of a spawned simulation process: its own session, token and signal handling."""
     logging.basicConfig(level=log_level, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
