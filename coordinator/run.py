@@ -432,14 +432,18 @@ class Coordinator:
 
     def _pool_rate(self, worker: str, rate: float) -> float:
         """The live workers' summed speed (under the lock), a worker not measured yet counted at the
-        mean of those that are: lease shares follow speed."""
-        if rate > 0 and math.isfinite(rate):
+        mean of those that are: lease shares follow speed. Rates are kept for live workers only, so
+        requests under made-up ids cannot grow this table."""
+        ok = rate > 0 and math.isfinite(rate)
+        if ok and worker in self.workers:
             self.rates[worker] = rate
-        pool = self.workers | {worker}
-        known = [self.rates[w] for w in pool if w in self.rates]
+        known = {w: self.rates[w] for w in self.workers if w in self.rates}
+        if ok:
+            known[worker] = rate
+        pool = len(self.workers | {worker})
         if not known:
             return 0.0
-        return sum(known) * len(pool) / len(known)
+        return sum(known.values()) * pool / len(known)
 
     def _on_submit(self, query: zenoh.Query) -> None:
         with query:

@@ -179,3 +179,17 @@ def test_backups_only_of_stragglers():
     assert book.grant("w2", 8.0, 2, now=0.3) is None  # on time: no copy burns w2's core
     backup = book.grant("w2", 8.0, 2, now=0.4)
     assert backup is not None and backup.backup_of == a.lease and b.lease != a.lease
+
+
+def test_pool_rate_counts_live_workers_and_ignores_made_up_ids(tmp_path):
+    from coordinator.config import RunConfig
+    from coordinator.run import Coordinator
+
+    c = Coordinator(RunConfig(task="quadratic", run_dir=str(tmp_path / "run"), local_workers=0))
+    c.workers = {"a", "b"}
+    assert c._pool_rate("a", 100.0) == 200.0  # b not measured yet: counted at a's rate
+    assert c._pool_rate("b", 300.0) == 400.0
+    # A request under an id with no liveliness token is sized against the live pool, and not remembered.
+    assert c._pool_rate("ghost", 1e6) == (100.0 + 300.0 + 1e6) * 3 / 3
+    assert "ghost" not in c.rates and set(c.rates) == {"a", "b"}
+    assert c._pool_rate("a", 0.0) == 400.0  # an unknown rate keeps the last measured one
