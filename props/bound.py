@@ -33,6 +33,7 @@ empirical one, as in the paper: the theorem is for (nu, alpha) fixed before the 
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,6 +126,36 @@ def _check_delta(delta: float) -> float:
     return delta
 
 
+# Per batch and kind, the terms a window's BoundData concatenates: a batch stays in L windows and
+# is certified and optimized over at every iteration, so they are computed once (weakly held: they
+# go with the batch).
+_TERMS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _batch_terms(batch, kind: str):
+    """(xi (k, n), log_c (k,), unit (k,) within the batch, M_i in units, b_i) of the batch's samples
+    with J > 0: log_c = log(J / unit size) - log pi_i(xi) - n/2 log(2 pi)."""
+    cached = _TERMS.setdefault(batch, {})
+    if kind not in cached:
+        if kind == "cost":
+            cost, b = batch.costs, batch.b
+        else:
+            cost, b = batch.collided.astype(np.float64), 1.0
+        m = batch.M
+        if batch.plan.antithetic:
+            unit = np.arange(m) // 2
+            size = np.where(unit < m // 2, 2.0, 1.0)
+            m_units = (m + 1) // 2
+        else:
+            unit = np.arange(m)
+            size = np.ones(m)
+            m_units = m
+        keep = cost > 0
+        log_pi_i = batch.log_pdf_own[keep] + 0.5 * batch.n * _LOG2PI
+        cached[kind] = (batch.xi[keep], np.log(cost[keep] / size[keep]) - log_pi_i, unit[keep], m_units, float(b))
+    return cached[kind]
+
+
 class BoundData:
     """The replay prepared once for many evaluations of J+ (the PROPS optimizer, the alpha search).
 
@@ -150,26 +181,11 @@ class BoundData:
         n_units = 0
         grouped = False
         for batch in replay:
-            if kind == "cost":
-                cost, b = batch.costs, batch.b
-            else:
-                cost, b = batch.collided.astype(np.float64), 1.0
-            m = batch.M
-            if batch.plan.antithetic:
-                unit = np.arange(m) // 2
-                size = np.where(unit < m // 2, 2.0, 1.0)
-                m_units = (m + 1) // 2
-            else:
-                unit = np.arange(m)
-                size = np.ones(m)
-                m_units = m
-            keep = cost > 0
-            if np.any(keep):
-                xi = batch.xi[keep]
-                log_pi_i = batch.log_pdf_own[keep] + 0.5 * batch.n * _LOG2PI
+            xi, log_c, unit, m_units, b = _batch_terms(batch, kind)
+            if unit.size:
                 xs.append(xi)
-                cs.append(np.log(cost[keep] / size[keep]) - log_pi_i)
-                units.append(n_units + unit[keep])
+                cs.append(log_c)
+                units.append(n_units + unit)
                 grouped = grouped or batch.plan.antithetic
             n_units += m_units
             log_mb2.append(np.log(m_units) + 2.0 * np.log(b))
