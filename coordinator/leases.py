@@ -144,7 +144,9 @@ class LeaseBook:
         if free.any():
             k = self._size(rate, workers, pool_rate)
             pref = self.affinity.get(worker)
-            if pref is not None and free[pref[0] : pref[1]].all() and k / self.AFFINITY_SLACK <= pref[1] - pref[0] <= k * self.AFFINITY_SLACK:
+            size = pref[1] - pref[0] if pref is not None else 0
+            if (pref is not None and free[pref[0] : pref[1]].all() and size <= self.policy.max_size
+                    and k / self.AFFINITY_SLACK <= size <= k * self.AFFINITY_SLACK):
                 self.counts["affine"] += 1
                 return self._issue(worker, pref[0], pref[1], rate, now)
             if pref is not None:  # not taken now: this worker's range is nobody's any more

@@ -60,13 +60,13 @@ class _Cache:
     plan: SamplingPlan | None = None
     task: Task | None = None
     spec_json: str = ""
-    rate: float = 0.0  # samples/s measured on the last lease
+    rate: float = 0.0  # samples/s: the median over the last three leases (0: unknown)
 
 
 @dataclass
 class _Prepared:
-    """The seed-only work of a lease expected next: `key` says for what (run, task spec, seed root,
-    gain count, antithetic, iteration, start, stop); standard draws, context seeds, the task's
+    """The seed-only work of a lease expected next: `key` says for what (run, job, task spec, seed
+    root, gain count, antithetic, iteration, start, stop); standard draws, context seeds, the task's
     prepared part, and the seconds that took (counted in the measured rate)."""
 
     key: tuple

@@ -122,6 +122,9 @@ def test_affinity_is_not_offered_when_taken_or_far_from_the_lease_size():
     book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (0, 150)})
     r = book.grant("a", 40.0, 1, 0.0, pool_rate=40.0)  # a's rate now gives 10-sample leases
     assert (r.start, r.stop) == (0, 10) and book.counts["affine"] == 0
+    # Nor beyond the message-size guard.
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=100), affinity={"a": (0, 110)})
+    assert book.grant("a", 1e6, 1, 0.0, pool_rate=1e6).stop == 100 and book.counts["affine"] == 0
     # Out-of-range affinity (another M) is ignored.
     book = LeaseBook(M=100, n=2, policy=LeasePolicy(max_size=1024), affinity={"a": (50, 150)})
     assert book.grant("a", 1e4, 1, 0.0, pool_rate=1e4).start == 0
