@@ -12,7 +12,6 @@ bound averages each pair (see props.bound).
 from __future__ import annotations
 
 import functools
-
 from dataclasses import dataclass, field
 
 import numpy as np

@@ -216,7 +216,7 @@ class CarTask(Task):
 
     # -- simulation ----------------------------------------------------------------------------
     def prepare(self, seeds) -> ContextBatch:
-        """The seeded contexts: all of a rollout that does not depend on the gains but its noise keys."""
+        """The seeded contexts (start, goal, obstacles): the seed-only part of a rollout worth doing ahead."""
         return self.contexts(np.asarray(seeds, dtype=np.uint64))
 
     def simulate(self, gains, seeds, *, trajectories: bool = False, contexts: ContextBatch | None = None,
