@@ -95,6 +95,18 @@ def policies(records) -> list:
     return [(r["iteration"], r["policy"]["mu"], r["policy"]["factor"]) for r in records]
 
 
+def wait_for_lease(run, worker: str, timeout: float = 60):
+    """The iteration state in which `worker` holds an open lease (polled), or None after timeout."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        c = run.coordinator
+        cur = getattr(c, "current", None) if c else None
+        if cur is not None and any(r.open and r.worker == worker for r in list(cur.book.leases.values())):
+            return cur
+        time.sleep(0.001)
+    return None
+
+
 def stop_all(procs, timeout=15) -> None:
     """Let workers leave on their own (the run told them it finished), then insist."""
     end = time.monotonic() + timeout

@@ -34,7 +34,7 @@ from coordinator.leases import LeasePolicy
 from protocol import keys
 from protocol.records import decode_record
 from rollout_worker.worker import WorkerConfig, start_processes
-from tests.conftest import RunInThread, _ip, free_port, policies, stop_all
+from tests.conftest import RunInThread, _ip, free_port, policies, stop_all, wait_for_lease
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -350,14 +350,8 @@ def test_stalled_worker_backup_lease_finishes_the_batch(tmp_path, endpoint, refe
     slow = start_processes(WorkerConfig(**{**base.__dict__, "worker_id": "slow", "link_lease_ms": 120_000}), 1)[0]
     fast = []
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            c = run.coordinator
-            cur = getattr(c, "current", None) if c else None
-            if cur is not None and any(r.open and r.worker == "slow" for r in list(cur.book.leases.values())):
-                break
-            time.sleep(0.001)
-        else:
+        cur = wait_for_lease(run, "slow")
+        if cur is None:
             raise AssertionError("the slow worker never held a lease")
         os.kill(slow.pid, signal.SIGSTOP)  # it holds a lease and will not move
         stalled_it = cur.it

@@ -15,7 +15,7 @@ from coordinator.checkpoint import read_progress
 from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
 from rollout_worker.worker import WorkerConfig, start_processes
-from tests.conftest import policies, stop_all
+from tests.conftest import policies, stop_all, wait_for_lease
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -123,13 +123,7 @@ def test_worker_killed_mid_lease_its_samples_are_reissued_and_counted_once(tmp_p
                     lease=LeasePolicy(target_s=0.05, first_size=12, max_size=12, min_deadline_s=30.0))
     run = run_in_thread(cfg)
     victim = workers(endpoint, cfg.run_id, 1, worker_id="victim")[0]
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        c = run.coordinator
-        cur = getattr(c, "current", None) if c else None
-        if cur is not None and any(r.open and r.worker == "victim" for r in list(cur.book.leases.values())):
-            break
-        time.sleep(0.001)
+    wait_for_lease(run, "victim")
     os.kill(victim.pid, signal.SIGKILL)
     victim.join(5)
     survivors = workers(endpoint, cfg.run_id, 1)
