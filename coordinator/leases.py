@@ -111,6 +111,11 @@ class LeaseBook:
         return bool(self.filled.all())
 
     @property
+    def fully_leased(self) -> bool:
+        """Every index filled or under a live lease: what is left is waiting for results."""
+        return not bool((~self.filled & (self.cover == 0)).any())
+
+    @property
     def n_filled(self) -> int:
         return int(self.filled.sum())
 

@@ -62,20 +62,13 @@ class IterationState:
 
 class ExpectedDraws:
     """The standard draws z of one iteration's samples (props.sampling.standard_draws), from which the
-    coordinator checks and stores every submitted gain (xi = mu + F z). They do not depend on the
-    policy, so the main thread fills them while it waits, this iteration's and then the next's, and
-    a submission finds them ready: computed in the submit callback they added ~1.5 ms per 150
-    samples to the batch's last acknowledgement, on the critical path (measured)."""
-
-    CHUNK = 32  # rows per step: the main thread holds the GIL this long (~0.3 ms) between waits
+    coordinator checks and stores every submitted gain (xi = mu + F z), computed for each range as
+    its first submission arrives (about 0.1 ms for 300 samples) and kept for backup copies."""
 
     def __init__(self, seed: int, it: int, M: int, n: int, antithetic: bool) -> None:
         self.seed, self.it, self.n, self.antithetic = seed, it, n, antithetic
         self.z = np.empty((M, n))
         self.ready = np.zeros(M, dtype=bool)
-
-    def fits(self, it: int, plan: SamplingPlan) -> bool:
-        return (self.it, self.n, self.antithetic) == (it, plan.n, plan.antithetic)
 
     def fill(self, start: int, stop: int) -> np.ndarray:
         """z of samples [start, stop), computing the rows not ready yet (threads may race on a row:
@@ -85,14 +78,6 @@ class ExpectedDraws:
             self.z[missing] = standard_draws(self.seed, self.it, missing, self.n, self.antithetic)
             self.ready[missing] = True
         return self.z[start:stop]
-
-    def step(self) -> bool:
-        """Fill the next chunk; False when every row is ready."""
-        todo = np.flatnonzero(~self.ready)
-        if not todo.size:
-            return False
-        self.fill(int(todo[0]), int(todo[min(self.CHUNK, todo.size) - 1]) + 1)
-        return True
 
 
 class Coordinator:
@@ -111,7 +96,6 @@ class Coordinator:
         self.workers: set[str] = set()
         self.rates: dict[str, float] = {}  # each worker's last measured samples/s (lease sizes)
         self.alpha_hints: tuple = (None, None)  # the last certified (cost, collision) alphas
-        self._next_draws: ExpectedDraws | None = None  # the next iteration's, filled ahead
         self.rejected: Counter = Counter()
         self.lease_counts: Counter = Counter()
         self.phase = "starting"  # starting | collect | update | finished
@@ -264,9 +248,7 @@ class Coordinator:
             # Workers are offered their previous range again: they prepared its seed-only work.
             affinity = prev.book.first_ranges() if prev is not None else {}
             book = LeaseBook(self.config.M, self.task.n, self.config.lease, affinity)
-            draws = self._next_draws if self._next_draws is not None and self._next_draws.fits(it, plan) else None
-            draws = draws or ExpectedDraws(self.config.seed, it, self.config.M, plan.n, plan.antithetic)
-            self._next_draws = ExpectedDraws(self.config.seed, it + 1, self.config.M, plan.n, plan.antithetic)
+            draws = ExpectedDraws(self.config.seed, it, self.config.M, plan.n, plan.antithetic)
             self.current = IterationState(it, plan, policy, book, time.monotonic(), draws)
             self.phase = "collect"
         self.pub_policy.put(policy.encode())
@@ -274,8 +256,7 @@ class Coordinator:
     # collect: wait until every sample index is in, expiring leases meanwhile
     def collect(self, stop: threading.Event) -> bool:
         cur = self.current
-        # While waiting: the draws the submissions will be checked against, this batch's then the next's.
-        while not cur.done.wait(0.0 if self._draw_ahead(cur) else 0.05):
+        while not cur.done.wait(0.05):
             self._flush()
             if stop.is_set():
                 return False
@@ -285,11 +266,6 @@ class Coordinator:
                 self._event("lease_expired", lease=rec.lease, worker=rec.worker, start=rec.start, stop=rec.stop, why="deadline")
         self._flush()
         return True
-
-    def _draw_ahead(self, cur: IterationState) -> bool:
-        """One chunk of draws ahead; False when there is nothing left to draw."""
-        nxt = self._next_draws
-        return cur.draws.step() or (nxt is not None and nxt.step())
 
     # close the batch: it joins the replay
     def close_batch(self) -> IterationState:
@@ -427,7 +403,8 @@ class Coordinator:
                     if rec is None:
                         reply = Wait(run=self.keys.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
                     else:
-                        reply = Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop, deadline_s=rec.deadline - rec.issued)
+                        reply = Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
+                                      deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased)
             query.reply(self.keys.lease, reply.encode(), encoding=bus.MSGPACK)
 
     def _pool_rate(self, worker: str, rate: float) -> float:

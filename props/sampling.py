@@ -92,33 +92,60 @@ def _words(value: int) -> list[int]:
     return out
 
 
-def _seed_sequence(prefix: list[int], index: int, stream: int) -> np.random.SeedSequence:
-    """np.random.SeedSequence([seed_root, iteration, index, stream]), given its words: the same
-    sequence (SeedSequence coerces a list of ints to exactly these words; tested), but 3x faster,
-    which matters since every sample of every batch is drawn here by a worker and again by the
-    coordinator to check it."""
-    return np.random.SeedSequence(np.array(prefix + _words(index) + _words(stream), dtype=np.uint32))
+def _stream(seed_root: int, iteration: int, stream: int) -> np.random.SeedSequence:
+    """np.random.SeedSequence([seed_root, iteration, stream]), given its words (SeedSequence coerces a
+    list of ints to exactly these words; tested)."""
+    return np.random.SeedSequence(np.array(_words(seed_root) + _words(iteration) + _words(stream), dtype=np.uint32))
 
 
-def sample_rng(seed_root: int, iteration: int, index: int, stream: int) -> np.random.Generator:
-    """The generator of one sample, independent of every other (SeedSequence hashing of
-    [seed_root, iteration, index, stream])."""
-    return np.random.Generator(np.random.PCG64(_seed_sequence(_words(seed_root) + _words(iteration), index, stream)))
+def _blocks(seq: np.random.SeedSequence, keys: np.ndarray, width: int) -> np.ndarray:
+    """(len(keys), width) uint64: row r is outputs keys[r]*width ... keys[r]*width + width - 1 of
+    PCG64(seq). PCG64 can jump ahead (advance) in O(log distance), so each block is a pure function
+    of (seq, key) however the keys are grouped: one jump per contiguous run of keys, then one
+    vectorised draw. Computing one generator per sample instead (SeedSequence hashing, generator
+    construction) cost ~14 us a sample, 4 ms a batch of 300 for the coordinator alone (measured)."""
+    keys = np.asarray(keys, dtype=np.int64)
+    if keys.size == 0:
+        return np.empty((0, width), dtype=np.uint64)
+    uniq = np.unique(keys)
+    raw = np.empty((uniq.size, width), dtype=np.uint64)
+    breaks = np.flatnonzero(np.diff(uniq) != 1) + 1
+    for lo, hi in zip(np.r_[0, breaks], np.r_[breaks, uniq.size]):
+        bits = np.random.PCG64(seq)
+        bits.advance(int(uniq[lo]) * width)
+        raw[lo:hi] = bits.random_raw((hi - lo) * width).reshape(hi - lo, width)
+    return raw[np.searchsorted(uniq, keys)]
+
+
+def _check_indices(indices) -> np.ndarray:
+    indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+    if np.any(indices < 0):
+        raise ValueError(f"sample indices must be >= 0, got min {indices.min()}")
+    return indices
 
 
 def standard_draws(seed_root: int, iteration: int, indices, n: int, antithetic: bool = False) -> np.ndarray:
     """z: (len(indices), n) standard normals of the given sample indices: what draw_gains scales.
-    They do not depend on the policy, so a worker can draw them before the policy is out."""
-    indices = np.asarray(indices, dtype=np.int64).reshape(-1)
-    if np.any(indices < 0):
-        raise ValueError(f"sample indices must be >= 0, got min {indices.min()}")
-    prefix = _words(seed_root) + _words(iteration)
-    z = np.empty((indices.size, int(n)))
-    for row, j in enumerate(indices):
-        k, sign = (int(j) // 2, 1.0 - 2.0 * (int(j) % 2)) if antithetic else (int(j), 1.0)
-        rng = np.random.Generator(np.random.PCG64(_seed_sequence(prefix, k, _GAINS_STREAM)))
-        z[row] = sign * rng.standard_normal(int(n))
-    return z
+    They do not depend on the policy, so a worker can draw them before the policy is out.
+
+    Sample j (k = j, or k = j // 2 with sign (-1)^j when antithetic) takes the 2m outputs (m =
+    ceil(n / 2)) from 2mk on of the iteration's gain stream PCG64(SeedSequence([seed_root, iteration,
+    0])); each uint64 r maps to the open interval (0, 1) as u = ((r >> 11) + 1/2) 2^-53, and each pair
+    (u1, u2) to two normals by Box-Muller, R cos(2 pi u2) and R sin(2 pi u2) with R = sqrt(-2 ln u1),
+    of which the first n are kept. Box-Muller, not NumPy's ziggurat, because it uses a fixed number
+    of outputs per normal, so a sample's place in the stream is known and a worker jumps to it; and
+    any language with a PCG64 and libm reproduces it (the coordinator's check allows 1e-9)."""
+    indices = _check_indices(indices)
+    n = int(n)
+    m = (n + 1) // 2
+    keys, sign = (indices // 2, 1.0 - 2.0 * (indices % 2)) if antithetic else (indices, None)
+    raw = _blocks(_stream(seed_root, iteration, _GAINS_STREAM), keys, 2 * m)
+    u = ((raw >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0**-53
+    radius, angle = np.sqrt(-2.0 * np.log(u[:, 0::2])), 2.0 * np.pi * u[:, 1::2]
+    z = np.empty((indices.size, 2 * m))
+    z[:, 0::2], z[:, 1::2] = radius * np.cos(angle), radius * np.sin(angle)
+    z = z[:, :n]
+    return z if sign is None else z * sign[:, None]
 
 
 def gains_from_draws(plan: SamplingPlan, z: np.ndarray) -> np.ndarray:
@@ -135,10 +162,7 @@ def draw_gains(plan: SamplingPlan, seed_root: int, iteration: int, indices) -> n
 
 
 def context_seeds(seed_root: int, iteration: int, indices) -> np.ndarray:
-    """Context seeds: (len(indices),) uint64, one per sample index (start state, obstacles, noise)."""
-    indices = np.asarray(indices, dtype=np.int64).reshape(-1)
-    prefix = _words(seed_root) + _words(iteration)
-    return np.array(
-        [_seed_sequence(prefix, int(j), _CONTEXT_STREAM).generate_state(1, np.uint64)[0] for j in indices],
-        dtype=np.uint64,
-    )
+    """Context seeds: (len(indices),) uint64, one per sample index (start state, obstacles, noise):
+    sample j's is output j of the iteration's context stream PCG64(SeedSequence([seed_root, iteration, 1]))."""
+    indices = _check_indices(indices)
+    return _blocks(_stream(seed_root, iteration, _CONTEXT_STREAM), indices, 1)[:, 0]

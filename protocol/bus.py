@@ -86,9 +86,10 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         ) from None
 
 
-def request(session: zenoh.Session, key: str, payload: bytes, timeout: float) -> tuple[bool, bytes] | None:
-    """One query to the one queryable of `key`: (ok, payload) of its first reply, or None on silence."""
-    replies = session.get(
+def send_query(session: zenoh.Session, key: str, payload: bytes, timeout: float):
+    """Send one query to the one queryable of `key` and return at once; first_reply waits for its
+    answer, so the caller can work meanwhile."""
+    return session.get(
         key,
         payload=payload,
         encoding=MSGPACK,
@@ -97,11 +98,20 @@ def request(session: zenoh.Session, key: str, payload: bytes, timeout: float) ->
         timeout=timeout,
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
+
+
+def first_reply(replies) -> tuple[bool, bytes] | None:
+    """(ok, payload) of a sent query's first reply, or None on silence (its timeout)."""
     for reply in replies:
         if reply.ok is not None:
             return True, reply.ok.payload.to_bytes()
         return False, reply.err.payload.to_bytes()
     return None
+
+
+def request(session: zenoh.Session, key: str, payload: bytes, timeout: float) -> tuple[bool, bytes] | None:
+    """One query to the one queryable of `key`: (ok, payload) of its first reply, or None on silence."""
+    return first_reply(send_query(session, key, payload, timeout))
 
 
 def publisher(session: zenoh.Session, key: str, encoding: zenoh.Encoding):

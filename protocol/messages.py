@@ -147,14 +147,17 @@ class LeaseRequest(Message):
 
 @dataclass(frozen=True)
 class Lease(Message):
-    """Sample indices [start, stop) of iteration `it`, to be submitted within `deadline_s`."""
+    """Sample indices [start, stop) of iteration `it`, to be submitted within `deadline_s`. `last`:
+    no index of the batch is left unleased after this one, so the worker may start on the seed-only
+    work of the next iteration as soon as it has sent its results."""
 
     TYPE: ClassVar[str] = "lease"
-    FIELDS: ClassVar[dict] = _base(lease=int, start=int, stop=int, deadline_s="real")
+    FIELDS: ClassVar[dict] = _base(lease=int, start=int, stop=int, deadline_s="real", last=bool)
     lease: int
     start: int
     stop: int
     deadline_s: float
+    last: bool = False
 
     def validate(self) -> None:
         if not 0 <= self.start < self.stop <= MAX_SAMPLES:
@@ -240,7 +243,7 @@ def decode(raw, *types: type[Message]) -> Message:
     """Bytes -> a typed message of one of `types` (all if none given), or ProtocolError."""
     obj = unpack(raw)
     v = obj.get("v")
-    if v != SCHEMA_VERSION:
+    if type(v) is not int or v != SCHEMA_VERSION:  # an integer: 2.0 or True is not version 2
         raise ProtocolError("wrong_version", f"schema version {v!r} is not {SCHEMA_VERSION}; upgrade the older side")
     cls = MESSAGES.get(obj.get("type")) if isinstance(obj.get("type"), str) else None
     if cls is None or (types and cls not in types):

@@ -87,7 +87,8 @@ class Worker:
         self._first_lease: tuple | None = None  # (run, it, start, stop) of this iteration's first lease
         self._prepared: _Prepared | None = None
         self._rates: list[float] = []  # samples/s of the last leases (or of the warm-up batch)
-        self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0, "prepared_used": 0}
+        self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0, "prepared_used": 0,
+                      "prepared_after_submit": 0}
 
     # ---- bus -------------------------------------------------------------------------------------
     def _session(self):
@@ -108,9 +109,13 @@ class Worker:
                     return run
         return None
 
-    def _ask(self, session, key: str, payload: bytes):
-        """A query; None when nobody answered (coordinator away). Decoding errors raise."""
-        return bus.request(session, key, payload, self.config.request_timeout_s)
+    def _ask(self, session, key: str, payload: bytes, meanwhile=None):
+        """A query; None when nobody answered (coordinator away). Decoding errors raise. `meanwhile`
+        runs between sending the query and reading its answer."""
+        replies = bus.send_query(session, key, payload, self.config.request_timeout_s)
+        if meanwhile is not None:
+            meanwhile()
+        return bus.first_reply(replies)
 
     def _warm_up(self, name: str, batch: int = 16) -> None:
         """Load the expected task's compiled kernels now, while the coordinator starts, and time a
@@ -230,33 +235,41 @@ class Worker:
         self.cache.plan = SamplingPlan(policy.mu, policy.factor, policy.antithetic)
         return True
 
-    def _prepare_next(self, it: int) -> None:
-        """Told to wait in iteration `it` (its batch is leased out, or the policy is being updated):
-        do now the seed-only work of the lease expected in iteration it + 1. The coordinator offers a
+    def _prepare_next(self, it: int) -> bool:
+        """Told to wait in iteration `it` (its batch is leased out, or the policy is being updated), or
+        having sent the results of its last lease: do now the seed-only work of the lease expected in
+        iteration it + 1. The coordinator offers a
         worker the range of its first lease of the previous iteration when that range is free
         (coordinator/leases.py), so that is the guess; a wrong guess costs only this idle time."""
         first, policy, plan, task = self._first_lease, self.cache.policy, self.cache.plan, self.cache.task
         if first is None or policy is None or task is None or first[:2] != (policy.run, it):
-            return
+            return False
         start, stop = first[2], first[3]
         key = self._prepared_key(policy, plan, it + 1, start, stop)
         if self._prepared is not None and self._prepared.key == key:
-            return
+            return False
         t = time.perf_counter()
         idx = np.arange(start, stop)
         seeds = context_seeds(policy.seed, it + 1, idx)
         z = standard_draws(policy.seed, it + 1, idx, plan.n, plan.antithetic)
         self._prepared = _Prepared(key, z, seeds, task.prepare(seeds), time.perf_counter() - t)
+        return True
 
     def _prepared_key(self, policy: Policy, plan: SamplingPlan, it: int, start: int, stop: int) -> tuple:
         return (policy.run, policy.job, self.cache.spec_json, policy.seed, plan.n, plan.antithetic, it, start, stop)
 
     def _take_prepared(self, lease: Lease, policy: Policy, plan: SamplingPlan) -> _Prepared | None:
-        """The prepared work if it is exactly this lease's (same run, task, seeds and indices), else None."""
-        p, self._prepared = self._prepared, None
-        if p is None or p.key != self._prepared_key(policy, plan, lease.it, lease.start, lease.stop):
+        """The prepared work if it is exactly this lease's (same run, task, seeds and indices), else None.
+        Work prepared for a later iteration is kept (a backup lease of this one may come first)."""
+        p = self._prepared
+        if p is None:
             return None
-        return p
+        if p.key == self._prepared_key(policy, plan, lease.it, lease.start, lease.stop):
+            self._prepared = None
+            return p
+        if p.key[0] != lease.run or p.key[6] <= lease.it:
+            self._prepared = None  # a guess that did not come true
+        return None
 
     def _work(self, session, k: RunKeys, lease: Lease) -> None:
         if not self._policy_for(session, k, lease.it):
@@ -282,7 +295,15 @@ class Worker:
             run=k.run, it=lease.it, lease=lease.lease, worker=self.worker_id, start=lease.start, stop=lease.stop,
             xi=xi, costs=np.asarray(result.costs, dtype=np.float64), collided=np.asarray(result.collided, dtype=bool), sim_s=sim_s,
         ).encode()
-        self._submit(session, k, sub)
+        # The batch's last lease: the coordinator updates the policy as soon as these results are in,
+        # so prepare the next iteration's seed-only work while the acknowledgement and the update
+        # run, instead of after a lease request answered "wait" (measured: 5-7 ms a batch idle).
+        meanwhile = (lambda: self._prepare_after_last(lease.it)) if lease.last and self.config.prepare_ahead else None
+        self._submit(session, k, sub, meanwhile)
+
+    def _prepare_after_last(self, it: int) -> None:
+        if self._prepare_next(it):
+            self.stats["prepared_after_submit"] += 1
 
     def _record_rate(self, rate: float) -> None:
         """The rate a lease request reports: the median of the last three leases, so that one lease
@@ -290,11 +311,12 @@ class Worker:
         self._rates = (self._rates + [rate])[-3:]
         self.cache.rate = float(np.median(self._rates))
 
-    def _submit(self, session, k: RunKeys, payload: bytes) -> None:
-        """Retry until acknowledged (or refused): a result is never silently lost."""
+    def _submit(self, session, k: RunKeys, payload: bytes, meanwhile=None) -> None:
+        """Retry until acknowledged (or refused): a result is never silently lost. `meanwhile` runs
+        once, while the first try is on its way."""
         delay = 0.05
         while True:
-            got = self._ask(session, k.submit, payload)
+            got, meanwhile = self._ask(session, k.submit, payload, meanwhile), None
             if got is not None:
                 try:
                     msg = decode(got[1], Ack, Reject)

@@ -17,16 +17,16 @@ def _is_png(path) -> bool:
 def test_car_rollouts_figure_is_a_png_with_the_collision_rate(tmp_path):
     task = default_task("car")
     mu, sigma = task.default_policy()
-    out = plot_rollouts(task, mu, sigma, 12, tmp_path / "fig2.png", seed=3)
+    out = plot_rollouts(task, mu, sigma, 12, tmp_path / "fig2.png", seed=1)
     assert _is_png(out["path"]) and out["n"] == 12
     # The numbers are those of the rollouts drawn: gains from N(mu, sigma^2) and contexts by the
     # figure's seed, on the static obstacle set (the default policy collides there often, not always).
-    drawn = task.with_static_obstacles().simulate(draw_gains(SamplingPlan(mu, sigma), 3, 0, range(12)),
-                                                  context_seeds(3, 0, range(12)))
+    drawn = task.with_static_obstacles().simulate(draw_gains(SamplingPlan(mu, sigma), 1, 0, range(12)),
+                                                  context_seeds(1, 0, range(12)))
     assert out["collision_rate"] == drawn.collided.mean() and 0.0 < out["collision_rate"] < 1.0
     assert out["mean_cost"] == drawn.costs.mean()
     # The same seed draws the same rollouts: the figure's numbers are reproducible.
-    again = plot_rollouts(task, mu, sigma, 12, tmp_path / "again.png", seed=3)
+    again = plot_rollouts(task, mu, sigma, 12, tmp_path / "again.png", seed=1)
     assert again["collision_rate"] == out["collision_rate"] and again["mean_cost"] == out["mean_cost"]
 
 

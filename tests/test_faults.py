@@ -235,14 +235,14 @@ GATED_WORKER = textwrap.dedent(
 
     class Gated(Worker):
         submits = 0
-        def _submit(self, session, k, payload):
+        def _submit(self, session, k, payload, *meanwhile):
             self.submits += 1
             if self.submits == int(sys.argv[4]):
                 print(json.dumps({"computed": True}), flush=True)
                 sys.stdin.readline()
-            return super()._submit(session, k, payload)
-        def _ask(self, session, key, payload):
-            got = super()._ask(session, key, payload)
+            return super()._submit(session, k, payload, *meanwhile)
+        def _ask(self, session, key, payload, *meanwhile):
+            got = super()._ask(session, key, payload, *meanwhile)
             if key.endswith("/submit"):
                 if got is None:
                     print(json.dumps({"unanswered": True}), flush=True)

@@ -39,7 +39,7 @@ from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
 from props.sampling import SamplingPlan, draw_gains
 from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, bus, decode
-from protocol.codec import MAX_MESSAGE_BYTES, MAX_STR, encode_array
+from protocol.codec import MAX_MESSAGE_BYTES, MAX_STR, SCHEMA_VERSION, encode_array
 from protocol.records import decode_record
 from rollout_worker.worker import WorkerConfig, start_processes
 from tests.conftest import RunInThread, free_port, policies, stop_all
@@ -291,7 +291,8 @@ def test_submit_refuses_forgeries_with_the_matching_code(live, data):
     kind = data.draw(st.sampled_from(["version", "run", "iteration", "lease", "range", "gains", "cost", "nonfinite", "columns", "type"]))
     if kind == "version":
         obj = live.genuine_submit(lid)
-        obj["v"] = data.draw(st.one_of(st.integers(-5, 2**63).filter(lambda v: v != 1), st.text(max_size=5), st.none(), st.floats().filter(lambda v: v != 1)))
+        obj["v"] = data.draw(st.one_of(st.integers(-5, 2**63).filter(lambda v: v != SCHEMA_VERSION), st.text(max_size=5), st.none(),
+                                       st.floats().filter(lambda v: v != SCHEMA_VERSION)))
         code = "wrong_version"
     elif kind == "run":
         other = data.draw(st.from_regex(r"\A[A-Za-z0-9_-]{1,64}\Z").filter(lambda r: r != live.run_id))
@@ -393,7 +394,7 @@ def test_lease_refuses_mutated_and_forged_requests(live, data):
         elif kind == "run":
             obj["run"] = data.draw(st.from_regex(r"\A[A-Za-z0-9_-]{1,64}\Z").filter(lambda r: r != live.run_id))
         else:
-            obj["v"] = data.draw(st.integers(-5, 100).filter(lambda v: v != 1))
+            obj["v"] = data.draw(st.integers(-5, 100).filter(lambda v: v != SCHEMA_VERSION))
         raw = packed(obj)
     code = live.expected_lease(raw)
     assume(code != "granted")  # a well-formed request is not hostile: it would get a lease
@@ -494,7 +495,7 @@ class Flood:
             obj = LeaseRequest(run=live.run_id, it=0, worker="hostile-f", rate=1.0).to_wire()
             field, allowed = rng.choice([("rate", {"bad_field"}), ("worker", {"bad_field"}), ("v", {"wrong_version"})])
             obj[field] = rng.choice({"rate": [-1.0, "x", None, float("nan")], "worker": ["a/b", None, 7, "", "*"],
-                                     "v": [0, 2, "1", None]}[field])
+                                     "v": [0, SCHEMA_VERSION + 1, str(SCHEMA_VERSION), None]}[field])
             key, raw = live.keys.lease, packed(obj)
         else:
             if lease is None:
@@ -510,7 +511,7 @@ class Flood:
             else:
                 if kind == "version":
                     obj = Submit(**fields).to_wire()
-                    obj["v"] = rng.choice([0, 2, 99, "1"])
+                    obj["v"] = rng.choice([0, SCHEMA_VERSION + 1, 99, str(SCHEMA_VERSION)])
                     raw, allowed = packed(obj), {"wrong_version"}
                 elif kind == "run":
                     raw, allowed = Submit(**{**fields, "run": "someone-else"}).encode(), {"wrong_run"}

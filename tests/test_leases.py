@@ -47,7 +47,9 @@ def test_expired_lease_is_reissued_and_late_result_is_a_duplicate():
     assert (a.start, a.stop) == (0, 2)
     b = book.grant("w1", 0.0, 1, now=0.0)
     assert book.grant("w1", 0.0, 1, now=0.5) is None  # its own leases only: no self-backup
+    assert book.fully_leased
     assert [r.lease for r in book.expire(now=a.deadline + 0.01)] == [a.lease, b.lease]
+    assert not book.fully_leased  # expired: its indices are free again
     again = book.grant("w2", 0.0, 1, now=2.0)
     assert (again.start, again.stop) == (0, 2)
     book.accept(again, 0, *results(again, 3.0))
@@ -95,7 +97,9 @@ def test_lease_shares_follow_measured_speed_with_a_floor_against_liars():
 def test_affinity_offers_each_worker_its_previous_range_and_others_leave_it_for_last():
     prev = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
     a = prev.grant("a", 1e4, 2, 0.0, pool_rate=2e4)
+    assert not prev.fully_leased
     b = prev.grant("b", 1e4, 2, 0.0, pool_rate=2e4)
+    assert prev.fully_leased  # what Lease.last tells b: prepare the next iteration after submitting
     prev.grant("c", 1e4, 3, 10.0)  # nothing free: a backup of a straggler, never an affine range
     assert prev.first_ranges() == {"a": (a.start, a.stop), "b": (b.start, b.stop)}
     book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024), affinity=prev.first_ranges())

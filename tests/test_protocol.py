@@ -53,6 +53,7 @@ def test_arrays_travel_as_little_endian_raw_bytes():
     "mutate, code",
     [
         (lambda o: o.update(v=SCHEMA_VERSION + 1), "wrong_version"),
+        (lambda o: o.update(v=float(SCHEMA_VERSION)), "wrong_version"),
         (lambda o: o.update(type="nonsense"), "wrong_type"),
         (lambda o: o.pop("costs"), "bad_field"),
         (lambda o: o.update(extra=1), "bad_field"),

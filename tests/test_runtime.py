@@ -175,8 +175,9 @@ def test_a_worker_started_before_its_coordinator_waits_for_it(tmp_path, endpoint
 
 
 def test_workers_prepare_their_next_lease_and_the_run_is_unchanged(tmp_path, endpoint, run_in_thread):
-    """Told to wait, a worker prepares the seed-only work of the range it expects next; the
-    coordinator's affinity gives it that range, and the result is the same as without preparing."""
+    """Having sent the batch's last lease (or told to wait), a worker prepares the seed-only work of
+    the range it expects next; the coordinator's affinity gives it that range, and the result is the
+    same as without preparing."""
     import threading
 
     from rollout_worker.worker import Worker
@@ -197,10 +198,12 @@ def test_workers_prepare_their_next_lease_and_the_run_is_unchanged(tmp_path, end
         for w, t in zip(ws, threads):
             t.join(30)
             w.stop.set()
-        outcome[ahead] = (policies(run.records), [r["cost"]["mean"] for r in run.records], sum(w.stats["prepared_used"] for w in ws),
-                          run.records[-1]["leases"]["affine"])
+        outcome[ahead] = (policies(run.records), [r["cost"]["mean"] for r in run.records], ws[0].stats["prepared_used"],
+                          run.records[-1]["leases"]["affine"], ws[0].stats["prepared_after_submit"])
     assert outcome[True][:2] == outcome[False][:2]
-    # Prepared leases were used, and only when asked for. (A worker prepares only when it is told to
-    # wait; on a loaded machine the next policy may beat its lease request, so not every time.)
-    assert outcome[True][2] >= 1 and outcome[False][2] == 0
-    assert outcome[True][3] >= 3  # the coordinator gave the worker its range again
+    # Prepared leases were used, and only when asked for. The worker's lease is the batch's last
+    # (Lease.last), so it prepares right after sending its results, every iteration: from the third
+    # on (iteration 0 starts with a 4-sample probe) each lease is its range again, prepared.
+    assert outcome[True][2] >= 5 and outcome[False][2] == 0
+    assert outcome[True][4] >= 6 and outcome[False][4] == 0
+    assert outcome[True][3] >= 5  # the coordinator gave the worker its range again
