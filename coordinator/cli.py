@@ -1,6 +1,7 @@
 """`props-coord`: run PROPS (or a baseline) over Zenoh, and watch or query runs on the bus."""
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import os
@@ -114,6 +115,10 @@ def start(
     def attach(coordinator):
         if view is not None:
             view.coordinator = coordinator
+        # This process is the run's: the modules, the task and its kernels, built by now, live as
+        # long as it does. Out of the collector's sight, a full collection cannot stall an update for
+        # tens of ms (measured in the workers: 35 ms, every ~75 batches).
+        gc.freeze()
 
     try:
         if view is not None:

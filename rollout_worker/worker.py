@@ -6,6 +6,7 @@ at any moment. With --procs P the worker runs P such loops in processes started 
 """
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import multiprocessing as mp
@@ -77,8 +78,11 @@ class _Prepared:
 
 
 class Worker:
-    def __init__(self, config: WorkerConfig, stop: threading.Event | None = None) -> None:
+    def __init__(self, config: WorkerConfig, stop: threading.Event | None = None, *, own_process: bool = False) -> None:
+        """own_process: this worker is the process's only job (a spawned simulation process), so it
+        may tune the process (the garbage collector); False in a host program's thread."""
         self.config = config
+        self.own_process = own_process
         self.worker_id = keys.check_id(config.worker_id or default_worker_id(), "worker id")
         self.stop = stop or threading.Event()
         self.cache = _Cache()
@@ -149,6 +153,11 @@ class Worker:
             token = session.liveliness().declare_token(k.alive_worker(self.worker_id))
             # Policies are pushed too: a worker told to wait wakes as soon as the next one is out.
             pushed = session.declare_subscriber(k.policy, self._on_policy_push)
+            if self.own_process:
+                # Everything loaded so far (numba, zenoh, the task's kernels) lives as long as the
+                # process: out of the collector's sight, a full collection costs 0.3 ms, not 35
+                # (measured: it stalled a car lease every ~75 batches).
+                gc.freeze()
             try:
                 return self._serve(session, k)
             except SpecRefused as e:
@@ -372,7 +381,7 @@ def _process_main(config: WorkerConfig, log_level: int) -> None:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    exit_process(Worker(config, stop).run())
+    exit_process(Worker(config, stop, own_process=True).run())
 
 
 def start_processes(config: WorkerConfig, procs: int, log_level: int = logging.INFO) -> list[mp.Process]:
