@@ -99,6 +99,7 @@ class Coordinator:
         self.rejected: Counter = Counter()
         self.lease_counts: Counter = Counter()
         self.phase = "starting"  # starting | collect | update | finished
+        self.parked: list = []  # (query, LeaseRequest) held during an update, answered by publish()
         self.latest: dict | None = None
         self.finished_reason: dict | None = None
         self.history_predicted: float | None = None
@@ -214,8 +215,9 @@ class Coordinator:
                 except Exception:  # the session may already be closing
                     pass
             # After the queryables are gone (and a callback already running has finished), so that no
-            # refusal is counted but never published or written.
+            # refusal is counted but never published or written, and no lease request is left held.
             time.sleep(0.05)
+            self._answer_parked()
             self._flush()
 
     def _linger(self, stop: threading.Event, grace_s: float = 5.0) -> None:
@@ -252,6 +254,7 @@ class Coordinator:
             self.current = IterationState(it, plan, policy, book, time.monotonic(), draws)
             self.phase = "collect"
         self.pub_policy.put(policy.encode())
+        self._answer_parked()
 
     # collect: wait until every sample index is in, expiring leases meanwhile
     def collect(self, stop: threading.Event) -> bool:
@@ -357,6 +360,7 @@ class Coordinator:
         self._checkpoint(finished=True)
         with self.lock:
             self.phase = "finished"
+        self._answer_parked()
         self._event("run_finished", reasons=reasons, final=final)
         self._flush()
         return final
@@ -385,27 +389,54 @@ class Coordinator:
         return msg
 
     def _on_lease(self, query: zenoh.Query) -> None:
-        with query:
+        parked = False
+        try:
             req = self._decode(query, LeaseRequest)
             if req is None:
                 return
             with self.lock:
-                cur, phase = getattr(self, "current", None), self.phase
-                if phase == "finished":
-                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
-                elif phase != "collect" or cur is None:
-                    # Workers also subscribe to the policy, so the next one wakes them before this.
-                    # Short: the push of the next policy normally wakes them sooner, but the run may
-                    # end instead, and a worker that asks again soon learns it and leaves at once.
-                    reply = Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.05, reason=f"coordinator is in {phase}")
-                else:
-                    rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic(), self._pool_rate(req.worker, req.rate))
-                    if rec is None:
-                        reply = Wait(run=self.keys.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
-                    else:
-                        reply = Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
-                                      deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased)
+                cur = getattr(self, "current", None)
+                if self.phase == "update" or (self.phase == "collect" and cur is not None and cur.book.complete):
+                    # Held, not answered "wait": the next policy is being computed (or is about to
+                    # be: the batch is in) and publish() answers with a lease of it at once, a push
+                    # and a lease round trip sooner than a worker woken by the push could ask (the
+                    # worker waits within its query timeout: an update takes milliseconds).
+                    self.parked.append((query, req))
+                    parked = True
+                    return
+                reply = self._lease_reply(req)
             query.reply(self.keys.lease, reply.encode(), encoding=bus.MSGPACK)
+        finally:
+            if not parked:
+                query.drop()
+
+    def _lease_reply(self, req: LeaseRequest) -> Lease | Wait:
+        """The answer to a lease request now (under the lock): a lease, or why to wait."""
+        cur, phase = getattr(self, "current", None), self.phase
+        if phase == "finished":
+            return Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
+        if phase != "collect" or cur is None:
+            # Short: the push of the next policy normally wakes the worker sooner, but the run may
+            # end instead, and a worker that asks again soon learns it and leaves at once.
+            return Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=0.05, reason=f"coordinator is in {phase}")
+        rec = cur.book.grant(req.worker, req.rate, len(self.workers), time.monotonic(), self._pool_rate(req.worker, req.rate))
+        if rec is None:
+            return Wait(run=self.keys.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
+        return Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
+                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased)
+
+    def _answer_parked(self) -> None:
+        """Answer the lease requests held during the update, as they would be answered now."""
+        with self.lock:
+            held, self.parked = self.parked, []
+            replies = [(query, self._lease_reply(req)) for query, req in held]
+        for query, reply in replies:
+            try:
+                query.reply(self.keys.lease, reply.encode(), encoding=bus.MSGPACK)
+            except Exception as e:  # the worker gave up meanwhile: its lease expires like any other
+                log.info("a held lease request could not be answered: %s", e)
+            finally:
+                query.drop()
 
     def _pool_rate(self, worker: str, rate: float) -> float:
         """The live workers' summed speed (under the lock), a worker not measured yet counted at the

@@ -9,6 +9,7 @@ import sys
 import textwrap
 import time
 
+import numpy as np
 import pytest
 
 from coordinator.checkpoint import read_progress
@@ -207,3 +208,42 @@ def test_workers_prepare_their_next_lease_and_the_run_is_unchanged(tmp_path, end
     assert outcome[True][2] >= 5 and outcome[False][2] == 0
     assert outcome[True][4] >= 6 and outcome[False][4] == 0
     assert outcome[True][3] >= 5  # the coordinator gave the worker its range again
+
+
+def test_a_lease_request_after_the_batch_is_in_is_held_and_answered_with_the_next_lease(tmp_path, endpoint, run_in_thread, client):
+    """A worker asking while the policy is updated is not told to wait: the coordinator holds its
+    query and answers with a lease of the next iteration as soon as the policy is out (here a raw
+    client plays the only worker, so the request certainly comes after the batch is complete)."""
+    from props.sampling import SamplingPlan, draw_gains
+    from protocol import Ack, Lease, LeaseRequest, Policy, RunKeys, Submit, Wait, bus, decode
+
+    cfg = quadratic(tmp_path, endpoint, M=8, max_iterations=2, lease=LeasePolicy(first_size=8, max_size=8, min_deadline_s=3.0))
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+
+    def ask(key, payload):
+        got = bus.request(session, key, payload, 10.0)
+        assert got is not None and got[0], got
+        return got[1]
+
+    def lease_request():
+        return decode(ask(keys.lease, LeaseRequest(run=cfg.run_id, it=0, worker="raw", rate=1e6).encode()), Lease, Wait)
+
+    lease = None
+    deadline = time.monotonic() + 30
+    while not isinstance(lease, Lease) and time.monotonic() < deadline:
+        lease = lease_request() if bus.request(session, keys.policy, b"", 2.0) else None
+    assert isinstance(lease, Lease) and (lease.it, lease.start, lease.stop, lease.last) == (0, 0, 8, True)
+    for it in range(2):
+        policy = decode(ask(keys.policy, b""), Policy)
+        assert policy.it == it
+        xi = draw_gains(SamplingPlan(policy.mu, policy.factor, policy.antithetic), policy.seed, it, range(8))
+        sub = Submit(run=cfg.run_id, it=it, lease=lease.lease, worker="raw", start=0, stop=8, xi=xi, costs=np.full(8, 1.0),
+                     collided=np.zeros(8, bool), sim_s=0.01)
+        assert decode(ask(keys.submit, sub.encode()), Ack).accepted == 8
+        lease = lease_request()  # the batch is complete: held through the update
+        if it == 0:
+            assert isinstance(lease, Lease) and (lease.it, lease.start, lease.stop) == (1, 0, 8)
+    # After the last batch there is no next policy: the held request learns that the run finished.
+    assert isinstance(lease, Wait) and lease.finished
+    assert run.join(30)["iteration"] == 1
