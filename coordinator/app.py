@@ -4,13 +4,15 @@ from __future__ import annotations
 import logging
 import re
 import threading
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from protocol import bus
 from rollout_worker.worker import WorkerConfig, start_processes
 
 from .config import ConfigError, RunConfig
-from .run import Coordinator
+
+if TYPE_CHECKING:
+    from .run import Coordinator
 
 log = logging.getLogger("props.coordinator")
 
@@ -61,6 +63,10 @@ def start(
     # builds its task and opens the router (they retry until it listens).
     workers = start_processes(wcfg, cfg.local_workers, logging.WARNING) if wcfg is not None else []
     try:
+        # Imported after the spawn: its imports (scipy.optimize, numba: 0.5 s) then overlap the
+        # workers' start instead of delaying it (measured: the first lease came 0.5 s sooner).
+        from .run import Coordinator
+
         coordinator = Coordinator(cfg, resume=resume, on_progress=on_progress)
     except BaseException:
         _stop_workers(workers, finished=False)

@@ -21,7 +21,7 @@ import zenoh
 from threadpoolctl import threadpool_limits
 
 from props.algorithms import make_algorithm
-from props.bound import certify
+from props.bound import certify, warm_up
 from props.replay import Batch, Replay
 from props.sampling import SamplingPlan, gains_from_draws, standard_draws
 from props.termination import check_termination
@@ -186,6 +186,7 @@ class Coordinator:
         try:
             self._event("run_started", config=self.config.to_dict(), resumed_at=self.iteration)
             self.publish(self.iteration, self.alg.plan(self.alg_state))
+            warm_up()  # while the first batch is out: the first update would pay for it
             while True:
                 if not self.collect(stop):
                     return {"interrupted": True, "iteration": self.iteration}

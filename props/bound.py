@@ -111,6 +111,12 @@ def _x_dpsi(lx: np.ndarray) -> np.ndarray:
     return np.where(lx > _LX_BIG, 2.0, x * (1.0 + x) / (1.0 + x * (1.0 + 0.5 * x)))
 
 
+def warm_up() -> None:
+    """Load the compiled J+ kernel now (numba's cache: ~0.15 s on the first call), so that the first
+    update does not pay for it: the coordinator calls this while its first batch is simulated."""
+    psi_sums(np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.ones(1), 0.0)
+
+
 def _as_plan(policy: GaussianPolicy | SamplingPlan) -> SamplingPlan:
     if isinstance(policy, GaussianPolicy):
         return policy.to_plan()
