@@ -1,16 +1,22 @@
 """Runtime benchmark (issue 4): how much of the machine a run turns into rollouts, and how fast the
 coordinator takes results. Run by hand:
 
-    python bench/bench_runtime.py [--workers W] [-M 300] [--iterations 20] [--part a|b|both] [--json out.json]
+    python bench/bench_runtime.py [--workers W] [-M 300] [--iterations 1000] [--part a|b|both] [--json out.json]
 
 (a) Efficiency. `props-coord start --task car -M 300 --local-workers W` end to end (a subprocess,
     from launch to exit), side by side with the pure simulation throughput of W spawned processes
     simulating the very same rollouts (the run's policies, seeds and sample indices, read back from
     its progress records) as M-sized batches in a loop, with nothing else: no bus, no leases, no
     updates. Reported as a ratio, and the wall time of the run taken apart: startup (launch to the
-    first batch), batches (leases, simulation, submissions), updates (report, certificate, PROPS
-    update, checkpoint, next policy) and shutdown. Inside a batch the loss is split between lease
-    sizes (the same rollouts simulated in lease-sized batches) and the bus (the rest).
+    first batch), batches (publication to the last result), updates (batch in to the next policy
+    out: the PROPS update) and shutdown. Workers do the seed-only part of their next lease (draws,
+    contexts) while the update runs, so a batch holds less than its rollouts' whole work and
+    "inside batches" can exceed 100%; the end-to-end ratio is the figure that counts.
+    The default run is long (1000 iterations, a bound threshold no run reaches) so that the ratio
+    measures throughput, not the one-off start; the quick start's own run (about 90 iterations,
+    ~4 s of which ~1 s is starting processes) is --iterations 200 --bound-threshold 4.5. The default
+    W is the cores but one: the coordinator needs about 10 ms of CPU per iteration, which W = cores
+    takes from the workers (measure it with --workers equal to the cores).
 (b) Coordinator capacity. One coordinator (a subprocess) with a batch of M = 100000; submitter
     threads in several processes first lease the whole batch (leases of up to 1024 samples), compute
     the true gains of every sample, then all submit at once: accepted samples per second between
@@ -73,8 +79,7 @@ def run_coordinator(args, run_dir: Path) -> dict:
     cmd = [sys.executable, "-m", "coordinator.cli", "start", "--task", args.task, "-M", str(args.M), "--max-iterations",
            str(args.iterations), "--seed", str(args.seed), "--local-workers", str(args.workers), "--listen",
            f"tcp/127.0.0.1:{port}", "--run-dir", str(run_dir), "--run-id", "rt-" + uuid.uuid4().hex[:6], "--no-display"]
-    if args.bound_threshold is not None:
-        cmd += ["--bound-threshold", str(args.bound_threshold)]
+    cmd += ["--bound-threshold", str(args.bound_threshold)]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     arrivals = []
@@ -193,12 +198,12 @@ def part_a(args) -> dict:
     print(f"  efficiency: {100 * ratio:.1f}% end to end (goal >= 90%); {100 * in_run / pure['rollouts_per_s']:.1f}% without process "
           f"startup and shutdown; {100 * cycle / pure['rollouts_per_s']:.1f}% from the second batch on (batches and updates); "
           f"{100 * in_batches / pure['rollouts_per_s']:.1f}% inside batches, {100 * steady / pure['rollouts_per_s']:.1f}% inside batches "
-          f"from the second on")
+          f"from the second on (workers prepare during updates: this can exceed 100%)")
     print(f"  where the {run['wall']:.2f} s went: startup {startup:.2f} s (interpreters, imports, router, worker spawn), "
           f"batches {sum(batch):.2f} s [simulation at the pure rate {ideal_batches:.2f} s, smaller batches "
           f"{breakdown['of_which_smaller_batches_s']:.2f} s, leases/submissions/tail {breakdown['of_which_bus_leases_tail_s']:.2f} s; "
-          f"first batch {batch[0]:.2f} s incl. JIT loading], updates {sum(updates):.2f} s ({1e3 * np.mean(updates):.0f} ms each: "
-          f"report, certificate, PROPS update, checkpoint, next policy), shutdown {shutdown:.2f} s")
+          f"first batch {batch[0]:.2f} s incl. JIT loading], updates {sum(updates):.2f} s ({1e3 * np.mean(updates):.1f} ms each: "
+          f"the PROPS update, while workers prepare; the report and checkpoint run during the next batch), shutdown {shutdown:.2f} s")
     cpu_eff = pure["cpu_s_per_rollout"] * K * M / run["coordinator_cpu_s"]
     print(f"  leases per batch {np.mean(leases_per_batch):.1f} (mean {mean_lease:.0f} rollouts each) + {np.mean(backups_per_batch):.1f} backups; "
           f"CPU of the run {run['coordinator_cpu_s']:.2f} s (coordinator and its local workers) against {pure['cpu_s_per_rollout'] * K * M:.2f} s "
@@ -348,13 +353,14 @@ TASK = "car"  # (a)'s scenario, set from --task (read by the pure simulation pro
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--part", choices=["a", "b", "both"], default="both")
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="W: local workers and pure simulation processes")
+    ap.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1) - 1),
+                    help="W: local workers and pure simulation processes (default: the cores but one, for the coordinator)")
     ap.add_argument("-M", type=int, default=300)
     ap.add_argument("--task", choices=["car", "quadrotor"], default="car", help="(a) the scenario run end to end")
-    ap.add_argument("--iterations", type=int, default=20, help="(a) --max-iterations of the run")
-    ap.add_argument("--bound-threshold", type=float, default=None,
-                    help="(a) the run's --bound-threshold (default: the task's, so the run is the quick start's; "
-                         "1e-9 runs all --iterations)")
+    ap.add_argument("--iterations", type=int, default=1000, help="(a) --max-iterations of the run")
+    ap.add_argument("--bound-threshold", type=float, default=1e-9,
+                    help="(a) the run's --bound-threshold (default 1e-9: never reached, the run is --iterations long; "
+                         "4.5, the car's default, times the quick start's run)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=1, help="passes of the pure simulation over the run's batches")
     ap.add_argument("--submitters", type=int, default=4, help="(b) submitter processes")
