@@ -81,6 +81,8 @@ class ExpectedDraws:
 
 
 class Coordinator:
+    MAX_PARKED = 1024  # lease requests held at once; beyond, "wait" (a flood must not pile up queries)
+
     def __init__(self, config: RunConfig, *, resume: bool = False, on_progress: Callable[[dict], None] | None = None):
         self.config = config.resolved()
         self.keys = RunKeys(self.config.run_id)
@@ -397,7 +399,8 @@ class Coordinator:
                 return
             with self.lock:
                 cur = getattr(self, "current", None)
-                if self.phase == "update" or (self.phase == "collect" and cur is not None and cur.book.complete):
+                between = self.phase == "update" or (self.phase == "collect" and cur is not None and cur.book.complete)
+                if between and len(self.parked) < self.MAX_PARKED:
                     # Held, not answered "wait": the next policy is being computed (or is about to
                     # be: the batch is in) and publish() answers with a lease of it at once, a push
                     # and a lease round trip sooner than a worker woken by the push could ask (the
