@@ -20,9 +20,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import platform
 import resource
-import socket
 import subprocess
 import sys
 import tempfile
@@ -35,33 +33,12 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from common import free_port, machine  # noqa: E402  (bench/, the script's own folder)
 
 from protocol import Lease, Wait, decode  # noqa: E402
 from rollout_worker.worker import Worker, WorkerConfig  # noqa: E402
 
 CLK = os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def machine() -> str:
-    model = "unknown cpu"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    from importlib.metadata import version
-
-    return (f"{platform.node()} | {model} | os.cpu_count() = {os.cpu_count()} | {platform.platform()} | "
-            f"python {platform.python_version()} | eclipse-zenoh {version('eclipse-zenoh')} | "
-            f"load average {os.getloadavg()[0]:.2f} at start")
 
 
 class TimedWorker(Worker):
@@ -75,10 +52,17 @@ class TimedWorker(Worker):
         self.silent = 0  # queries nobody answered, once the coordinator had answered this worker once
         self.answered = False
 
-    def _ask(self, session, key, payload):
+    def _ask(self, session, key, payload, meanwhile=None):
+        spent = [0.0]  # the work done while the query is out is not its round trip
+
+        def timed():
+            t0 = time.perf_counter()
+            meanwhile()
+            spent[0] = time.perf_counter() - t0
+
         t = time.perf_counter()
-        got = super()._ask(session, key, payload)
-        dt = time.perf_counter() - t
+        got = super()._ask(session, key, payload, timed if meanwhile is not None else None)
+        dt = time.perf_counter() - t - spent[0]
         if got is None:
             self.silent += self.answered
             return got

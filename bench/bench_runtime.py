@@ -33,8 +33,6 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import platform
-import socket
 import subprocess
 import sys
 import tempfile
@@ -47,25 +45,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def machine() -> str:
-    from importlib.metadata import version
-
-    model = "unknown cpu"
-    try:
-        model = next(x.split(":", 1)[1].strip() for x in Path("/proc/cpuinfo").read_text().splitlines() if x.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return (f"{platform.node()} | {model} | os.cpu_count() = {os.cpu_count()} | {platform.platform()} | python "
-            f"{platform.python_version()} | numpy {np.__version__} | eclipse-zenoh {version('eclipse-zenoh')} | "
-            f"load average {os.getloadavg()[0]:.2f}")
+from common import free_port, machine  # noqa: E402  (bench/, the script's own folder)
 
 
 def pct(xs, q):
