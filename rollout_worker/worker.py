@@ -246,10 +246,10 @@ class Worker:
 
     def _prepare_next(self, it: int) -> bool:
         """Told to wait in iteration `it` (its batch is leased out, or the policy is being updated), or
-        having sent the results of its last lease: do now the seed-only work of the lease expected in
-        iteration it + 1. The coordinator offers a
-        worker the range of its first lease of the previous iteration when that range is free
-        (coordinator/leases.py), so that is the guess; a wrong guess costs only this idle time."""
+        having sent the results of the batch's last lease: do now the seed-only work of the lease
+        expected in iteration it + 1. The coordinator offers a worker the range of its first lease of
+        the previous iteration when that range is free (coordinator/leases.py), so that is the
+        guess; a wrong guess costs only this idle time. True when it prepared something new."""
         first, policy, plan, task = self._first_lease, self.cache.policy, self.cache.plan, self.cache.task
         if first is None or policy is None or task is None or first[:2] != (policy.run, it):
             return False
@@ -276,7 +276,8 @@ class Worker:
         if p.key == self._prepared_key(policy, plan, lease.it, lease.start, lease.stop):
             self._prepared = None
             return p
-        if p.key[0] != lease.run or p.key[6] <= lease.it:
+        prepared_run, prepared_it = p.key[0], p.key[6]  # see _prepared_key
+        if prepared_run != lease.run or prepared_it <= lease.it:
             self._prepared = None  # a guess that did not come true
         return None
 
