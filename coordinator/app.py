@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 import re
 import threading
+import time
 from typing import TYPE_CHECKING, Callable
 
 from protocol import bus
@@ -15,6 +16,10 @@ if TYPE_CHECKING:
     from .run import Coordinator
 
 log = logging.getLogger("props.coordinator")
+
+
+class LocalWorkersFailed(RuntimeError):
+    """Every local worker process died and no other worker serves the run: it would wait forever."""
 
 
 def local_endpoint(endpoint: str) -> str:
@@ -56,13 +61,16 @@ def start(
     attach: Callable[[Coordinator], None] | None = None,
     on_wait: Callable[[str], None] | None = None,
     certify_only: tuple[dict, list] | None = None,
+    algorithm=None,
 ) -> dict:
     """Run to the stopping rule (or until `stop` is set); returns the final record.
 
     As a client (--connect) it waits for a router, saying so through on_wait (default: a logged
     warning); stopped meanwhile, it returns {"interrupted": True, ...} having written nothing. On
     every way out, local workers are stopped and the session closed. certify_only: (final record,
-    targets) of a finished run, to certify it on the bus instead of running the search."""
+    targets) of a finished run, to certify it on the bus instead of running the search. algorithm:
+    an object following props/algorithms/base.py's ask/tell contract, for a config whose algorithm
+    is config.CUSTOM_ALGORITHM + its name (coordinator.api.run builds both)."""
     cfg = config.resolved()
     stop = stop or threading.Event()
     conf = session_config(cfg)
@@ -80,13 +88,18 @@ def start(
         # workers' start instead of delaying it (measured: the first lease came 0.5 s sooner).
         from .run import Coordinator
 
-        coordinator = Coordinator(cfg, resume=resume, on_progress=on_progress, certify_only=certify_only)
+        coordinator = Coordinator(cfg, resume=resume, on_progress=on_progress, certify_only=certify_only, algorithm=algorithm)
         if attach is not None:
             attach(coordinator)
+        failed: list[str] = []
+        if workers:
+            _watch_local_workers(workers, coordinator, stop, failed)
         try:
             result = coordinator.run(session, stop)
         finally:
             finished = coordinator.phase == "finished"
+        if failed and not finished:
+            raise LocalWorkersFailed(failed[0])
     finally:
         try:
             _stop_workers(workers, finished=finished)
@@ -95,6 +108,28 @@ def start(
                 session.close()
     result["run_dir"] = cfg.run_dir
     return result
+
+
+def _watch_local_workers(workers, coordinator: "Coordinator", stop: threading.Event, failed: list[str],
+                         poll_s: float = 0.5) -> None:
+    """Stop the run, with a reason, once every local worker has died (not left: a worker leaves with
+    status 0 when the run finishes) while no other worker holds a token on the bus. Without it a run
+    whose workers cannot start (an import error, a task they refuse) waited forever."""
+
+    def watch():
+        while not stop.is_set() and coordinator.phase != "finished":
+            codes = [w.exitcode for w in workers]
+            if all(c is not None for c in codes) and any(c != 0 for c in codes):
+                with coordinator.lock:
+                    others = len(coordinator.workers)
+                if not others:
+                    failed.append(f"all {len(workers)} local worker process(es) exited (status {sorted(set(codes))}) and no "
+                                  "other worker serves the run: see their messages above; the run can be continued with --resume")
+                    stop.set()
+                    return
+            time.sleep(poll_s)
+
+    threading.Thread(target=watch, name="props-local-workers", daemon=True).start()
 
 
 def _stop_workers(workers, finished: bool) -> None:

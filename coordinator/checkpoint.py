@@ -395,9 +395,9 @@ def _refuse_old(run_dir: Path) -> None:
     old = Path(run_dir) / OLD_CHECKPOINT
     if old.exists():
         raise CheckpointError(
-            old, f"written by an older version of props-coord (checkpoint format 1, a Python pickle); pickles are "
-                 f"not loaded, since loading one can run any code, and there is no migration. Start a new run in "
-                 f"another directory (or finish this one with the version that wrote it)",
+            old, "written by an older version of props-coord (checkpoint format 1, a Python pickle); pickles are "
+                 "not loaded, since loading one can run any code, and there is no migration. Start a new run in "
+                 "another directory (or finish this one with the version that wrote it)",
         )
 
 

@@ -42,7 +42,7 @@ ConnectOpt = Annotated[
 
 
 @app.callback()
-def main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False) -> None:
+def _options(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False) -> None:
     logging.basicConfig(level=logging.DEBUG if verbose else logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
@@ -175,7 +175,7 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
             _fail(str(e), CheckpointWriteError.exit_code)
         except CheckpointError as e:  # refused, never loaded: a service must not restart into it
             _fail(str(e), CheckpointError.exit_code)
-        except (ValueError, FileExistsError, FileNotFoundError, ConnectionError) as e:
+        except (ValueError, FileExistsError, FileNotFoundError, ConnectionError, runner.LocalWorkersFailed) as e:
             _fail(str(e))
     raise AssertionError("unreachable")
 
@@ -365,6 +365,33 @@ def plot(
         console.print(f"[yellow]no trajectory figures:[/] {e}")
     for p in paths:
         console.print(f"wrote {p}")
+
+
+@app.command("check-task")
+def check_task(
+    name: Annotated[str, typer.Argument(metavar="NAME", help="A task installed on this host (props-worker --list-tasks).")],
+    samples: Annotated[int, typer.Option("--samples", "-n", min=4, metavar="N", help="Rollouts drawn from the task's default policy.")] = 64,
+    seed: Annotated[int, typer.Option(metavar="N", help="Seed of the gains and context seeds drawn.")] = 0,
+) -> None:
+    """Check a task against the task contract (docs/tasks.md), with its default parameters: declared
+    attributes, spec round trip, output shapes, costs in [0, b] and a collision costing b,
+    bit-identical results in any grouping of rows, prepare, trajectories, and its speed. Exit 0 when
+    every check passes, 1 when one does not, 2 when there is no such task."""
+    from rollout_worker.tasks import TaskSpecError, default_task
+    from rollout_worker.tasks.conformance import check_task as run_checks
+
+    from .leases import LeasePolicy
+
+    try:
+        task = default_task(name)
+    except TaskSpecError as e:
+        _fail(str(e))
+    except Exception as e:  # the plugin's own code (its Params defaults, its __init__)
+        _fail(f"task {name!r} cannot be built with its default parameters: {type(e).__name__}: {e}", 1)
+    lease = LeasePolicy()  # a first lease (first_size samples) must be in before min_deadline_s
+    report = run_checks(task, samples=samples, seed=seed, max_rollout_s=lease.min_deadline_s / lease.first_size)
+    console.print(report.text(), markup=False, highlight=False, soft_wrap=True)
+    raise typer.Exit(0 if report.passed else 1)
 
 
 @app.command()

@@ -23,16 +23,18 @@ from protocol.messages import MAX_SAMPLES
 from .checkpoint import CONFIG
 from .leases import LeasePolicy
 
-# The paper does not say where its runs stopped. Each task's default threshold is one its default
-# policy starts well above (car 17.4, quadrotor 27.8 at iteration 0, M = 300) and PROPS reaches in
-# about 50 (car) or 75 (quadrotor) iterations, i.e. in well under two minutes on 2 cores; measured,
-# see README "Choices". max_iterations is the backstop when a threshold is out of reach.
-DEFAULT_BOUND_THRESHOLD = {"car": 4.5, "quadrotor": 6.0, "quadratic": 2.0}
+# max_iterations is the backstop when a task's default bound threshold is out of reach, or it has none
+# (each task declares its own: Task.default_bound_threshold; README "Choices").
 DEFAULT_MAX_ITERATIONS = 200
 
 # What decides a run's result (its batches, policies and bounds). A resumed run keeps these: its
 # checkpoint was computed with them, and the result must be the one an uninterrupted run gives.
 RESULT_SETTINGS = ("task", "task_params", "algorithm", "algorithm_config", "M", "L", "delta", "seed", "run_id", "run_dir")
+
+
+# The algorithm name of a run given an algorithm object (coordinator.api.run(algorithm=obj)): the
+# prefix, then the object's name. Only the same object can resume such a run.
+CUSTOM_ALGORITHM = "custom:"
 
 
 class ConfigError(ValueError):
@@ -53,7 +55,7 @@ def option_name(setting: str) -> str:
 
 @dataclass(frozen=True)
 class RunConfig:
-    task: str = _doc("car", "Scenario: car | quadrotor | quadratic.")
+    task: str = _doc("car", "Task, by its registered name: car, quadrotor, quadratic, cartpole or a plugin's (props-worker --list-tasks; docs/tasks.md).")
     task_params: dict = _doc(None, "Overrides of the task's parameters ([task_params] in TOML; docs/vehicles.md).", factory=dict)
     algorithm: str = _doc("props", "props | rwr | reps | pgpe | lsfd | cmaes.")
     algorithm_config: dict = _doc(None, "The algorithm's hyperparameters ([algorithm_config] in TOML; docs/algorithms.md).", factory=dict)
@@ -61,7 +63,7 @@ class RunConfig:
     L: int = _doc(20, "Batches kept in the replay, the window the bound is computed on (paper: 20).")
     delta: float = _doc(0.05, "The cost and collision bounds hold jointly with probability >= 1 - delta (paper: 0.05).")
     seed: int = _doc(0, "Seed root: sample j of iteration i depends on (seed, i, j) alone, whatever the workers.")
-    bound_threshold: float | None = _doc(None, "Stop once the PAC bound on cost is at or below this (default: the task's; car 4.5, quadrotor 6.0, quadratic 2.0).")
+    bound_threshold: float | None = _doc(None, "Stop once the PAC bound on cost is at or below this (default: the task's; car 4.5, quadrotor 6.0, quadratic 2.0; none: run to --max-iterations).")
     collision_threshold: float | None = _doc(None, "Also stop once the PAC bound on P(collision) is at or below this (default: no such rule).")
     max_iterations: int = _doc(DEFAULT_MAX_ITERATIONS, "Stop after this many batches.")
     audit_fraction: float = _doc(0.02, "Share of each worker's samples in every batch the coordinator re-simulates (at least one); a mismatch quarantines the worker.")
@@ -81,8 +83,12 @@ class RunConfig:
         def bad(name, why):
             raise ConfigError(f"setting '{name}': {why}")
 
-        if self.task not in DEFAULT_BOUND_THRESHOLD:
-            bad("task", f"unknown task {self.task!r}; choose one of {sorted(DEFAULT_BOUND_THRESHOLD)}")
+        from rollout_worker.tasks import TaskSpecError, task_class
+
+        try:
+            task_class(self.task)
+        except TaskSpecError as e:
+            bad("task", f"{e} (props-worker --list-tasks; a plugin's task needs its package installed here)")
         if self.M < 2:
             bad("M", f"must be an integer >= 2, got {self.M!r}")
         if self.L < 1:
@@ -127,6 +133,11 @@ class RunConfig:
         from props.algorithms import make_algorithm
 
         given = self.algorithm_config
+        if self.algorithm.startswith(CUSTOM_ALGORITHM):
+            # An object the Python API was given (coordinator.api.run): configured in Python, not here.
+            if given:
+                raise ConfigError(f"setting 'algorithm_config': {self.algorithm!r} is an algorithm object; configure it in Python")
+            return
         if self.algorithm == "props":
             # PROPS minimizes the bound the run publishes: on another window or at another delta it
             # would leave the domain of the bound it is judged by (measured: L = 5 in a run of L = 20
@@ -164,7 +175,9 @@ class RunConfig:
         """Fill the '' / -1 / None placeholders with concrete values (saved in the run directory).
         The run id is drawn here: resolve once and keep the result (the run directory depends on it)."""
         run_id = self.run_id or f"{self.task}-{secrets.token_hex(3)}"
-        threshold = self.bound_threshold if self.bound_threshold is not None else DEFAULT_BOUND_THRESHOLD[self.task]
+        from rollout_worker.tasks import task_class
+
+        threshold = self.bound_threshold if self.bound_threshold is not None else task_class(self.task).default_bound_threshold
         return dataclasses.replace(
             self,
             run_id=run_id,

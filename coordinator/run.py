@@ -28,11 +28,11 @@ from props.sampling import FixedGains, SamplingPlan, context_seeds, gains_from_d
 from props.termination import check_termination
 from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, decode
 from protocol import bus, records
-from rollout_worker.tasks import make_task
+from rollout_worker.tasks import make_task, published_spec
 
 from .evaluation import certification
 from . import checkpoint as ckpt
-from .config import RunConfig
+from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig
 from .leases import LeaseBook
 
 log = logging.getLogger("props.coordinator")
@@ -80,16 +80,24 @@ class Coordinator:
     MAX_PARKED = 1024  # lease requests held at once; beyond, "wait" (a flood must not pile up queries)
 
     def __init__(self, config: RunConfig, *, resume: bool = False, on_progress: Callable[[dict], None] | None = None,
-                 certify_only: tuple[dict, list] | None = None):
+                 certify_only: tuple[dict, list] | None = None, algorithm=None):
         """resume: continue the run in config.run_dir from its checkpoint. certify_only: (final record,
-        targets) of a finished run to certify (props-coord certify): no search, no checkpoint."""
+        targets) of a finished run to certify (props-coord certify): no search, no checkpoint.
+        algorithm: the object of a run whose config names CUSTOM_ALGORITHM (coordinator.api.run)."""
         self.config = config.resolved()
         self.certify_only = certify_only
         self.keys = RunKeys(self.config.run_id)
         self.run_dir = Path(self.config.run_dir)
         self.on_progress = on_progress or (lambda record: None)
         self.task = make_task(self.config.task_spec())  # RunConfig refused bad task_params already
-        self.alg = make_algorithm(self.config.algorithm, self.config.algorithm_hyperparameters())
+        self.published_spec = published_spec(self.task)  # with the distribution a worker lacking it must install
+        if self.config.algorithm.startswith(CUSTOM_ALGORITHM):
+            if algorithm is None:
+                raise ConfigError(f"run {self.config.run_id!r} uses the algorithm object {self.config.algorithm!r}: only "
+                                  "coordinator.api.run(algorithm=<the same object>) can run or resume it")
+            self.alg = algorithm
+        else:
+            self.alg = make_algorithm(self.config.algorithm, self.config.algorithm_hyperparameters())
         self.lock = threading.Lock()
         self.outbox: queue.SimpleQueue = queue.SimpleQueue()
         self.workers: set[str] = set()
@@ -299,7 +307,7 @@ class Coordinator:
         (protocol.messages.JOBS) whose samples come from the certification streams."""
         M = M or self.config.M
         policy = Policy(
-            run=self.keys.run, it=it, job=job, task=self.task.spec, algorithm=self.config.algorithm,
+            run=self.keys.run, it=it, job=job, task=self.published_spec, algorithm=self.config.algorithm,
             M=M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
             b=float(self.task.cost_bound),
         )
@@ -321,6 +329,8 @@ class Coordinator:
         """Until every sample index is in and the audit of the batch found no liar; False when stopped."""
         cur = self.current
         while True:
+            if stop.is_set():  # also between batches that fill faster than the wait below
+                return False
             while not cur.done.wait(0.05):
                 self._flush()
                 if stop.is_set():

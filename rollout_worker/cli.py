@@ -13,6 +13,27 @@ from .worker import EXIT_SPEC_REFUSED, STOP_GRACE_S, WorkerConfig, run_then_exit
 app = typer.Typer(add_completion=False, help=__doc__)
 
 
+def task_table() -> str:
+    """One line per task this host can run (the props.tasks entry points), or why one cannot load."""
+    from .tasks import TaskSpecError, registry, task_class
+
+    lines = []
+    for name, entry in sorted(registry().items()):
+        try:
+            cls = task_class(name)
+            what = f"version {cls.version}  {cls.description or cls.__doc__ or ''}".strip()
+        except TaskSpecError as e:
+            what = f"cannot load: {e}"
+        lines.append(f"{name:<14} {entry.provider:<24} {what}")
+    return "\n".join(lines) if lines else "no tasks registered: is props-zenoh installed (pip install -e .)?"
+
+
+def _list_tasks(value: bool) -> None:
+    if value:
+        typer.echo(task_table())
+        raise typer.Exit(0)
+
+
 @app.command()
 def serve(
     connect: Annotated[Optional[list[str]], typer.Option("--connect", "-c", help="Router endpoint(s) to join, e.g. tcp/10.0.0.5:7447 (repeatable); default: the --zenoh-config file's, else tcp/127.0.0.1:7447.")] = None,
@@ -22,6 +43,7 @@ def serve(
     zenoh_config: Annotated[Optional[str], typer.Option("--zenoh-config", help="Zenoh config file (TLS, credentials; see deploy/).")] = None,
     exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes (or its coordinator is gone) instead of waiting for it to come back; for an evaluation's many runs use props-coord follow.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    list_tasks: Annotated[bool, typer.Option("--list-tasks", is_eager=True, callback=_list_tasks, help="List the tasks this worker can run (the props.tasks entry points of the installed packages) and exit.")] = False,
 ) -> None:
     """Pull leases of sample indices, simulate them, and submit the costs until acknowledged.
 

@@ -20,6 +20,7 @@ import multiprocessing as mp
 import os
 import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -57,8 +58,8 @@ class WorkerConfig:
     # than they allow is simulated up to them and submitted as such: the coordinator takes a
     # submission of a lease's first part and leases the rest again.
     max_lease_samples: int = 16_384  # samples simulated per lease (16 x the coordinator's default max lease)
-    max_lease_rollout_steps: int = 4_000_000  # task.n_steps x samples per lease: its time (a quadrotor lease of 1024 is 1.5 M)
-    max_lease_bytes: int = 256 << 20  # task.n_steps x samples x BYTES_PER_ROLLOUT_STEP per lease: its memory
+    max_lease_rollout_steps: int = 4_000_000  # task.work_per_rollout x samples per lease: its time (a quadrotor lease of 1024 is 1.5 M)
+    max_lease_bytes: int = 256 << 20  # task.bytes_per_rollout x samples per lease: its memory
 
 
 def default_worker_id() -> str:
@@ -81,10 +82,6 @@ GAIN_LIMIT = 1e6
 # wait): the coordinator's policy pushes wake it sooner anyway, and a forged wait cost an hour.
 MAX_WAIT_S = 2.0
 BACKOFF_S = (0.1, MAX_WAIT_S)  # after bad input: sleep from 0.1 s, doubling to 2 s, reset by an acknowledged submission
-# Estimated bytes a lease holds per rollout step (lease_cap's memory estimate): the heaviest built-in
-# task keeps 3 float64 of force noise per step (the quadrotor's prepare), 48 bytes with the stacked
-# copy, rounded up. The car and the quadratic keep less.
-BYTES_PER_ROLLOUT_STEP = 64
 MAX_REPLY_BYTES = 64 * 1024  # a lease, wait, ack or reject is under 5 KiB (a reason is at most 4096 bytes)
 MAX_POLICY_BYTES = 256 * 1024  # a policy: mu (n <= 64), factor (n, n) at most 32 KiB, a task spec of a few KiB
 MAX_REPLIES = 4  # replies read per query, past those a worker refuses (a forger answering first)
@@ -132,14 +129,15 @@ def check_lease(lease: Lease, policy: Policy) -> str | None:
 
 def lease_cap(task: Task, config: WorkerConfig) -> int:
     """The most samples of one lease this worker simulates for `task`: config.max_lease_samples,
-    the rollout-step and memory budgets (task.n_steps per sample, BYTES_PER_ROLLOUT_STEP each), and
-    a submission that fits a message (xi (k, n), costs, collided). 0: not even one sample."""
-    steps = int(task.n_steps)
-    if steps < 1:
+    the time and memory budgets (what the task declares one rollout costs: work_per_rollout steps,
+    bytes_per_rollout bytes), and a submission that fits a message (xi (k, n), costs, collided).
+    0: not even one sample."""
+    steps, nbytes = int(task.work_per_rollout), int(task.bytes_per_rollout)
+    if steps < 1 or nbytes < 1:
         return 0
     by_message = (MAX_MESSAGE_BYTES - SUBMIT_OVERHEAD) // (8 * task.n + 9)
     return max(0, min(config.max_lease_samples, MAX_SAMPLES, by_message, config.max_lease_rollout_steps // steps,
-                      config.max_lease_bytes // (steps * BYTES_PER_ROLLOUT_STEP)))
+                      config.max_lease_bytes // nbytes))
 
 
 def wait_seconds(wait: Wait) -> float:
@@ -349,7 +347,11 @@ class Worker:
         once instead of a 4-sample probe). A task of another spec is simply built again later."""
         from .tasks import default_task
 
-        task = default_task(name)
+        try:
+            task = default_task(name)
+        except TaskSpecError as e:  # the coordinator's spec decides; its refusal says what to install
+            log.debug("no warm-up: %s", e)
+            return
         mu, _ = task.default_policy()
         gains, seeds = np.tile(mu, (batch, 1)), np.arange(batch, dtype=np.uint64)
         task.simulate(gains[:1], seeds[:1])
@@ -564,8 +566,9 @@ class Worker:
         task = self.cache.task
         why = check_policy(policy, task)
         if why is None and self.cache.cap < 1:
-            why = (f"one rollout of its task ({task.n_steps} steps) exceeds this worker's budget: max_lease_rollout_steps "
-                   f"{self.config.max_lease_rollout_steps}, max_lease_bytes {self.config.max_lease_bytes} at {BYTES_PER_ROLLOUT_STEP} bytes a step")
+            why = (f"one rollout of its task ({task.work_per_rollout} steps, {task.bytes_per_rollout} bytes) exceeds this "
+                   f"worker's budget: max_lease_rollout_steps {self.config.max_lease_rollout_steps}, max_lease_bytes "
+                   f"{self.config.max_lease_bytes}")
         try:
             # A certification of one gain vector runs mu on every sample (factor zeros, protocol.JOBS).
             plan = None if why else (FixedGains(policy.mu) if policy.job == "certify/gains" else SamplingPlan(policy.mu, policy.factor, policy.antithetic))
@@ -785,14 +788,20 @@ def stop_on_signals(stop: threading.Event) -> None:
         signal.signal(sig, lambda *_: leave_soon(stop))
 
 
+PARENT_FD_ENV = "PROPS_PARENT_FD"  # a started simulation process: the read end of a pipe its parent holds
+
+
 def watch_parent(stop: threading.Event, poll_s: float = 0.5) -> None:
-    """In a spawned process: leave (leave_soon) when the parent dies, whatever killed it, SIGKILL
-    included, so that no simulation process outlives the command that started it. The parent's
-    sentinel (closed when it dies) is the portable signal; a changed parent pid (reparented) backs
-    it up. PR_SET_PDEATHSIG would be Linux-only and fire when the spawning thread, not the process,
-    ends."""
-    parent, ppid = mp.parent_process(), os.getppid()
-    sentinels = [parent.sentinel] if parent is not None and parent.sentinel is not None else []
+    """In a started process: leave (leave_soon) when the parent dies, whatever killed it, SIGKILL
+    included, so that no simulation process outlives the command that started it. The parent holds
+    the write end of a pipe whose read end this process got (PARENT_FD_ENV): the kernel closes it
+    when the parent dies, and the read returns. A process of multiprocessing (the evaluation's
+    followers) watches its parent's sentinel instead; a changed parent pid backs both up.
+    PR_SET_PDEATHSIG would be Linux-only and fire when the spawning thread, not the process, ends."""
+    ppid = os.getppid()
+    fd = os.environ.pop(PARENT_FD_ENV, "")
+    parent = mp.parent_process()
+    sentinels = [int(fd)] if fd.isdigit() else ([parent.sentinel] if parent is not None and parent.sentinel is not None else [])
 
     def gone() -> bool:
         from multiprocessing.connection import wait
@@ -813,8 +822,8 @@ def watch_parent(stop: threading.Event, poll_s: float = 0.5) -> None:
     threading.Thread(target=watch, name="props-parent-watch", daemon=True).start()
 
 
-def _process_main(config: WorkerConfig, log_level: int) -> None:
-    """Entry of a spawned simulation process: its own session, token and signal handling."""
+def process_main(config: WorkerConfig, log_level: int) -> None:
+    """Entry of a started simulation process: its own session, token and signal handling."""
     logging.basicConfig(level=log_level, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
     stop = threading.Event()
     stop_on_signals(stop)
@@ -822,14 +831,62 @@ def _process_main(config: WorkerConfig, log_level: int) -> None:
     exit_process(Worker(config, stop, own_process=True).run())
 
 
-def start_processes(config: WorkerConfig, procs: int, log_level: int = logging.INFO) -> list[mp.Process]:
-    """Start `procs` worker loops with the spawn method; ids get a -p<k> suffix to stay unique."""
-    ctx = mp.get_context("spawn")
+class WorkerProcess:
+    """A simulation process started as `python -m rollout_worker.process`, not by multiprocessing:
+    a fresh interpreter that never imports the caller's __main__, so a script without an
+    `if __name__ == "__main__":` guard, `python -c`, stdin and notebooks start workers alike (with
+    spawn, the re-imported script started workers of its own and they all died: the run hung).
+    Zenoh does not survive fork(), and this is no fork. The multiprocessing.Process methods the
+    callers use: pid, is_alive, join, terminate, kill, exitcode."""
+
+    def __init__(self, config: WorkerConfig, log_level: int) -> None:
+        read_end, self._parent_end = os.pipe()  # held open until this object is gone: see watch_parent
+        env = {**os.environ, PARENT_FD_ENV: str(read_end)}
+        args = json.dumps({"config": {k: list(v) if isinstance(v, tuple) else v for k, v in config.__dict__.items()},
+                           "log_level": log_level})
+        try:
+            self._popen = subprocess.Popen([sys.executable, "-m", "rollout_worker.process", args], env=env,
+                                           pass_fds=(read_end,), stdin=subprocess.DEVNULL)
+        finally:
+            os.close(read_end)
+        self.pid = self._popen.pid
+
+    @property
+    def exitcode(self) -> int | None:
+        return self._popen.poll()
+
+    def is_alive(self) -> bool:
+        return self._popen.poll() is None
+
+    def join(self, timeout: float | None = None) -> None:
+        try:
+            self._popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+
+    def terminate(self) -> None:
+        if self.is_alive():
+            self._popen.terminate()
+
+    def kill(self) -> None:
+        if self.is_alive():
+            self._popen.kill()
+
+    def __del__(self) -> None:
+        try:
+            os.close(self._parent_end)
+        except (OSError, AttributeError):
+            pass
+
+
+def config_from_json(text: str) -> tuple[WorkerConfig, int]:
+    data = json.loads(text)
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in data["config"].items()}
+    return WorkerConfig(**values), int(data["log_level"])
+
+
+def start_processes(config: WorkerConfig, procs: int, log_level: int = logging.INFO) -> list[WorkerProcess]:
+    """Start `procs` worker processes (WorkerProcess); ids get a -p<k> suffix to stay unique."""
     base = config.worker_id or default_worker_id()
-    out = []
-    for p in range(procs):
-        cfg = WorkerConfig(**{**config.__dict__, "worker_id": f"{base}-p{p}" if procs > 1 else base})
-        proc = ctx.Process(target=_process_main, args=(cfg, log_level), name=f"props-worker-{p}", daemon=False)
-        proc.start()
-        out.append(proc)
-    return out
+    return [WorkerProcess(WorkerConfig(**{**config.__dict__, "worker_id": f"{base}-p{p}" if procs > 1 else base}), log_level)
+            for p in range(procs)]

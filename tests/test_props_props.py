@@ -124,7 +124,6 @@ def test_props_warm_starts_from_the_previous_alpha_and_refuses_full_covariance_b
 
 def test_props_keeps_sigma_above_the_floor():
     config = PROPSConfig(M=20, L=2, sigma_floor=0.05)
-    rng = np.random.default_rng(4)
     replay = Replay(2)
     plan = SamplingPlan(np.zeros(2), np.full(2, 0.06))
     for i in range(2):

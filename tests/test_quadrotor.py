@@ -31,7 +31,6 @@ def one(kind, center, size, yaw=0.0) -> ObstacleSet:
 
 
 def fly(task, xi, starts, obstacles=None, steps=None, trajectories=True):
-    p = task.params
     starts = np.atleast_2d(starts)
     n = len(starts)
     steps = steps or task.n_steps

@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from rollout_worker.tasks import TASK_NAMES, Task, TaskSpecError, default_task, make_task
+from rollout_worker.tasks import Task, TaskSpecError, default_task, make_task, task_names
 
 B = 6
 
 
-@pytest.fixture(params=TASK_NAMES)
+@pytest.fixture(params=task_names())
 def task(request) -> Task:
     return default_task(request.param)
 
@@ -23,9 +23,9 @@ def sample(task: Task, b: int = B, seed: int = 0):
     return mu + sigma * rng.standard_normal((b, task.n)), rng.integers(0, 2**63, b, dtype=np.uint64)
 
 
-def test_registry_knows_every_task():
-    assert set(TASK_NAMES) == {"car", "quadrotor", "quadratic"}
-    for name in TASK_NAMES:
+def test_registry_knows_every_built_in_task():
+    assert {"car", "quadrotor", "quadratic", "cartpole"} <= set(task_names())
+    for name in task_names():
         assert default_task(name).name == name
 
 

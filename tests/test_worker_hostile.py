@@ -32,7 +32,7 @@ from protocol import Ack, Lease, Policy, ProtocolError, Reject, RunKeys, Submit,
 from protocol.codec import MAX_MESSAGE_BYTES, encode_array
 from rollout_worker.tasks import TaskSpecError, default_task, make_task
 from rollout_worker.worker import (
-    BYTES_PER_ROLLOUT_STEP, GAIN_LIMIT, MAX_PUSHED, MAX_WAIT_S, Worker, WorkerConfig, check_ack, check_lease, check_policy,
+    GAIN_LIMIT, MAX_PUSHED, MAX_WAIT_S, Worker, WorkerConfig, check_ack, check_lease, check_policy,
     lease_cap, read, same_policy, start_processes, wait_seconds,
 )
 from helpers import stop_all
@@ -423,15 +423,20 @@ def test_what_the_checks_let_through_stays_inside_the_caps(data):
 
 
 @FUZZ
-@given(n=st.integers(1, 64), steps=st.sampled_from([1, 500, 1500, 100_000]), samples=st.integers(1, 200_000),
-       rollout_steps=st.integers(1, 10**9), memory=st.integers(1, 1 << 34))
-def test_lease_cap_keeps_time_memory_and_the_submission_inside_the_budget(n, steps, samples, rollout_steps, memory):
-    task = make_task(spec_of("quadratic", n=n)) if steps == 1 else make_task(spec_of("car", horizon=steps * 0.02))
+@given(n=st.integers(1, 64), steps=st.sampled_from([1, 500, 1500, 100_000]), work=st.integers(0, 10**7),
+       samples=st.integers(1, 200_000), rollout_steps=st.integers(1, 10**9), memory=st.integers(1, 1 << 34))
+def test_lease_cap_keeps_time_memory_and_the_submission_inside_the_budget(n, steps, work, samples, rollout_steps, memory):
+    # The budget is what the task declares a rollout costs: the quadratic's busy loop (work) counts too.
+    if steps == 1:
+        task = make_task(spec_of("quadratic", n=n, work=work))
+    else:
+        task = make_task(spec_of("car", horizon=steps * 0.02))
     assume(task.n_steps == steps)
     config = WorkerConfig(max_lease_samples=samples, max_lease_rollout_steps=rollout_steps, max_lease_bytes=memory)
     cap = lease_cap(task, config)
     assert 0 <= cap <= samples
-    assert cap * steps <= rollout_steps and cap * steps * BYTES_PER_ROLLOUT_STEP <= memory
+    assert cap * task.work_per_rollout <= rollout_steps and cap * task.bytes_per_rollout <= memory
+    assert task.work_per_rollout >= steps + (work if steps == 1 else 0)
     assert cap * (8 * task.n + 9) + 4096 <= MAX_MESSAGE_BYTES  # its submission fits one message
 
 

@@ -49,7 +49,7 @@ from props.algorithms import ALGORITHM_NAMES, config_class
 from protocol.records import _clean
 
 from .. import checkpoint as ckpt
-from ..config import DEFAULT_BOUND_THRESHOLD, ConfigError, RunConfig, load_toml
+from ..config import ConfigError, RunConfig, load_toml
 from . import stats as st
 from .campaign import BusConfig, Campaign, run_done
 from .paths import test_dir, train_dir
@@ -92,8 +92,12 @@ class EvalConfig:
         def bad(name, why):
             raise EvalError(f"setting '{name}': {why}")
 
-        if self.task not in DEFAULT_BOUND_THRESHOLD:
-            bad("task", f"unknown task {self.task!r}; choose one of {sorted(DEFAULT_BOUND_THRESHOLD)}")
+        from rollout_worker.tasks import TaskSpecError, task_class
+
+        try:
+            task_class(self.task)
+        except TaskSpecError as e:
+            bad("task", str(e))
         for name, low in (("trials", 1), ("test_contexts", 2), ("iterations", 1), ("M", 2), ("L", 1)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
@@ -148,8 +152,9 @@ def load_hyperparameters(path: str | Path, task: str, M: int = 300) -> dict:
     """{algorithm: {key: value}} for `task` from a TOML file of tables [<alg>] (every task) and
     [<task>.<alg>] (that task; wins key by key). Each table is checked against the algorithm's
     config (unknown or mistyped keys are refused by name); M, L and delta are the evaluation's."""
-    from rollout_worker.tasks import TASK_NAMES
+    from rollout_worker.tasks import task_names
 
+    tasks = set(task_names()) | {task}
     p = Path(path)
     try:
         data = load_toml(p, "--algorithm-config")
@@ -162,7 +167,7 @@ def load_hyperparameters(path: str | Path, task: str, M: int = 300) -> dict:
                 raise EvalError(f"{p}: [{key}] must be a table")
             out.setdefault(key, {})
             out[key] = {**table, **out[key]}  # a task table read earlier still wins
-        elif key in TASK_NAMES:
+        elif key in tasks:
             if key != task:
                 continue
             for alg, sub in table.items():
@@ -171,7 +176,7 @@ def load_hyperparameters(path: str | Path, task: str, M: int = 300) -> dict:
                 out[alg] = {**out.get(alg, {}), **sub}
         else:
             raise EvalError(f"{p}: unknown table [{key}]; use [<algorithm>] or [<task>.<algorithm>] "
-                            f"with algorithms {list(ALGORITHM_NAMES)} and tasks {list(TASK_NAMES)}")
+                            f"with algorithms {list(ALGORITHM_NAMES)} and tasks {sorted(tasks)}")
     for alg, table in out.items():
         reserved = sorted(set(table) & set(RESERVED))
         if reserved:

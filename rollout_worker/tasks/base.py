@@ -62,13 +62,27 @@ def params_to_dict(params) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(params).items()}
 
 
+# Bytes one rollout step holds while a lease is simulated, unless a task says otherwise: the heaviest
+# built-in task keeps 3 float64 of force noise per step (the quadrotor's prepare), 48 bytes with the
+# stacked copy the integrator makes, rounded up. Workers bound a lease's memory by it.
+BYTES_PER_ROLLOUT_STEP = 64
+
+
 class Task(ABC):
-    """A scenario a worker can simulate. Subclasses set the class attributes and Params."""
+    """A scenario a worker can simulate. Subclasses set the class attributes and Params.
+
+    Everything the coordinator needs about a task is declared here, so nothing about tasks is
+    hard-coded in coordinator/ (docs/tasks.md is this contract written for users)."""
 
     name: ClassVar[str]
-    version: ClassVar[int]
+    version: ClassVar[int]  # bump it whenever simulate's results change: a bound is only valid for its simulation
     gain_names: ClassVar[tuple[str, ...]]
     Params: ClassVar[type]
+    description: ClassVar[str] = ""  # one line, for props-worker --list-tasks and --help
+    # The stopping rule's default: stop once the cost bound is at or below this; None runs to max_iterations.
+    default_bound_threshold: ClassVar[float | None] = None
+    # Trajectory columns of the position, (x, y) or (x, y, z), for the trajectory figures; None: no such figure.
+    position_axes: ClassVar[tuple[int, ...] | None] = None
 
     def __init__(self, params=None) -> None:
         self.params = params if params is not None else self.Params()
@@ -95,6 +109,16 @@ class Task(ABC):
     @abstractmethod
     def n_steps(self) -> int:
         """Integration steps per rollout (for rollout-steps/s figures)."""
+
+    @property
+    def work_per_rollout(self) -> int:
+        """One rollout's time in integration-step equivalents: workers bound a lease's time by it."""
+        return int(self.n_steps)
+
+    @property
+    def bytes_per_rollout(self) -> int:
+        """Memory one rollout holds while its lease is simulated: workers bound a lease's memory by it."""
+        return int(self.n_steps) * BYTES_PER_ROLLOUT_STEP
 
     @abstractmethod
     def default_policy(self) -> tuple[np.ndarray, np.ndarray]:

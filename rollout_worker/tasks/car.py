@@ -119,6 +119,10 @@ class CarTask(Task):
     version = 1
     gain_names = ("k1", "k2", "ko", "kd")
     Params = CarParams
+    description = "the car with side slip among random discs and boxes (paper, section IV-A)"
+    # The paper does not say where its runs stopped: the default policy starts at 17.4 (M = 300) and
+    # PROPS reaches 4.5 in about 50 iterations, well under two minutes on 2 cores (README "Choices").
+    default_bound_threshold = 4.5
     position_axes = (0, 1)  # trajectory columns of the position (figures)
 
     def __init__(self, params: CarParams | None = None) -> None:

@@ -32,6 +32,8 @@ class QuadraticTask(Task):
     name = "quadratic"
     version = 2  # 2: a collision costs b, as the task contract says
     Params = QuadraticParams
+    description = "a noisy quadratic in the gains, saturated at b (runtime and algorithm tests)"
+    default_bound_threshold = 2.0
 
     @property
     def gain_names(self):  # type: ignore[override]
@@ -44,6 +46,11 @@ class QuadraticTask(Task):
     @property
     def n_steps(self) -> int:
         return 1
+
+    @property
+    def work_per_rollout(self) -> int:
+        # Its busy loop is the time a lease takes, not its one step: a worker's time budget must see it.
+        return 1 + self.params.work
 
     def default_policy(self):
         n = self.params.n

@@ -286,6 +286,9 @@ class QuadrotorTask(Task):
     version = 1
     gain_names = qm.GAIN_NAMES
     Params = QuadrotorParams
+    description = "the quadrotor, a rigid body in 3D, among random cylinders (paper, section IV-B)"
+    # From 27.8 at iteration 0 (M = 300), PROPS reaches 6.0 in about 75 iterations (README "Choices").
+    default_bound_threshold = 6.0
     position_axes = (qm.IP, qm.IP + 1, qm.IP + 2)  # trajectory columns of the position (figures)
 
     def __init__(self, params: QuadrotorParams | None = None) -> None:
