@@ -241,15 +241,21 @@ def sha256(data: bytes) -> str:
 # ---- checkpoints ------------------------------------------------------------------------------------------
 
 
-def batch_file(iteration: int) -> str:
-    return f"{PARTS}/batch-{iteration:06d}.npz"
+def batch_file(iteration: int, revision: int = 0) -> str:
+    """A batch's file. A batch is written once, unless a quarantined worker's samples in it were
+    recomputed (coordinator/run.py, recompute_window): then under its next revision, a new name, so
+    that the last good manifest keeps naming bytes that are still on disk until the next one lands."""
+    return f"{PARTS}/batch-{iteration:06d}" + (f"-r{revision}" if revision else "") + ".npz"
+
+
+_BATCH_FILE = re.compile(re.escape(PARTS) + r"/batch-(\d{6,})(?:-r[1-9]\d*)?\.npz")
 
 
 def state_file(iteration: int) -> str:
     return f"{PARTS}/state-{iteration:06d}.npz"
 
 
-_OURS = re.compile(r"(batch|state)-\d{6,}\.npz|\.(batch|state)-\d{6,}\.npz\.\w+\.tmp")
+_OURS = re.compile(r"(batch|state)-\d{6,}(-r\d+)?\.npz|\.(batch|state)-\d{6,}(-r\d+)?\.npz\.\w+\.tmp")
 
 
 @dataclass(frozen=True)
@@ -273,6 +279,13 @@ class PartStore:
     config: Part | None = None
     state: Part | None = None
     last_good: int | None = None
+    revisions: dict[int, int] = field(default_factory=dict)  # iteration -> revision of its batch file (0: none)
+
+    def revise(self, iteration: int) -> None:
+        """The batch of `iteration` changed (recomputed samples): the next save writes its next revision."""
+        if iteration in self.batches:
+            self.revisions[iteration] = self.revisions.get(iteration, 0) + 1
+            del self.batches[iteration]
 
 
 @dataclass(frozen=True)
@@ -323,7 +336,7 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
     for it, batch in ck.window.items():
         if it not in store.batches:
             arrays = {**batch.to_arrays(), "iteration": np.array(it, dtype=np.int64)}
-            store.batches[it] = _write_part(run_dir, batch_file(it), npz_bytes(arrays), None, last)
+            store.batches[it] = _write_part(run_dir, batch_file(it, store.revisions.get(it, 0)), npz_bytes(arrays), None, last)
     if store.config is None:
         raise RuntimeError(f"{run_dir}: config.json was not written (write_config) before the first checkpoint")
     state = _write_part(run_dir, state_file(ck.iteration), npz_bytes(dict(ck.state_arrays)), store.state, last)
@@ -352,6 +365,7 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
     keep = {Path(e["file"]).name for e in body["batches"]} | {Path(state.file).name}
     for it in [it for it in store.batches if it not in set(listed)]:
         del store.batches[it]
+        store.revisions.pop(it, None)
     _prune(run_dir / PARTS, keep)
 
 
@@ -468,7 +482,8 @@ def _check_manifest(path: Path, body: dict) -> None:
     end = body["iteration"] + int(body["finished"])  # the batches of iterations < end are in
     its = [e["iteration"] for e in batches]
     need(its == list(range(end - len(its), end)), f"batches must be those of consecutive iterations up to {end - 1}, got {its[:3]}...{its[-3:]}")
-    need(all(e["file"] == batch_file(e["iteration"]) for e in batches), "a batch file is not named by its iteration")
+    need(all((m := _BATCH_FILE.fullmatch(e["file"])) and int(m.group(1)) == e["iteration"] for e in batches),
+         "a batch file is not named by its iteration")
     need(rp["from"] == max(0, end - rp["L"]) and (not its or rp["from"] >= its[0]),
          f"the replay window (from {rp['from']}, L = {rp['L']}) is not the last L of the {end} batches, or not listed")
     rs = body["run_state"]

@@ -105,6 +105,10 @@ class Coordinator:
         self.measured: dict[str, float] = {}  # each worker's samples/s as measured here (lease timing)
         self.strikes: Counter = Counter()  # leases of a worker that expired in this batch since its last accepted result
         self.quarantined: set[str] = set()  # workers caught by an audit: refused for the rest of the run
+        # Who delivered each sample of the replay window's batches, by iteration: (source, names) as
+        # the LeaseBook had them. A worker caught later has its samples there recomputed. In memory
+        # only: batches from before a --resume are not attributed (docs/protocol.md, "Audits").
+        self.window_sources: dict[int, tuple[np.ndarray, list[str]]] = {}
         self.audited = 0  # samples re-simulated by audits
         self.working: set[str] = set()  # workers with results accepted in this batch
         self.working_before: set[str] = set()  # ... and in the one before
@@ -382,7 +386,38 @@ class Coordinator:
             self._event("worker_quarantined", worker=liar, audited=int(np.count_nonzero(source[idx] == names.index(liar))),
                         mismatches=mismatches, discarded=discarded, leases_dropped=len(dropped))
             log.warning("worker %s quarantined: %d of its audited samples differ from their re-simulation", liar, mismatches)
+        if liars and cur.policy.job == "train":
+            self.recompute_window(set(liars))
         return bool(liars)
+
+    def recompute_window(self, liars: set[str]) -> None:
+        """The samples that quarantined workers delivered in the replay window's closed batches are
+        simulated again here and replaced, before the next update and certificate use them: the bound
+        is computed only on audited-honest data. Their batch files get a new revision at the next
+        checkpoint. Run in the coordinator (the trusted party); a liar's share of one window of car
+        samples is ~0.1 ms a rollout."""
+        window = dict(zip(range(self.iteration - len(self.replay), self.iteration), self.replay.batches))
+        changed = False
+        for it, batch in window.items():
+            if it not in self.window_sources:
+                continue
+            source, names = self.window_sources[it]
+            mine = np.isin(source, [names.index(w) for w in liars if w in names])
+            idx = np.flatnonzero(mine)
+            if idx.size == 0:
+                continue
+            truth = self.task.simulate(batch.xi[idx], context_seeds(self.config.seed, it, idx, "train"))
+            costs, collided = batch.costs.copy(), batch.collided.copy()
+            differ = int(np.count_nonzero((costs[idx] != truth.costs) | (collided[idx] != truth.collided)))
+            costs[idx], collided[idx] = truth.costs, truth.collided
+            window[it] = Batch(plan=batch.plan, xi=batch.xi, costs=costs, collided=collided, b=batch.b)
+            source[idx] = -1  # recomputed here: nobody's anymore
+            self._parts.revise(it)
+            changed = True
+            self._event("window_recomputed", it=it, workers=sorted(liars & set(names)), samples=int(idx.size), changed=differ)
+            log.warning("iteration %d: %d samples of quarantined worker(s) recomputed (%d differed)", it, idx.size, differ)
+        if changed:
+            self.replay = Replay(self.config.L, tuple(window.values()))
 
     # close the batch: it joins the replay
     def close_batch(self) -> IterationState:
@@ -395,6 +430,9 @@ class Coordinator:
         cur.wall = time.monotonic() - cur.started
         batch = Batch(plan=cur.plan, xi=book.xi.copy(), costs=book.costs.copy(), collided=book.collided.copy(), b=float(self.task.cost_bound))
         self.replay = self.replay.push(batch)
+        self.window_sources[cur.it] = (book.source.copy(), list(book.sources))
+        for it in [i for i in self.window_sources if i <= cur.it - self.config.L]:
+            del self.window_sources[it]
         return cur
 
     # tell, ahead of the report: the algorithm's update from the replay (None when the run ends anyway)
@@ -492,13 +530,17 @@ class Coordinator:
         if not targets:
             return True
         K = self.config.certify_samples
-        claims = []
+        claims, books = [], []
         for t, (name, plan) in enumerate(targets):
             it = certification.iteration_of(final["iteration"], t)
             self.publish(it, plan, job=certification.job_of(plan), M=K)
             if not self.collect(stop):
                 return False
-            book = self.current.book
+            books.append((name, plan, it, self.current.book))
+        # A worker caught in a later target's batch lied in the earlier ones too, perhaps: those of
+        # its samples are recomputed before any claim is made.
+        for name, plan, it, book in books:
+            self.recompute_certification(book, it)
             claims.append(certification.claim(name, plan, it, self.config.seed, book.xi, book.costs, book.collided,
                                               float(self.task.cost_bound), self.config.delta, list(self.task.gain_names)))
         cert = certification.save(self.run_dir, self.keys.run, claims, self.config.delta)
@@ -509,6 +551,17 @@ class Coordinator:
         final["certificate"] = {k: v for k, v in cert.items() if k != "time"}
         ckpt.write_json(self.run_dir / ckpt.FINAL, records._clean(final))
         return True
+
+    def recompute_certification(self, book: LeaseBook, it: int) -> None:
+        """Certification samples of quarantined workers, simulated again here and replaced."""
+        liars = [book.sources.index(w) for w in self.quarantined if w in book.sources]
+        idx = np.flatnonzero(np.isin(book.source, liars))
+        if idx.size == 0:
+            return
+        truth = self.task.simulate(book.xi[idx], context_seeds(self.config.seed, it, idx, "certify"))
+        differ = int(np.count_nonzero((book.costs[idx] != truth.costs) | (book.collided[idx] != truth.collided)))
+        book.costs[idx], book.collided[idx], book.source[idx] = truth.costs, truth.collided, -1
+        self._event("window_recomputed", it=it, workers=sorted(self.quarantined & set(book.sources)), samples=int(idx.size), changed=differ)
 
     def finish(self, final: dict) -> dict:
         """The run is over: workers are told so, and the final checkpoint says it (a certification of

@@ -24,6 +24,7 @@ EVENT_KINDS = (
     "lease_expired",
     "input_rejected",
     "worker_quarantined",
+    "window_recomputed",
     "certified",
     "run_finished",
 )

@@ -184,3 +184,79 @@ def test_a_lying_worker_is_caught_by_the_audit_quarantined_and_its_samples_recom
     with np.load(tmp_path / "run" / "certificate_batch.npz") as z:
         again = task.simulate(z["policy_gains"], z["policy_seeds"])
         np.testing.assert_array_equal(again.costs, z["policy_costs"])
+
+
+def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_path, endpoint, run_in_thread, client):
+    """A worker that slips one lie into iteration 0 (1000 samples, one audited: it escapes with
+    probability 0.999) and is caught in iteration 1: its samples of iteration 0, still in the replay
+    window, are simulated again before the next update and certificate, and the checkpoint keeps the
+    recomputed batch (a new revision of its file)."""
+    from coordinator import checkpoint as ckpt
+    from helpers import stop_all
+    from rollout_worker.worker import WorkerConfig, start_processes
+
+    # Collisions are rare here (|xi| > 5 for xi ~ N(0, I)): a collided sample cannot lie (it must cost b).
+    cfg = quick(tmp_path, endpoint, M=2000, L=3, max_iterations=3, audit_fraction=1e-6, certify_samples=0,
+                task_params={"target": 0.0, "collision_radius": 5.0},
+                lease=LeasePolicy(first_size=1000, max_size=1000, min_deadline_s=30.0))
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+
+    def take(worker: str, it: int) -> tuple[Lease, Policy]:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            got = bus.request(session, keys.policy, b"", 2.0)
+            policy = decode(got[1], Policy) if got and got[0] else None
+            if policy is not None and policy.it == it:
+                reply = decode(bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=it, worker=worker, rate=1e6).encode(), 5.0)[1])
+                if isinstance(reply, Lease):
+                    return reply, policy
+            time.sleep(0.02)
+        raise AssertionError(f"no lease of iteration {it} for {worker}")
+
+    def send(worker: str, lease: Lease, policy: Policy, lie) -> None:
+        idx = np.arange(lease.start, lease.stop)
+        xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, policy.it, idx)
+        truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, policy.it, idx))
+        costs = lie(truth.costs.copy(), truth.collided)
+        ok, raw = bus.request(session, keys.submit, Submit(run=cfg.run_id, it=policy.it, lease=lease.lease, worker=worker,
+                              start=lease.start, stop=lease.stop, xi=xi, costs=costs, collided=truth.collided, sim_s=0.01).encode(), 5.0)
+        assert ok and decode(raw, Ack).accepted == idx.size
+
+    def one_lie(costs, collided):
+        costs[np.argmax(~collided)] *= 0.5  # one sample that did not collide (a collision must cost b)
+        return costs
+
+    def all_lie(costs, collided):
+        return np.where(collided, costs, 0.5 * costs)
+
+    lease, policy = take("liar", 0)
+    send("liar", lease, policy, one_lie)
+    lease, policy = take("honest", 0)
+    send("honest", lease, policy, lambda c, _: c)
+    lease, policy = take("liar", 1)
+    send("liar", lease, policy, all_lie)  # now every sample lies: the audit cannot miss it
+    procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+    try:
+        result = run.join(90)
+    finally:
+        stop_all(procs)
+    c = run.coordinator
+    assert c.quarantined == {"liar"}
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    caught = [e for e in events if e["event"] == "worker_quarantined"]
+    assert [e["iteration"] for e in caught] == [1], "the one lie of iteration 0 escaped its audit (probability 0.999)"
+    (redo,) = [e for e in events if e["event"] == "window_recomputed"]
+    assert redo["iteration"] == 0 and redo["detail"] == {"workers": ["liar"], "samples": 1000, "changed": 1}
+    # Every cost the run kept, in the window and in the checkpoint, equals its re-simulation.
+    task = make_task(policy.task)
+    loaded = ckpt.read_checkpoint(tmp_path / "run", run=cfg.run_id, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
+                                  b=float(task.cost_bound))
+    manifest = json.loads((tmp_path / "run" / ckpt.CHECKPOINT).read_text())
+    assert [e["file"] for e in manifest["batches"]][0] == ckpt.batch_file(0, 1)
+    for batches in (c.replay.batches, tuple(loaded.window)):
+        assert len(batches) == 3
+        for it, batch in enumerate(batches):
+            again = task.simulate(batch.xi, context_seeds(cfg.seed, it, np.arange(cfg.M)))
+            np.testing.assert_array_equal(again.costs, batch.costs)
+    assert result["iteration"] == 2
