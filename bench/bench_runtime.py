@@ -231,7 +231,7 @@ def submitter_process(endpoint: str, run_id: str, name: str, threads: int, ready
         xi = draw_gains(plan, policy.seed, policy.it, idx)  # the true gains: every result is accepted
         payloads[k % threads].append(Submit(run=run_id, it=policy.it, lease=msg.lease, worker=f"{name}-{k % threads}", start=msg.start,
                                             stop=msg.stop, xi=xi, costs=np.full(idx.size, 0.5), collided=np.zeros(idx.size, bool),
-                                            sim_s=0.0).encode())
+                                            sim_s=0.0, key=msg.key).encode())
         k += 1
     ready.put((name, sum(len(p) for p in payloads)))
     go.wait()

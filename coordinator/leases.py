@@ -12,9 +12,12 @@ seed-only work of it (contexts, draws) while the coordinator updates the policy.
 from __future__ import annotations
 
 import math
+import secrets
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from protocol.messages import LEASE_KEY_HEX, Submit
 
 
 # A lease leaves no remainder of a run of free indices smaller than this share of its size: such
@@ -64,6 +67,7 @@ class LeaseRecord:
     backup_of: int | None = None  # the lease this one duplicates (tail of a batch)
     has_backup: bool = False
     open: bool = True
+    key: str = ""  # 128 random bits (hex), known only to the holder: its results must carry them
 
 
 @dataclass(frozen=True)
@@ -216,7 +220,8 @@ class LeaseBook:
         k = stop - start
         expected = k / rate if rate > 0 else 0.0
         due = now + min(self.policy.backup_factor * expected, self.policy.max_deadline_s)
-        rec = LeaseRecord(self.next_id, worker, start, stop, now, now + self._deadline(k, rate), due=due, backup_of=backup_of)
+        rec = LeaseRecord(self.next_id, worker, start, stop, now, now + self._deadline(k, rate), due=due, backup_of=backup_of,
+                          key=secrets.token_hex(LEASE_KEY_HEX // 2))
         self.next_id += 1
         self.leases[rec.lease] = rec
         self.cover[start:stop] += 1
@@ -290,3 +295,30 @@ class LeaseBook:
 
     def outstanding(self) -> int:
         return sum(1 for r in self.leases.values() if r.open)
+
+
+def check_submit(sub: Submit, rec: LeaseRecord | None, *, quarantined, n: int, expected, b: float) -> tuple[str, str] | None:
+    """Why the results `sub` of the current batch are refused, as (reject code, reason), or None.
+
+    rec: the record of the lease it names (None: not issued in this batch). expected(): the gains of
+    samples [sub.start, sub.stop), computed only once the cheap checks passed. Pure: the coordinator
+    calls it under no lock, and tests call it like LeaseBook."""
+    if rec is None or not (rec.start <= sub.start and sub.stop <= rec.stop):
+        return "unknown_lease", f"lease {sub.lease} [{sub.start}, {sub.stop}) was not issued in iteration {sub.it}"
+    if sub.worker in quarantined:
+        return "quarantined", f"worker {sub.worker!r} is quarantined: an audit found its results wrong"
+    # A lease is its holder's: bound to the worker id and to the key only the reply to its request
+    # carried, so a client that knows the id (it is on the bus) cannot take over an honest worker's lease.
+    if rec.worker != sub.worker or not secrets.compare_digest(rec.key, sub.key):
+        return "not_holder", f"lease {sub.lease} is held by another worker, or the key sent is not the lease's"
+    if sub.xi.shape[1] != n:
+        return "bad_shape", f"xi has {sub.xi.shape[1]} gains, the task has {n}"
+    if not np.allclose(sub.xi, expected(), rtol=1e-9, atol=1e-12):
+        return "forged_gains", "gains do not match the draws of (seed, iteration, index)"
+    if np.any(sub.costs < 0) or np.any(sub.costs > b):
+        return "cost_out_of_bound", f"costs must lie in [0, b = {b}]; saturate them at b"
+    if np.any(sub.costs[sub.collided] != b):
+        # The task contract: a collided rollout costs exactly b. A cost below b with a collision is a
+        # lie (or a broken simulator) that would lower the bound.
+        return "collision_below_b", f"a collided sample must cost b = {b}"
+    return None

@@ -33,7 +33,7 @@ from rollout_worker.tasks import make_task, published_spec
 from .evaluation import certification
 from . import checkpoint as ckpt
 from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig
-from .leases import LeaseBook
+from .leases import LeaseBook, check_submit
 
 log = logging.getLogger("props.coordinator")
 AUDIT_TOLERANCE = 1e-6  # of b: an audited cost differing by more is a lie (the simulators are deterministic float64)
@@ -644,7 +644,7 @@ class Coordinator:
         if rec is None:
             return Wait(run=self.keys.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
         return Lease(run=self.keys.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
-                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased)
+                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased, key=rec.key)
 
     def _answer_parked(self) -> None:
         """Answer the lease requests held during the update, as they would be answered now."""
@@ -708,32 +708,17 @@ class Coordinator:
                 query.reply(self.keys.submit, Ack(run=self.keys.run, it=sub.it, lease=sub.lease, accepted=0, duplicates=k).encode(), encoding=bus.MSGPACK)
                 return
             rec = cur.book.known(sub.lease)
-            if rec is None or not (rec.start <= sub.start and sub.stop <= rec.stop):
-                self._reject(query, sub.it, "unknown_lease", f"lease {sub.lease} [{sub.start}, {sub.stop}) was not issued in iteration {sub.it}")
-                return
-            if sub.worker in self.quarantined:
-                self._reject(query, sub.it, "quarantined", f"worker {sub.worker!r} is quarantined: an audit found its results wrong")
-                return
-            if rec.worker != sub.worker:
-                # A lease is its holder's: results for another worker's lease are refused, so that a
-                # client cannot take over (or race) the work leased to an honest worker.
-                self._reject(query, sub.it, "not_holder", f"lease {sub.lease} is held by another worker, not {sub.worker!r}")
-                return
-            if sub.xi.shape[1] != cur.plan.n:
-                self._reject(query, sub.it, "bad_shape", f"xi has {sub.xi.shape[1]} gains, the task has {cur.plan.n}")
-                return
-            expected = gains_from_draws(cur.plan, cur.draws.fill(sub.start, sub.stop))
-            if not np.allclose(sub.xi, expected, rtol=1e-9, atol=1e-12):
-                self._reject(query, sub.it, "forged_gains", "gains do not match the draws of (seed, iteration, index)")
-                return
-            b = float(self.task.cost_bound)
-            if np.any(sub.costs < 0) or np.any(sub.costs > b):
-                self._reject(query, sub.it, "cost_out_of_bound", f"costs must lie in [0, b = {b}]; saturate them at b")
-                return
-            if np.any(sub.costs[sub.collided] != b):
-                # The task contract: a collided rollout costs exactly b. A cost below b with a collision
-                # is a lie (or a broken simulator) that would lower the bound.
-                self._reject(query, sub.it, "collision_below_b", f"a collided sample must cost b = {b}")
+            expected = None
+
+            def gains():
+                nonlocal expected
+                expected = gains_from_draws(cur.plan, cur.draws.fill(sub.start, sub.stop))
+                return expected
+
+            refused = check_submit(sub, rec, quarantined=self.quarantined, n=cur.plan.n, expected=gains,
+                                   b=float(self.task.cost_bound))
+            if refused is not None:
+                self._reject(query, sub.it, *refused)
                 return
             with self.lock:
                 if self.current is not cur:  # the batch moved on while we checked

@@ -205,3 +205,16 @@ def publisher(session: zenoh.Session, key: str, encoding: zenoh.Encoding):
     return session.declare_publisher(
         key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
     )
+
+
+def subscribe(session: zenoh.Session, key: str, on_payload: Callable[[str, bytes], None]):
+    """A subscriber handing (key, payload bytes) of each sample to on_payload, on a zenoh thread.
+    Keep the returned handle: the subscriber lives as long as it does (docs/protocol.md)."""
+    return session.declare_subscriber(key, lambda sample: on_payload(str(sample.key_expr), sample.payload.to_bytes()))
+
+
+def ask_all(session: zenoh.Session, key: str, timeout: float) -> list[bytes]:
+    """The payloads of every ok reply to one query on `key` (target ALL, consolidation NONE), e.g.
+    the status of every run on the bus (keys.ALL_STATUS)."""
+    replies = session.get(key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+    return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]

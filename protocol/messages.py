@@ -44,11 +44,24 @@ def _wire_array(value) -> np.ndarray:
     return decode_array(value, "array")
 
 
+def _lease_key(value: str) -> str:
+    if value and not (len(value) == LEASE_KEY_HEX and all(c in "0123456789abcdef" for c in value)):
+        raise ValueError(f"a lease key is {LEASE_KEY_HEX} lowercase hex digits, got {len(value)} characters")
+    return value
+
+
+# A lease's key: 128 random bits the coordinator draws for each lease and sends only in the reply to
+# the request that got it. A submission must carry it, so a client that knows a worker's id (from
+# its liveliness token or the events) still cannot submit for that worker's lease.
+LEASE_KEY_HEX = 32
+
+
 # The field kinds of the wire, as type hints (props.typed checks them): a bare `float` is a finite
 # number (NaN and infinities are refused), `int` is never a bool, `dict` has str keys.
 Id = Annotated[str, _wire_id]  # a key chunk: 1-64 of A-Z a-z 0-9 _ -
 Iteration = Annotated[int, _iteration]
 Array = Annotated[Any, _wire_array]  # {dtype, shape, data} on the wire, an ndarray once decoded
+LeaseKey = Annotated[str, _lease_key]
 
 
 def _message(cls):
@@ -181,6 +194,7 @@ class Lease(Message):
     stop: int
     deadline_s: float
     last: bool = False
+    key: LeaseKey = ""  # the lease's key, to be sent back with its results (LEASE_KEY_HEX)
 
     def validate(self) -> None:
         if not 0 <= self.start < self.stop <= MAX_SAMPLES:
@@ -214,6 +228,7 @@ class Submit(Message):
     costs: Array  # (k,) float64
     collided: Array  # (k,) bool (uint8 on the wire)
     sim_s: float  # seconds of simulation, for throughput
+    key: LeaseKey = ""  # the key its lease came with: results without it are not the holder's
 
     def validate(self) -> None:
         k = self.stop - self.start

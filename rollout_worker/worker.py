@@ -84,7 +84,9 @@ MAX_WAIT_S = 2.0
 BACKOFF_S = (0.1, MAX_WAIT_S)  # after bad input: sleep from 0.1 s, doubling to 2 s, reset by an acknowledged submission
 MAX_REPLY_BYTES = 64 * 1024  # a lease, wait, ack or reject is under 5 KiB (a reason is at most 4096 bytes)
 MAX_POLICY_BYTES = 256 * 1024  # a policy: mu (n <= 64), factor (n, n) at most 32 KiB, a task spec of a few KiB
-MAX_REPLIES = 4  # replies read per query, past those a worker refuses (a forger answering first)
+# Replies read per query, past those a worker refuses: a forger may answer first, and many times
+# (each reply is size-capped before decoding, MAX_REPLY_BYTES / MAX_POLICY_BYTES).
+MAX_REPLIES = 64
 MAX_PUSHED = 4  # pushed policies kept ahead of the cached one (a forger may push many iterations)
 # A task spec this worker cannot run (unknown task or version, a parameter it does not know) makes
 # it exit (EXIT_SPEC_REFUSED) only when the coordinator's queryable serves it this many times in a
@@ -246,6 +248,7 @@ class Worker:
         self._prepared: _Prepared | None = None
         self._rates: list[float] = []  # samples/s of the last leases (or of the warm-up batch)
         self._refusals: _Refusals | None = None
+        self._runnable_specs: set[str] = set()  # the last queried spec this worker could build (_runnable)
         self._backoff_s = BACKOFF_S[0]
         self._complaints: dict[str, list] = {}  # kind -> [last logged (monotonic), suppressed since]; kinds are literals
         self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0, "prepared_used": 0,
@@ -280,24 +283,37 @@ class Worker:
         return None
 
     def _ask(self, session, key: str, payload: bytes, meanwhile=None, accept=None):
-        """A query: (ok, payload) of its first reply, or None when nobody answered (coordinator
-        away). `meanwhile` runs between sending the query and reading its answer. `accept(payload)`
-        (a reader that raises on what it refuses) picks the first reply it takes among the first
-        MAX_REPLIES, so that a forged responder answering first does not hide the coordinator; when
-        it takes none, the first reply is returned (the caller reads it again and says why)."""
+        """A query: (ok, payload) of a reply, or None when nobody answered (coordinator away).
+        `meanwhile` runs between sending the query and reading its answer.
+
+        Every responder of the key answers (protocol.bus: target ALL), so a forged one cannot hide
+        the coordinator. `accept(payload)` (a reader that raises on what it refuses) returns True
+        for a reply to act on at once (work), False for one only to fall back on (a reply that would
+        make this worker leave or give up: `finished`, a refusal, a spec it cannot run): then the
+        rest of the replies are read, up to MAX_REPLIES, and the first one to act on wins. A forged
+        `finished` or unrunnable spec alone can therefore make a worker leave only where no genuine
+        coordinator answers at all. When it takes none, the first reply is returned (the caller reads
+        it again and says why)."""
         replies = bus.send_query(session, key, payload, self.config.request_timeout_s)
         if meanwhile is not None:
             meanwhile()
         first = got = bus.first_reply(replies)
-        for _ in range(MAX_REPLIES if accept is not None else 0):
+        if accept is None:
+            return first
+        fallback = None
+        for _ in range(MAX_REPLIES):
             if got is None:
                 break
             try:
-                accept(got[1])
-                return got
+                act = accept(got[1])
             except Exception:  # refused: read the next reply, if any
-                got = bus.first_reply(replies)
-        return first
+                act = None
+            if act:
+                return got
+            if act is False and fallback is None:
+                fallback = got
+            got = bus.first_reply(replies)
+        return fallback or first
 
     # ---- bad input --------------------------------------------------------------------------------
     def _complain(self, kind: str, message: str, level: int = logging.WARNING) -> None:
@@ -466,9 +482,14 @@ class Worker:
         # bus), and so does a throw-away worker (exit_when_done) once it has served its run.
         may_leave = not self.config.run or self.config.exit_when_done
         reader = lambda raw: read(raw, k.run, Lease, Wait, Reject)  # noqa: E731
+
+        def work(raw) -> bool:  # a lease or a wait is acted on; "finished" or a refusal only if nobody says otherwise
+            msg = reader(raw)
+            return isinstance(msg, Lease) or (isinstance(msg, Wait) and not msg.finished)
+
         while not self.stop.is_set():
             req = LeaseRequest(run=k.run, it=self.cache.policy.it if self.cache.policy else 0, worker=self.worker_id, rate=self.cache.rate)
-            got = self._ask(session, k.lease, req.encode(), None, reader)
+            got = self._ask(session, k.lease, req.encode(), None, work)
             if got is None and may_leave and (served or not self.config.run) and not self._alive(session, k.run):
                 log.info("the coordinator of run %s is gone; leaving it", k.run)
                 return "gone"
@@ -534,7 +555,7 @@ class Worker:
 
     def _query_policy(self, session, k: RunKeys) -> Policy | None:
         reader = lambda raw: read(raw, k.run, Policy, limit=MAX_POLICY_BYTES)  # noqa: E731
-        got = self._ask(session, k.policy, b"", None, reader)
+        got = self._ask(session, k.policy, b"", None, lambda raw: self._runnable(reader(raw)))
         if got is None:
             return None
         try:
@@ -582,6 +603,22 @@ class Worker:
             self._pushed = {i: p for i, p in self._pushed.items() if i > policy.it}
             if self._doubt is not None and self._doubt <= policy.it:
                 self._doubt = None
+        return True
+
+    def _runnable(self, policy: Policy) -> bool:
+        """Whether this worker can build the policy's task (a queried policy it cannot run is only a
+        fallback: another responder's may be the coordinator's). Built once per spec."""
+        try:
+            spec_json = _spec_key(policy.task)
+        except Exception:
+            return False
+        if spec_json == self.cache.spec_json or spec_json in self._runnable_specs:
+            return True
+        try:
+            make_task(policy.task)
+        except Exception:
+            return False
+        self._runnable_specs = {spec_json}  # the latest only: a forger must not grow it
         return True
 
     def _refuse_spec(self, k: RunKeys, spec_json: str, error: TaskSpecError, it: int) -> None:
@@ -672,7 +709,7 @@ class Worker:
             if costs.shape != (idx.size,) or collided.shape != (idx.size,):
                 raise ValueError(f"the task returned costs {costs.shape} and collided {collided.shape} for {idx.size} samples")
             sub = Submit(run=k.run, it=lease.it, lease=lease.lease, worker=self.worker_id, start=lease.start, stop=stop,
-                         xi=xi, costs=costs, collided=collided, sim_s=sim_s)
+                         xi=xi, costs=costs, collided=collided, sim_s=sim_s, key=lease.key)
             payload = sub.encode()
         except Exception as e:  # a spec its validation let through and its simulation refuses, or a broken task
             self._prepared = None

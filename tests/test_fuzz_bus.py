@@ -144,7 +144,8 @@ class Live:
         idx = np.arange(lease.start, lease.stop)
         xi = draw_gains(self.plan, SEED, lease.it, idx)
         fields = dict(run=self.run_id, it=lease.it, lease=lease.lease, worker=self.holders[lease.lease], start=lease.start,
-                      stop=lease.stop, xi=xi, costs=np.full(idx.size, self.b + 1.0), collided=np.zeros(idx.size, bool), sim_s=0.01)
+                      stop=lease.stop, xi=xi, costs=np.full(idx.size, self.b + 1.0), collided=np.zeros(idx.size, bool), sim_s=0.01,
+                      key=lease.key)
         fields.update(override)
         return Submit(**fields).to_wire()
 
@@ -161,7 +162,7 @@ class Live:
         lease = self.leases.get(msg.lease)
         if lease is None or not (lease.start <= msg.start and msg.stop <= lease.stop):
             return "unknown_lease"
-        if msg.worker != self.holders[msg.lease]:
+        if msg.worker != self.holders[msg.lease] or msg.key != lease.key:
             return "not_holder"
         if msg.xi.shape[1] != self.plan.n:
             return "bad_shape"
@@ -509,7 +510,8 @@ class Flood:
             idx = np.arange(lease.start, lease.stop)
             xi = draw_gains(self.plan, SEED, lease.it, idx)
             fields = dict(run=live.run_id, it=lease.it, lease=lease.lease, worker=f"flood-{lease.it}", start=lease.start,
-                          stop=lease.stop, xi=xi, costs=np.full(idx.size, live.b / 2), collided=np.zeros(idx.size, bool), sim_s=0.0)
+                          stop=lease.stop, xi=xi, costs=np.full(idx.size, live.b / 2), collided=np.zeros(idx.size, bool), sim_s=0.0,
+                          key=lease.key)
             later = {"stale"}  # the run may have moved past this lease's iteration: then a stale ack
             if kind == "truncated":
                 raw = Submit(**fields).encode()

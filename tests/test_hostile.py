@@ -1,5 +1,6 @@
-"""Hostile input on a real bus: a client that submits for another worker's lease, or reports a
-collision below b, is refused with a named reason, counted, and changes nothing."""
+"""Hostile input on a real bus: a client that submits for another worker's lease (under its own id
+or the holder's, without the lease's key), or reports a collision below b, is refused with a named
+reason, counted, and changes nothing; liars are caught by audits, hoarders and ghosts cannot stall."""
 from __future__ import annotations
 
 import json
@@ -42,12 +43,17 @@ def test_a_lease_thief_and_a_collision_below_b_are_refused(tmp_path, endpoint, r
     truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, 0, range(8)))  # what an honest worker sends
     assert truth.collided.any()
 
-    def submit(worker, costs):
-        return ask(keys.submit, Submit(run=cfg.run_id, it=0, lease=lease.lease, worker=worker, start=0, stop=8, xi=xi,
+    def submit(worker, costs, key=lease.key):
+        return ask(keys.submit, Submit(run=cfg.run_id, it=0, lease=lease.lease, worker=worker, start=0, stop=8, xi=xi, key=key,
                                        costs=costs, collided=truth.collided, sim_s=0.01).encode())
 
-    ok, raw = submit("thief", truth.costs)
+    ok, raw = submit("thief", truth.costs)  # another id, even with the key
     assert not ok and decode(raw, Reject).code == "not_holder"
+    # The holder's id is public (its liveliness token, the events): without the lease's key, which
+    # only the reply to its request carried, results in its name are refused too.
+    for forged in ("", "0" * 32, lease.key[::-1]):
+        ok, raw = submit("honest", truth.costs, key=forged)
+        assert not ok and decode(raw, Reject).code == "not_holder"
     lowered = np.where(truth.collided, 1.0, truth.costs)  # a collision that costs 1 < b
     ok, raw = submit("honest", lowered)
     assert not ok and decode(raw, Reject).code == "collision_below_b"
@@ -57,7 +63,7 @@ def test_a_lease_thief_and_a_collision_below_b_are_refused(tmp_path, endpoint, r
     result = run.join(60)  # the audit re-simulated some of it and found it honest
     assert result["iteration"] == 0 and result["collision_rate"] == truth.collided.mean()
     progress = run.records[-1]
-    assert progress["rejected"]["not_holder"] == 1 and progress["rejected"]["collision_below_b"] == 1
+    assert progress["rejected"]["not_holder"] == 4 and progress["rejected"]["collision_below_b"] == 1
 
 
 def quick(tmp_path, endpoint, **kw) -> RunConfig:
@@ -161,7 +167,7 @@ def test_a_lying_worker_is_caught_by_the_audit_quarantined_and_its_samples_recom
     idx = np.arange(lease.start, lease.stop)
     xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, 0, idx)
     truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, 0, idx))
-    lie = Submit(run=cfg.run_id, it=0, lease=lease.lease, worker="liar", start=lease.start, stop=lease.stop, xi=xi,
+    lie = Submit(run=cfg.run_id, it=0, lease=lease.lease, worker="liar", start=lease.start, stop=lease.stop, xi=xi, key=lease.key,
                  costs=truth.costs * 0.5, collided=np.zeros(idx.size, bool), sim_s=0.01)
     ok, raw = bus.request(session, keys.submit, lie.encode(), 5.0)
     assert ok and decode(raw, Ack).accepted == idx.size  # nothing in the lie itself is refusable
@@ -219,7 +225,7 @@ def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_p
         xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, policy.it, idx)
         truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, policy.it, idx))
         costs = lie(truth.costs.copy(), truth.collided)
-        ok, raw = bus.request(session, keys.submit, Submit(run=cfg.run_id, it=policy.it, lease=lease.lease, worker=worker,
+        ok, raw = bus.request(session, keys.submit, Submit(run=cfg.run_id, it=policy.it, lease=lease.lease, worker=worker, key=lease.key,
                               start=lease.start, stop=lease.stop, xi=xi, costs=costs, collided=truth.collided, sim_s=0.01).encode(), 5.0)
         assert ok and decode(raw, Ack).accepted == idx.size
 

@@ -203,3 +203,38 @@ def test_pool_rate_counts_working_workers_and_ignores_made_up_ids(tmp_path):
     assert c._pool_rate("nobody", 1e6, c._active("nobody")) == (100.0 + 300.0 + 1e6) * 3 / 3
     assert "nobody" not in c.rates and set(c.rates) == {"a", "b"}
     assert c._pool_rate("a", 0.0, c._active("a")) == 400.0  # an unknown rate keeps the last measured one
+
+
+def test_check_submit_binds_a_lease_to_its_holder_and_key():
+    """check_submit (pure): the holder's id and the key of its lease, then gains and costs."""
+    import secrets as _secrets
+
+    from coordinator.leases import check_submit
+    from protocol import Submit
+    from protocol.messages import LEASE_KEY_HEX
+
+    book = LeaseBook(16, 2, LeasePolicy(first_size=8, max_size=8))
+    rec, other = book.grant("w", 1e6, 1, now=0.0), book.grant("v", 1e6, 2, now=0.0)
+    assert len(rec.key) == len(other.key) == LEASE_KEY_HEX and rec.key != other.key  # 128 random bits each
+    xi = np.zeros((8, 2))
+
+    def sub(**kw):
+        base = dict(run="r", it=0, lease=rec.lease, worker="w", start=0, stop=8, xi=xi, costs=np.ones(8),
+                    collided=np.zeros(8, bool), sim_s=0.1, key=rec.key)
+        return Submit(**{**base, **kw})
+
+    def check(s, quarantined=()):
+        return check_submit(s, book.known(s.lease), quarantined=set(quarantined), n=2, expected=lambda: xi, b=2.0)
+
+    assert check(sub()) is None
+    assert check(sub(worker="thief"))[0] == "not_holder"
+    assert check(sub(key=_secrets.token_hex(16)))[0] == "not_holder"
+    assert check(sub(key=""))[0] == "not_holder"
+    assert check(sub(), quarantined={"w"})[0] == "quarantined"
+    assert check(sub(lease=rec.lease + 99))[0] == "unknown_lease"
+    assert check(sub(xi=xi + 1))[0] == "forged_gains"
+    assert check(sub(costs=np.full(8, 3.0)))[0] == "cost_out_of_bound"
+    assert check(sub(collided=np.ones(8, bool)))[0] == "collision_below_b"
+    k = other.stop - other.start
+    theirs = dict(lease=other.lease, start=other.start, stop=other.stop, xi=np.zeros((k, 2)), costs=np.ones(k), collided=np.zeros(k, bool))
+    assert check(sub(**theirs, worker="v"))[0] == "not_holder"  # w's key on v's lease

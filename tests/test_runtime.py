@@ -242,7 +242,7 @@ def test_a_lease_request_after_the_batch_is_in_is_held_and_answered_with_the_nex
         policy = decode(ask(keys.policy, b""), Policy)
         assert policy.it == it
         xi = draw_gains(SamplingPlan(policy.mu, policy.factor, policy.antithetic), policy.seed, it, range(8))
-        sub = Submit(run=cfg.run_id, it=it, lease=lease.lease, worker="raw", start=0, stop=8, xi=xi, costs=np.full(8, 1.0),
+        sub = Submit(run=cfg.run_id, it=it, lease=lease.lease, worker="raw", start=0, stop=8, xi=xi, costs=np.full(8, 1.0), key=lease.key,
                      collided=np.zeros(8, bool), sim_s=0.01)
         assert decode(ask(keys.submit, sub.encode()), Ack).accepted == 8
         lease = lease_request()  # the batch is complete: held through the update

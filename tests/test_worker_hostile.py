@@ -78,12 +78,14 @@ class Forger:
     answering the policy, lease and submit queryables with fixed bytes (submit: a function of the
     decoded submission); it counts what it is asked and keeps the submissions' ranges."""
 
-    def __init__(self, endpoint: str, run: str, *, policy: bytes | None = None, lease: bytes | None = None, submit=None):
+    def __init__(self, endpoint: str, run: str, *, policy: bytes | None = None, lease: bytes | None = None, submit=None,
+                 repeat: int = 1, token: bool = True):
         self.keys = RunKeys(run)
+        self.repeat = repeat  # replies to each query (a forger may answer many times, and first)
         self.asked: Counter = Counter()
         self.ranges: list[tuple[int, int]] = []
         self.session = bus.open_session(bus.make_config("client", connect=[endpoint]))
-        self.held = [self.session.liveliness().declare_token(self.keys.alive_coordinator)]
+        self.held = [self.session.liveliness().declare_token(self.keys.alive_coordinator)] if token else []
         for key, what, reply in ((self.keys.policy, "policy", policy), (self.keys.lease, "lease", lease), (self.keys.submit, "submit", submit)):
             if reply is not None:
                 self.held.append(self.session.declare_queryable(key, self._handler(key, what, reply)))
@@ -98,7 +100,8 @@ class Forger:
                     sub = decode(query.payload.to_bytes(), Submit)
                     self.ranges.append((sub.start, sub.stop))
                     payload = reply(sub)
-                query.reply(key, payload, encoding=bus.MSGPACK)
+                for _ in range(self.repeat):
+                    query.reply(key, payload, encoding=bus.MSGPACK)
         return handle
 
     def close(self) -> None:
@@ -219,6 +222,78 @@ def test_a_worker_survives_a_forged_coordinator_then_serves_the_real_one(case, r
         forger.close()
     stop_all([worker], timeout=0.1)  # pinned, it would wait for its coordinator: SIGTERM, a clean exit
     assert worker.exitcode == 0
+
+
+def test_a_forged_finished_beside_the_coordinator_does_not_send_a_worker_away(router, tmp_path, run_in_thread, spawn):
+    """Plain profile, a forger answering every lease request first (three times) with `wait
+    finished`: a worker that leaves when its run is done (exit_when_done) must not take the forgery
+    for the end while the coordinator answers with work. Alone on the run, an early leave would
+    stall it (no other worker)."""
+    run_id = "wh-" + uuid.uuid4().hex[:6]
+    run = run_in_thread(genuine_config(tmp_path, router, run_id, max_iterations=20))
+    # The coordinator answers (with only a forger on the bus, nobody can tell it from the run's end).
+    assert wait_until(lambda: run.coordinator is not None and run.coordinator.phase == "collect", 30)
+    forger = Forger(router, run_id, lease=Wait(run=run_id, it=0, retry_s=0.0, reason="forged", finished=True).encode(),
+                    repeat=3, token=False)
+    try:
+        worker = spawn(worker_config(router, run_id, exit_when_done=True))
+        final = run.join(90)
+        assert final["stopped_by"]["max_iterations"] and run.records[-1]["leases"]["accepted"] == 8 * 20
+        assert forger.asked["lease"] >= 20  # it heard the forgery all along
+    finally:
+        forger.close()
+    worker.join(15)
+    assert worker.exitcode == 0  # it left when the run really finished
+
+
+def test_a_forged_unrunnable_spec_beside_the_coordinator_does_not_make_a_worker_exit(router, tmp_path, run_in_thread, spawn):
+    """Plain profile, for longer than SPEC_REFUSAL_S, a forger pushes the coordinator's current
+    iteration with a spec no worker can run (so the worker asks the queryable) and answers every
+    policy query first, three times, with the same: the coordinator's runnable policy is among the
+    replies, so the worker serves it and never exits with EXIT_SPEC_REFUSED (before: the first
+    reply was taken, refused three times over 5 s, and the worker left)."""
+    from rollout_worker.worker import SPEC_REFUSAL_S
+
+    run_id = "wh-" + uuid.uuid4().hex[:6]
+    k = RunKeys(run_id)
+    # About 40 ms of work a lease: the run lasts well beyond SPEC_REFUSAL_S.
+    run = run_in_thread(genuine_config(tmp_path, router, run_id, max_iterations=80, task_params={"work": 20000}))
+    assert wait_until(lambda: run.coordinator is not None and run.coordinator.phase == "collect", 30)
+    forger = bus.open_session(bus.make_config("client", connect=[router]))
+    publisher = bus.publisher(forger, k.policy, bus.MSGPACK)
+    asked, stop = Counter(), threading.Event()
+
+    def bad_policy() -> bytes:
+        genuine = run.coordinator.current.policy
+        return Policy(**{**{f: getattr(genuine, f) for f in Policy.FIELDS}, "task": {**genuine.task, "version": 99}}).encode()
+
+    def answer(query):
+        with query:
+            asked["policy"] += 1
+            for _ in range(3):
+                query.reply(k.policy, bad_policy(), encoding=bus.MSGPACK)
+
+    def push():
+        while not stop.is_set():
+            publisher.put(bad_policy())
+            stop.wait(0.02)
+
+    queryable = forger.declare_queryable(k.policy, answer)
+    pusher = threading.Thread(target=push, daemon=True)
+    pusher.start()
+    try:
+        t0 = time.monotonic()
+        worker = spawn(worker_config(router, run_id))
+        final = run.join(120)
+        assert time.monotonic() - t0 > 2 * SPEC_REFUSAL_S, "the run must outlast the refusal period"
+        assert worker.is_alive(), f"the worker exited (status {worker.exitcode})"
+        assert final["stopped_by"]["max_iterations"] and asked["policy"] >= 3
+    finally:
+        stop.set()
+        pusher.join(5)
+        queryable.undeclare()
+        publisher.undeclare()
+        forger.close()
 
 
 @pytest.mark.parametrize("forgery", ["gains", "spec"])
