@@ -94,6 +94,9 @@ def plot_convergence(run_dir: Path, path: Path) -> Path:
 
 
 def plot_trajectories(run_dir: Path, out_dir: Path, n_rollouts: int = 60) -> list[Path]:
+    """trajectories_first.png and trajectories_last.png: n_rollouts of the first and the last policy
+    on the task's static obstacle set, outcomes in the legend, their mean cost and collisions in the
+    title (rollout_worker/tasks/figures.py)."""
     from rollout_worker.tasks import make_task
     from rollout_worker.tasks.figures import plot_rollouts
 
@@ -103,9 +106,9 @@ def plot_trajectories(run_dir: Path, out_dir: Path, n_rollouts: int = 60) -> lis
     task = make_task(ckpt.read_json(run_dir / ckpt.CONFIG)["task_spec"])
     out = []
     for name, rec in (("first", records[0]), ("last", records[-1])):
+        # The policy as published: sigma (n,) or CMA-ES's lower-triangular factor (n, n), drawn as is.
         mu, factor = np.array(rec["policy"]["mu"]), np.array(rec["policy"]["factor"])
-        sigma = factor if factor.ndim == 1 else np.sqrt(np.diag(factor @ factor.T))
         path = out_dir / f"trajectories_{name}.png"
-        plot_rollouts(task, mu, sigma, n_rollouts, path, title=f"{rec['algorithm']}, iteration {rec['iteration']}")
+        plot_rollouts(task, mu, factor, n_rollouts, path, title=f"{rec['algorithm']}, iteration {rec['iteration']}")
         out.append(path)
     return out

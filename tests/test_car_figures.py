@@ -42,9 +42,4 @@ def test_figure_takes_explicit_gains_or_a_deterministic_mean(tmp_path):
     with pytest.raises(ValueError, match="mu"):
         plot_rollouts(task, path=tmp_path / "x.png")
 
-
-def test_three_dimensional_tasks_are_drawn_from_above(tmp_path):
-    task = default_task("quadrotor")
-    mu, sigma = task.default_policy()
-    out = plot_rollouts(task, mu, sigma, 4, tmp_path / "fig4.png")
-    assert _is_png(out["path"]) and out["n"] == 4
+# Legends, titles, the goal and start region, and the quadrotor's top view: tests/test_trajectory_figures.py.

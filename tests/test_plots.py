@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from coordinator import checkpoint as ckpt  # noqa: E402
-from coordinator.plots import convergence_figure, plot_convergence  # noqa: E402
+from coordinator.plots import convergence_figure, plot_convergence, plot_trajectories  # noqa: E402
 
 B = 20.0
 REASON = "sigma >= sqrt(2) min sigma_i: the Renyi divergence is infinite"
@@ -99,3 +99,25 @@ def test_plot_convergence_writes_the_png_the_plot_command_prints(spiky_run, tmp_
 def test_plot_convergence_refuses_a_run_without_progress(tmp_path):
     with pytest.raises(ValueError, match="no progress"):
         plot_convergence(tmp_path, tmp_path / "convergence.png")
+
+
+def test_plot_trajectories_draws_the_first_and_last_policy_as_published(tmp_path):
+    """A run's first and last policy, the last one with CMA-ES's full lower-triangular factor (drawn as
+    published, no longer cut to its diagonal): two PNGs. Their legends and titles are pinned in
+    tests/test_trajectory_figures.py."""
+    from rollout_worker.tasks import default_task
+
+    task = default_task("car")
+    mu, sigma = task.default_policy()
+    first = record(0, 15.0, 0.6) | {"algorithm": "cmaes", "policy": {"mu": mu.tolist(), "factor": sigma.tolist(),
+                                                                     "gain_names": list(task.gain_names)}}
+    factor = np.tril(np.full((4, 4), 0.02)) + np.diag([0.05, 0.1, 0.1, 0.1])
+    last = record(1, 5.0, 0.2) | {"algorithm": "cmaes", "policy": {"mu": [0.02, 1.5, 3.1, 4.6], "factor": factor.tolist(),
+                                                                   "gain_names": list(task.gain_names)}}
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / ckpt.PROGRESS).write_text(json.dumps(first) + "\n" + json.dumps(last) + "\n")
+    (run_dir / ckpt.CONFIG).write_text(json.dumps({"task_spec": task.spec}))
+    paths = plot_trajectories(run_dir, tmp_path / "figs", 6)
+    assert [p.name for p in paths] == ["trajectories_first.png", "trajectories_last.png"]
+    assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
