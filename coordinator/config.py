@@ -29,7 +29,8 @@ DEFAULT_MAX_ITERATIONS = 200
 
 # What decides a run's result (its batches, policies and bounds). A resumed run keeps these: its
 # checkpoint was computed with them, and the result must be the one an uninterrupted run gives.
-RESULT_SETTINGS = ("task", "task_params", "algorithm", "algorithm_config", "M", "L", "delta", "seed", "run_id", "run_dir")
+RESULT_SETTINGS = ("task", "task_params", "algorithm", "algorithm_config", "M", "L", "delta", "seed", "pipeline_depth",
+                   "run_id", "run_dir")
 
 
 # The algorithm name of a run given an algorithm object (coordinator.api.run(algorithm=obj)): the
@@ -66,6 +67,7 @@ class RunConfig:
     bound_threshold: float | None = _doc(None, "Stop once the PAC bound on cost is at or below this (default: the task's; car 4.5, quadrotor 6.0, quadratic 2.0; none: run to --max-iterations).")
     collision_threshold: float | None = _doc(None, "Also stop once the PAC bound on P(collision) is at or below this (default: no such rule).")
     max_iterations: int = _doc(DEFAULT_MAX_ITERATIONS, "Stop after this many batches.")
+    pipeline_depth: int = _doc(0, "0: the paper's loop (batch k's policy from batches <= k - 1); 1: from batches <= k - 2, so workers draw batch k while the coordinator updates (PROPS only; docs/algorithms.md).")
     audit_fraction: float = _doc(0.02, "Share of each worker's samples in every batch the coordinator re-simulates (at least one); a mismatch quarantines the worker.")
     certify_audit_fraction: float = _doc(0.25, "The same share for the held-out certification samples, the certificate's own data.")
     certify_samples: int = _doc(-1, "Held-out rollouts that certify the final policy and its mean gains after the stopping rule (default: 10 M; 0: none).")
@@ -99,6 +101,14 @@ class RunConfig:
             bad("seed", f"must be an integer in [0, 2^63), got {self.seed!r}")
         if self.max_iterations < 1:
             bad("max_iterations", f"must be an integer >= 1, got {self.max_iterations!r}")
+        if self.pipeline_depth not in (0, 1):
+            # Deeper adds staleness and no overlap: one update per batch already runs beside it at 1.
+            bad("pipeline_depth", f"must be 0 or 1, got {self.pipeline_depth!r}")
+        if self.pipeline_depth and self.algorithm != "props":
+            # PROPS weighs every batch of its window by the policy that drew it, so a window that
+            # ends one batch early is still its estimator's domain; the baselines' updates assume
+            # the newest batch was drawn from their current state.
+            bad("pipeline_depth", f"pipelining needs an update that uses each batch's own sampling policy (props), not {self.algorithm!r}")
         for name in ("bound_threshold", "collision_threshold"):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):

@@ -6,6 +6,8 @@ thread drains, so no callback ever blocks on the bus.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 import math
 import queue
@@ -54,6 +56,30 @@ class IterationState:
     draws: "ExpectedDraws"
     done: threading.Event = field(default_factory=threading.Event)
     wall: float = 0.0  # seconds from publication to the last sample in
+
+
+class Beside:
+    """The update of pipeline_depth 1, in a thread of its own: fn() -> (state, info), of `state` on
+    `replay`; or `value` at once. The main thread takes its result (or its exception)."""
+
+    def __init__(self, fn: Callable | None, state, replay: Replay, value=None) -> None:
+        self.state, self.replay = state, replay
+        self._out, self._err, self._thread = value, None, None
+        if fn is not None:
+            def target():
+                try:
+                    self._out = fn()
+                except BaseException as e:  # re-raised in the main thread
+                    self._err = e
+            self._thread = threading.Thread(target=target, name="props-tell-beside", daemon=True)
+            self._thread.start()
+
+    def result(self):
+        if self._thread is not None:
+            self._thread.join()
+        if self._err is not None:
+            raise self._err
+        return self._out
 
 
 class ExpectedDraws:
@@ -264,14 +290,16 @@ class Coordinator:
 
     def train(self, stop: threading.Event) -> dict | None:
         """The search: publish, collect, close, tell (ahead), report, check the stopping rule,
-        checkpoint; the final record, or None when stopped."""
+        checkpoint; the final record, or None when stopped. With pipeline_depth 1 the tell of the
+        next policy runs beside the collection (tell_beside), on the window without this batch."""
         self.publish(self.iteration, self.alg.plan(self.alg_state))
         warm_up()  # while the first batch is out: the first update would pay for it
         while True:
+            beside = self.tell_beside()
             if not self.collect(stop):
                 return None
             done = self.close_batch()
-            ahead = self.tell_ahead()
+            ahead = self.tell_beside_result(beside) if beside is not None else self.tell_ahead()
             if ahead is not None:
                 # Workers start on the next batch while this one is certified and reported. If
                 # the stopping rule then fires, that batch is abandoned: wasted, never wrong.
@@ -429,6 +457,7 @@ class Coordinator:
                 self.lease_counts[name] += v
         cur.wall = time.monotonic() - cur.started
         batch = Batch(plan=cur.plan, xi=book.xi.copy(), costs=book.costs.copy(), collided=book.collided.copy(), b=float(self.task.cost_bound))
+        self.previous_window = self.replay  # what tell_beside must have used (recompute_window replaces it)
         self.replay = self.replay.push(batch)
         self.window_sources[cur.it] = (book.source.copy(), list(book.sources))
         for it in [i for i in self.window_sources if i <= cur.it - self.config.L]:
@@ -440,6 +469,28 @@ class Coordinator:
         if self.iteration + 1 >= self.config.max_iterations:
             return None
         return self.alg.tell(self.alg_state, self.replay)
+
+    # tell, beside the collection (pipeline_depth 1): the policy of batch k + 1 from the batches up
+    # to k - 1, computed while batch k is drawn, so workers never wait for an update. Until there is
+    # a batch to learn from, the next batch is drawn from the same policy. A deterministic function
+    # of the state and the window, like tell_ahead: a resumed run recomputes it the same way.
+    def tell_beside(self) -> "Beside | None":
+        if not self.config.pipeline_depth:
+            return None
+        if self.iteration + 1 >= self.config.max_iterations:
+            return Beside(None, self.alg_state, self.replay)
+        state, replay = self.alg_state, self.replay
+        if not replay.batches:  # the same policy again, one iteration on (states count their iterations)
+            return Beside(None, state, replay, value=(dataclasses.replace(state, iteration=state.iteration + 1), {}))
+        return Beside(lambda: self.alg.tell(state, replay, lagged=True), state, replay)
+
+    def tell_beside_result(self, beside: "Beside"):
+        ahead = beside.result()
+        if ahead is not None and beside.replay.batches and self.previous_window is not beside.replay:
+            # A worker caught during this batch had its older samples recomputed (recompute_window):
+            # the update is done again, on the corrected window.
+            ahead = self.alg.tell(beside.state, self.previous_window, lagged=True)
+        return ahead
 
     # report: the bound of the policy that drew the batch is certified and published
     def report(self, cur: IterationState) -> dict:

@@ -223,9 +223,7 @@ class Algorithm(ABC):
 
     def _newest(self, state, replay: Replay):
         """The replay's newest batch, checked to be a full batch drawn from plan(state)."""
-        if not isinstance(replay, Replay):
-            raise TypeError(f"{self.name}.tell needs a Replay, got {type(replay).__name__}")
-        batch = replay.newest
+        batch = self._full(replay)
         plan = self.plan(state)
         same = (
             batch.plan.antithetic == plan.antithetic
@@ -236,6 +234,13 @@ class Algorithm(ABC):
         )
         if not same:
             raise ValueError(f"{self.name}.tell: the replay's newest batch was not drawn from plan(state)")
+        return batch
+
+    def _full(self, replay: Replay):
+        """The replay's newest batch, checked to be a full batch."""
+        if not isinstance(replay, Replay):
+            raise TypeError(f"{self.name}.tell needs a Replay, got {type(replay).__name__}")
+        batch = replay.newest
         if batch.M != self.config.M:
             raise ValueError(f"{self.name}.tell: the newest batch has M = {batch.M} samples, config.M = {self.config.M}")
         return batch

@@ -151,8 +151,14 @@ class PROPS(Algorithm):
     def policy(self, state: PROPSState) -> SamplingPlan:
         return SamplingPlan(state.mu, state.sigma)
 
-    def tell(self, state: PROPSState, replay: Replay) -> tuple[PROPSState, dict]:
-        self._newest(state, replay)
+    def tell(self, state: PROPSState, replay: Replay, lagged: bool = False) -> tuple[PROPSState, dict]:
+        """lagged: the replay ends one batch before the one plan(state) draws (pipeline_depth 1). The
+        update does not need it to end there: the bound weighs every batch by its own policy, and the
+        state is only the search's starting point (mu, sigma, alpha)."""
+        if lagged:
+            self._full(replay)
+        else:
+            self._newest(state, replay)
         step = minimize_bound(replay.window(self.config.L), state.mu, state.sigma, self.config, state.alpha)
         new = PROPSState(state.iteration + 1, frozen_array(step.mu), frozen_array(step.sigma), step.alpha, step.bound)
         return new, info_dict(**{
