@@ -14,6 +14,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from protocol import bus, keys
 from protocol import records
@@ -39,6 +40,38 @@ ConnectOpt = Annotated[
     list[str],
     typer.Option("--connect", "-c", metavar="EP", help="Router endpoint(s) to join as a client, e.g. tcp/10.0.0.5:7447 (repeatable)."),
 ]
+
+
+TensorBoardOpt = Annotated[
+    Optional[Path],
+    typer.Option("--tensorboard", metavar="DIR", help="Write TensorBoard event files to DIR/<run id>: the progress as scalars "
+                 "(cost, bounds, collisions, mu, sigma, rollouts/s) and trajectory figures; needs pip install 'props-zenoh[tensorboard]'."),
+]
+FiguresEveryOpt = Annotated[
+    int,
+    typer.Option("--tensorboard-figures-every", min=0, metavar="K", help="With --tensorboard: the policy's rollouts as an image "
+                 "every K iterations and at the last one (0: never); tasks with positions only, drawn by a low-priority process."),
+]
+
+
+def _need_tensorboard(log_dir: Path | None) -> None:
+    """--tensorboard without the tensorboard package: refused (exit 2) before anything is written."""
+    if log_dir is not None:
+        from .tensorboard import TensorBoardMissing, require
+
+        try:
+            require()
+        except TensorBoardMissing as e:
+            _fail(escape(str(e)))  # [tensorboard] is not rich markup
+
+
+def _tensorboard_log(log_dir: Path | None, figures_every: int, run_dir_of):
+    """The TensorBoard progress consumer (coordinator/tensorboard.py), or None without --tensorboard."""
+    if log_dir is None:
+        return None
+    from .tensorboard import TensorBoardLog
+
+    return TensorBoardLog(log_dir, run_dir_of=run_dir_of, figures_every=figures_every)
 
 
 @app.callback()
@@ -97,6 +130,8 @@ def start(
     config: Annotated[Optional[Path], typer.Option("--config", metavar="FILE", help="TOML file of settings (README, \"Commands\"); options given on the command line win.")] = None,
     resume: Annotated[Optional[Path], typer.Option(metavar="RUN_DIR", help="Continue the run in this directory from its last checkpoint; it keeps the settings that decide its result.")] = None,
     display: Annotated[bool, typer.Option(help="Live progress table; --no-display prints one JSON progress line per iteration on stdout (and everything else on stderr).")] = True,
+    tensorboard: TensorBoardOpt = None,
+    tensorboard_figures_every: FiguresEveryOpt = 10,
 ) -> None:
     """Run policy search to its stopping rule: PAC bound <= --bound-threshold, or --max-iterations.
 
@@ -112,6 +147,7 @@ def start(
         "worker_zenoh_config": worker_zenoh_config, "local_workers": local_workers,
     }
     say = console if display else err_console
+    _need_tensorboard(tensorboard)
     try:
         cfg, notes = RunConfig.from_sources(
             options, toml=load_toml(config) if config else None, toml_path=config,
@@ -120,9 +156,15 @@ def start(
     except ConfigError as e:
         _fail(str(e))
     cfg = cfg.resolved()  # once: the run id (and so the run directory) is drawn here
+    board = _tensorboard_log(tensorboard, tensorboard_figures_every, lambda run: Path(cfg.run_dir))
     for note in notes:
         say.print(f"[yellow]note:[/] {note}", soft_wrap=True)
-    result = _run(cfg, resume is not None, display, say)
+    result = None
+    try:
+        result = _run(cfg, resume is not None, display, say, also=board)
+    finally:
+        if board is not None:  # its last figure and the certificate once the run finished; flushed
+            board.close(finished=result is not None and not result.get("interrupted"))
     if result.get("interrupted"):
         if result.get("nothing_written"):  # stopped while waiting for a router
             say.print("[yellow]interrupted[/] before the run began; nothing was written", soft_wrap=True)
@@ -133,9 +175,9 @@ def start(
     say.print(closing_text(result), soft_wrap=True)
 
 
-def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only=None) -> dict:
+def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only=None, also=None) -> dict:
     """The run with its live view (or JSON lines), stopped cleanly by Ctrl-C or SIGTERM; `say` tells
-    a person what it waits for (a router that is not up yet)."""
+    a person what it waits for (a router that is not up yet); `also` gets every progress record too."""
     from . import app as runner
     from .display import RunDisplay
 
@@ -147,6 +189,8 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
             view.on_progress(record)
         else:
             print(json.dumps(record), flush=True)
+        if also is not None:
+            also(record)
 
     def attach(coordinator):
         if view is not None:
@@ -344,6 +388,35 @@ def watch(
 
 
 @app.command()
+def dashboard(
+    listen: Annotated[str, typer.Option("--listen", "-l", metavar="HOST:PORT", help="Address of the web page (http://HOST:PORT also accepted; port 0 picks a free one).")] = "127.0.0.1:8050",
+    connect: ConnectOpt = [],
+    zenoh_config: ZenohConfigOpt = None,
+    runs: Annotated[Optional[Path], typer.Option("--runs", metavar="DIR", help="Also show the run directories in DIR (finished runs; the history of live ones), e.g. runs.")] = None,
+) -> None:
+    """A local web page of every run on the bus, live: cost with the PAC and the predicted bound,
+    collisions with their bound, mu and sigma of each gain, workers, rollouts/s, leases, refusals,
+    the held-out certificate and the ETA to the stopping rule. Needs the extra:
+    pip install 'props-zenoh[dashboard]'."""
+    try:
+        from .dashboard import server
+    except ImportError as e:
+        if e.name not in ("starlette", "uvicorn") and not str(e.name).startswith(("starlette.", "uvicorn.")):
+            raise
+        # "\\[" is a literal "[" for rich, not markup
+        _fail(f"the dashboard needs its extra ({e.name.split('.')[0]} is not installed): pip install 'props-zenoh\\[dashboard]'")
+    stop = threading.Event()
+    try:
+        with _stop_on_sigterm(stop):
+            server.serve(listen, connect, zenoh_config, runs, stop=stop,
+                         on_ready=lambda url: typer.echo(f"dashboard on {url} (Ctrl-C to stop)"))
+    except KeyboardInterrupt:
+        pass
+    except (ValueError, OSError) as e:  # a bad --listen, a port in use, a bad or missing --zenoh-config
+        _fail(str(e))
+
+
+@app.command()
 def plot(
     run_dir: Annotated[Path, typer.Argument(help="A run directory written by props-coord start.")],
     out: Annotated[Optional[Path], typer.Option(help="Folder for the PNGs (default: the run directory).")] = None,
@@ -365,6 +438,29 @@ def plot(
         console.print(f"[yellow]no trajectory figures:[/] {e}")
     for p in paths:
         console.print(f"wrote {p}")
+
+
+@app.command()
+def export(
+    run_dir: Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A run directory written by props-coord start.")],
+    fmt: Annotated[str, typer.Option("--format", metavar="csv|parquet",
+                                     help="Table format; parquet needs pip install 'props-zenoh[export]'.")] = "csv",
+    out: Annotated[Optional[Path], typer.Option(metavar="DIR", help="Folder for the tables (default: RUN_DIR/export).")] = None,
+) -> None:
+    """Flatten a run into tables: progress (one row per iteration), events (one per event), the
+    checkpoint's batches and the certificate's held-out samples (one row per sample); columns in
+    docs/run-directory.md."""
+    from .export import ExportError
+    from .export import export as write_tables
+
+    try:
+        written = write_tables(run_dir, out or run_dir / "export", fmt)
+    except CheckpointError as e:
+        _fail(escape(str(e)), CheckpointError.exit_code)
+    except (ExportError, FileNotFoundError) as e:
+        _fail(escape(str(e)))  # [export] is not rich markup
+    for path, rows in written:
+        console.print(f"wrote {path} ({rows} rows)", soft_wrap=True, highlight=False)
 
 
 @app.command("check-task")
@@ -413,6 +509,8 @@ def evaluate(
     worker_zenoh_config: Annotated[Optional[str], typer.Option(help="Zenoh config file of the local workers (their certificate, with a secure profile).")] = None,
     local_workers: Annotated[Optional[int], typer.Option(help="Worker processes on this machine, kept for every run (default: one per core).")] = None,
     report_only: Annotated[bool, typer.Option(help="Only recompute statistics, figures and report.md of a complete evaluation.")] = False,
+    tensorboard: TensorBoardOpt = None,
+    tensorboard_figures_every: FiguresEveryOpt = 10,
 ) -> None:
     """Reproduce the paper's comparison: T training trials of every algorithm on common sample seeds,
     every final policy on K common test contexts, then Table I (matched-pair CIs of PROPS minus each
@@ -431,6 +529,7 @@ def evaluate(
     out = eval_dir or Path("runs") / f"evaluate-{task or 'car'}"
     options = {"task": task, "trials": trials, "test_contexts": test_contexts, "iterations": iterations, "M": M, "L": L,
                "delta": delta, "seed": seed, "algorithms": algorithms}
+    _need_tensorboard(tensorboard)
     try:
         if report_only:
             ev.analyze(out)
@@ -443,6 +542,10 @@ def evaluate(
         )
     except (ev.EvalError, ConfigError, FileNotFoundError) as e:
         _fail(str(e))
+    # One TensorBoard subdirectory per training run; test runs (one batch of a fixed policy) are left out.
+    trained = {c.run_id: Path(c.run_dir)
+               for c in (ev.training_config(ec, out, alg, t) for kind, alg, t in ev.run_plan(ec) if kind == "train")}
+    board = _tensorboard_log(tensorboard, tensorboard_figures_every, trained.get)
 
     stop = threading.Event()
     console.print(f"evaluation [bold]{ec.eval_id}[/] in {out}: {ec.task}, {ec.trials} trials x {len(ec.algorithms)} algorithms "
@@ -464,7 +567,10 @@ def evaluate(
         def on_progress(record):
             bound = bound_text(record["bound"]["cost"], record.get("b", float("inf")), why=False)
             bar.update(job, detail=f"{label['text']}: iteration {record['iteration'] + 1}, cost {record['cost']['mean']:.4g}, bound {bound}")
+            if board is not None:
+                board(record)
 
+        outcome = {"complete": False}
         try:
             with _stop_on_sigterm(stop):
                 outcome = ev.evaluate(ec, out, bus_config, stop=stop, on_run=on_run, on_progress=on_progress)
@@ -477,6 +583,9 @@ def evaluate(
             _fail(str(e), CheckpointError.exit_code)
         except (ValueError, FileExistsError, FileNotFoundError, ConnectionError) as e:
             _fail(str(e))
+        finally:
+            if board is not None:
+                board.close(finished=outcome["complete"])
     if not outcome["complete"]:
         console.print(f"[yellow]interrupted[/] after {time.monotonic() - t0:.0f}s; continue with the same command (--eval-dir {out})")
         raise typer.Exit(130)

@@ -119,7 +119,7 @@ def test_a_worker_without_the_task_names_the_package_to_install(site):
 
 
 def test_an_unknown_task_is_refused_before_anything_starts_naming_what_is_installed():
-    with pytest.raises(ConfigError, match=r"setting 'task': unknown task 'my-robot'; this host runs car, cartpole, quadratic"):
+    with pytest.raises(ConfigError, match=r"setting 'task': unknown task 'my-robot'; this host runs car, cartpole, .*quadrotor"):
         RunConfig(task="my-robot")
 
 

@@ -1,0 +1,117 @@
+"""Pipelined iterations (issue 15): what --pipeline-depth 1 buys and what it costs. Run by hand:
+
+    python bench/bench_pipeline.py [--part ceiling|learning|both] [--workers W] [--seeds 5] [--json out.json]
+
+(ceiling) The coordinator's ceiling: rollouts/s end to end that one coordinator sustains with a task
+    whose rollouts cost almost nothing (the quadratic), W local worker processes, for M in
+    {300, 3000, 30000} and D in {0, 1}, side by side in one session (interleaved, so load drifts hit
+    both). Rollouts/s = M x iterations / (first policy to last report), from the run's progress.
+(learning) What pipelining costs in learning: iterations and wall time to the car's and the
+    quadrotor's default bound thresholds for D = 0 and D = 1 over --seeds seeds (a run that does not
+    reach it within --max-iterations counts as that many).
+
+Runs go through coordinator.api.run: the real embedded router, workers and PROPS. The machine and
+its load are printed with the figures; on a shared machine compare the ratios, not the absolute rates.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import free_port, machine  # noqa: E402
+
+from coordinator.api import run  # noqa: E402
+
+
+def one(task: str, D: int, *, M: int, iterations: int, workers: int, seed: int = 0, threshold: float | None = 1e-9,
+        task_params: dict | None = None) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        settings = dict(M=M, max_iterations=iterations, pipeline_depth=D, seed=seed, certify_samples=0, local_workers=workers,
+                        listen=f"tcp/127.0.0.1:{free_port()}", run_dir=str(Path(tmp) / "run"), task_params=task_params or {})
+        if threshold is not None:
+            settings["bound_threshold"] = threshold
+        result = run(task, "props", **settings)
+        wall = time.perf_counter() - t0
+    records = result.progress
+    inside = records[-1]["elapsed_s"] - (records[0]["elapsed_s"] - records[0]["batch_wall_s"])
+    return {"task": task, "D": D, "M": M, "seed": seed, "iterations": len(records), "wall_s": wall,
+            "rollouts_per_s": M * len(records) / inside, "stopped_by": result.stopped_by,
+            "final_bound": records[-1]["bound"]["cost"]}
+
+
+def ceiling(workers: int, repeats: int) -> list[dict]:
+    rows = []
+    plan = [(300, 300), (3000, 60), (30000, 12)]  # (M, iterations): a few seconds of work each
+    for _ in range(repeats):
+        for M, iterations in plan:
+            for D in (0, 1):
+                rows.append(one("quadratic", D, M=M, iterations=iterations, workers=workers))
+                print(f"  quadratic M={M:>6} D={D}: {rows[-1]['rollouts_per_s']:>10.0f} rollouts/s", flush=True)
+    return rows
+
+
+def learning(workers: int, seeds: int, max_iterations: int) -> list[dict]:
+    rows = []
+    for task in ("car", "quadrotor"):
+        for seed in range(seeds):
+            for D in (0, 1):
+                rows.append(one(task, D, M=300, iterations=max_iterations, workers=workers, seed=seed, threshold=None))
+                r = rows[-1]
+                print(f"  {task:<9} seed {seed} D={D}: {r['iterations']:>3} iterations, {r['wall_s']:6.1f} s, "
+                      f"reached: {r['stopped_by'].get('bound_threshold')}", flush=True)
+    return rows
+
+
+def summary(rows: list[dict], part: str) -> str:
+    out = []
+    if part == "ceiling":
+        out.append("| M | D = 0 rollouts/s | D = 1 rollouts/s | D1 / D0 |")
+        out.append("|---|---|---|---|")
+        for M in sorted({r["M"] for r in rows}):
+            r0 = statistics.median(r["rollouts_per_s"] for r in rows if r["M"] == M and r["D"] == 0)
+            r1 = statistics.median(r["rollouts_per_s"] for r in rows if r["M"] == M and r["D"] == 1)
+            out.append(f"| {M} | {r0:.0f} | {r1:.0f} | {r1 / r0:.2f} |")
+    else:
+        out.append("| task | D | iterations to threshold: median [min, max] | wall s: median | reached |")
+        out.append("|---|---|---|---|---|")
+        for task in sorted({r["task"] for r in rows}):
+            for D in (0, 1):
+                sel = [r for r in rows if r["task"] == task and r["D"] == D]
+                its = [r["iterations"] for r in sel]
+                out.append(f"| {task} | {D} | {statistics.median(its):.0f} [{min(its)}, {max(its)}] | "
+                           f"{statistics.median(r['wall_s'] for r in sel):.1f} | "
+                           f"{sum(bool(r['stopped_by'].get('bound_threshold')) for r in sel)} of {len(sel)} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--part", choices=("ceiling", "learning", "both"), default="both")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--max-iterations", type=int, default=200)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    print(machine(), flush=True)
+    out = {"machine": machine()}
+    if args.part in ("ceiling", "both"):
+        out["ceiling"] = ceiling(args.workers, args.repeats)
+        print(summary(out["ceiling"], "ceiling"))
+    if args.part in ("learning", "both"):
+        out["learning"] = learning(args.workers, args.seeds, args.max_iterations)
+        print(summary(out["learning"], "learning"))
+    print(machine())
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,115 @@
+"""The dashboard's web server: a Starlette app on uvicorn that serves the page, its vendored assets
+and the Board as JSON, which the page polls once a second.
+
+  GET /                          the page (static/index.html)
+  GET /static/...                dashboard.js, dashboard.css, uPlot (vendored: no network at run time)
+  GET /api/runs                  every run in brief (state, latest row, version), the bus's state
+  GET /api/runs/<run>?since=I&epoch=E
+                                 a run's summary and its rows from iteration I on (all of them when E
+                                 is not the run's epoch: an iteration shown before was replaced)
+  GET /api/runs/<run>/progress   the run's progress records as received (= its progress.jsonl)
+"""
+from __future__ import annotations
+
+import socket
+import threading
+from pathlib import Path
+from typing import Callable
+from urllib.parse import urlsplit
+
+import uvicorn
+from starlette.applications import Starlette
+from starlette.requests import Request
+from starlette.responses import FileResponse, JSONResponse
+from starlette.routing import Mount, Route
+from starlette.staticfiles import StaticFiles
+
+from .feed import BusFeed, DirFeed
+from .model import Board
+
+STATIC = Path(__file__).with_name("static")
+DEFAULT_LISTEN = "127.0.0.1:8050"
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """'127.0.0.1:8050', 'http://0.0.0.0:8050', '[::1]:8050' or ':8050' (loopback) -> (host, port)."""
+    parts = urlsplit(text if "//" in text else f"//{text}")
+    if parts.scheme not in ("", "http") or parts.path not in ("", "/") or parts.query:
+        raise ValueError(f"--listen {text!r}: give HOST:PORT or http://HOST:PORT (the page is plain http)")
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if port is None:
+        raise ValueError(f"--listen {text!r}: no port (e.g. {DEFAULT_LISTEN})")
+    return parts.hostname or "127.0.0.1", port
+
+
+def make_app(board: Board) -> Starlette:
+    def overview(request: Request) -> JSONResponse:
+        return JSONResponse(board.overview(), headers={"Cache-Control": "no-store"})
+
+    def run_detail(request: Request) -> JSONResponse:
+        try:
+            since = int(request.query_params.get("since", 0))
+            epoch = int(request.query_params["epoch"]) if "epoch" in request.query_params else None
+        except ValueError:
+            return JSONResponse({"error": "since and epoch are integers"}, status_code=400)
+        found = board.detail(request.path_params["run"], since, epoch)
+        if found is None:
+            return JSONResponse({"error": f"no run {request.path_params['run']!r}"}, status_code=404)
+        return JSONResponse(found, headers={"Cache-Control": "no-store"})
+
+    def run_progress(request: Request) -> JSONResponse:
+        found = board.progress(request.path_params["run"])
+        if found is None:
+            return JSONResponse({"error": f"no run {request.path_params['run']!r}"}, status_code=404)
+        return JSONResponse(found, headers={"Cache-Control": "no-store"})
+
+    def page(request: Request) -> FileResponse:
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+    return Starlette(routes=[
+        Route("/", page),
+        Route("/api/runs", overview),
+        Route("/api/runs/{run}", run_detail),
+        Route("/api/runs/{run}/progress", run_progress),
+        Mount("/static", StaticFiles(directory=STATIC), name="static"),
+    ])
+
+
+def serve(listen: str, connect: list[str], zenoh_config: str | None, runs_dir: str | Path | None, *,
+          on_ready: Callable[[str], None] = print, stop: threading.Event | None = None) -> None:
+    """Serve the dashboard until Ctrl-C, SIGTERM (uvicorn's handlers) or `stop` is set.
+
+    The address is bound before anything else, so a port in use fails at once (OSError); so do a
+    bad --zenoh-config (ValueError, FileNotFoundError) and a missing --runs directory."""
+    host, port = parse_listen(listen)
+    board = Board()
+    bus_feed = BusFeed(board, connect, zenoh_config)
+    dir_feed = DirFeed(board, runs_dir) if runs_dir is not None else None
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+        sock.listen(128)  # connections queue from now on, before uvicorn's loop runs
+    except OSError as e:
+        sock.close()
+        raise OSError(f"cannot listen on {host}:{port} ({e.strerror or e}); choose another with --listen HOST:PORT") from None
+    server = uvicorn.Server(uvicorn.Config(make_app(board), log_level="warning", lifespan="off", timeout_graceful_shutdown=2))
+    bus_feed.start()
+    if dir_feed is not None:
+        dir_feed.start()
+    if stop is not None:
+        threading.Thread(target=lambda: (stop.wait(), setattr(server, "should_exit", True)), daemon=True).start()
+    bound = sock.getsockname()
+    shown = f"[{bound[0]}]" if family == socket.AF_INET6 else bound[0]
+    on_ready(f"http://{shown}:{bound[1]}/")
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+        bus_feed.close()
+        if dir_feed is not None:
+            dir_feed.close()
