@@ -119,6 +119,7 @@ def start(
     bound_threshold: Annotated[Optional[float], _setting("bound_threshold", metavar="X")] = None,
     collision_threshold: Annotated[Optional[float], _setting("collision_threshold", metavar="P")] = None,
     max_iterations: Annotated[Optional[int], _setting("max_iterations", metavar="N")] = None,
+    pipeline_depth: Annotated[Optional[int], _setting("pipeline_depth", metavar="D")] = None,
     certify_samples: Annotated[Optional[int], _setting("certify_samples", metavar="K")] = None,
     run_id: Annotated[Optional[str], _setting("run_id", metavar="ID")] = None,
     run_dir: Annotated[Optional[str], _setting("run_dir", metavar="DIR")] = None,
@@ -142,7 +143,7 @@ def start(
     options = {
         "task": task, "algorithm": algorithm, "M": M, "L": L, "delta": delta, "seed": seed, "bound_threshold": bound_threshold,
         "collision_threshold": collision_threshold, "max_iterations": max_iterations, "certify_samples": certify_samples,
-        "run_id": run_id, "run_dir": run_dir,
+        "pipeline_depth": pipeline_depth, "run_id": run_id, "run_dir": run_dir,
         "listen": listen or None, "connect": connect or None, "zenoh_config": zenoh_config,
         "worker_zenoh_config": worker_zenoh_config, "local_workers": local_workers,
     }

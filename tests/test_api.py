@@ -111,3 +111,17 @@ def test_bad_settings_and_objects_are_refused_at_once():
         run(resume=True)
     with pytest.raises(ConfigError, match="unknown task 'no-such-task'"):
         run("no-such-task")
+
+
+def test_the_readme_snippet_runs(tmp_path):
+    """README's "From Python" block, as printed but for a free port and a run directory of the test's."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = re.search(r"From Python.*?```python\n(.*?)```", readme, re.S).group(1)
+    assert 'run("car", ' in block
+    code = block.replace('run("car", ', f'run("car", listen="tcp/127.0.0.1:{free_port()}", run_dir={str(tmp_path / "run")!r}, ', 1)
+    out, _ = _python(["-c", code], tmp_path, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "held-out" in out.stdout and "controller with gains" in out.stdout

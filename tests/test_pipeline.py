@@ -75,3 +75,13 @@ def test_only_props_is_pipelined_and_a_resume_keeps_the_depth(tmp_path):
     saved = RunConfig(task="quadratic", pipeline_depth=1, run_dir=str(tmp_path / "r")).resolved().to_dict()
     with pytest.raises(ConfigError, match=r"--pipeline-depth 0 but the run has pipeline_depth = 1"):
         RunConfig.from_sources({"pipeline_depth": 0}, resumed=saved, resume_dir=tmp_path / "r")
+
+
+def test_the_command_line_refuses_a_pipelined_baseline_before_anything_starts(tmp_path):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "coordinator.cli", "start", "--task", "quadratic", "--algorithm", "rwr",
+                          "--pipeline-depth", "1", "--run-dir", str(tmp_path / "r"), "--no-display"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "pipeline_depth" in out.stderr and not (tmp_path / "r").exists()
