@@ -284,7 +284,7 @@ def _spec(**changes):
     "spec, words",
     [
         ({**_spec(), "version": 2}, ["version 2", "runs version 1"]),
-        ({**_spec(), "name": "truck"}, ["unknown task 'truck'"]),
+        ({**_spec(), "name": "truck"}, ["task 'truck' is not installed on this worker"]),
         (_spec(turbo=True), ["unknown parameter", "turbo"]),
         ({**_spec(), "params": {k: v for k, v in _spec()["params"].items() if k != "mass"}}, ["missing", "mass"]),
         (_spec(mass="heavy"), ["mass", "expected float"]),

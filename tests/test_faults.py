@@ -220,7 +220,10 @@ def test_coordinator_sigkilled_mid_iteration_resumes_to_the_same_result(tmp_path
     assert_each_sample_once(records)
     events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
     starts = [e["detail"]["resumed_at"] for e in events if e["event"] == "run_started"]
-    assert starts == [0] + [it for it, _ in kills], (starts, kills)
+    # The checkpoint of iteration i is written after the policy of i is out (off the critical path):
+    # a kill while i is collected resumes from i, or from i - 1 if that write had not landed yet.
+    assert starts[0] == 0 and len(starts) == 1 + len(kills), (starts, kills)
+    assert all(it - 1 <= start <= it for start, (it, _) in zip(starts[1:], kills)), (starts, kills)
 
 
 # ---- a worker host cut off from the network, then healed ---------------------------------------------
