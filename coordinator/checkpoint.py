@@ -187,7 +187,12 @@ def truncate_progress(path: Path, keep_below: int) -> None:
 
 
 def read_progress(run_dir: Path) -> list[dict]:
-    path = Path(run_dir) / PROGRESS
+    return read_jsonl(Path(run_dir) / PROGRESS)
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    """The records of an appended log (progress, events); a line torn by a kill is skipped."""
+    path = Path(path)
     if not path.is_file():
         return []
     out = []

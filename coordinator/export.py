@@ -48,19 +48,6 @@ class Table:
         return len(next(iter(self.columns.values()))) if self.columns else 0
 
 
-def read_jsonl(path: Path) -> list[dict]:
-    """The records of an appended log; a line torn by a kill is skipped (as read_progress does)."""
-    if not path.is_file():
-        return []
-    out = []
-    for line in path.read_bytes().splitlines():
-        try:
-            out.append(json.loads(line))
-        except ValueError:
-            pass
-    return out
-
-
 def _flatten(prefix: str, value, out: dict) -> None:
     if isinstance(value, dict):
         for k, v in value.items():
@@ -197,7 +184,7 @@ def tables(run_dir: Path) -> list[Table]:
     if not (run_dir / ckpt.CONFIG).is_file():
         raise ExportError(f"{run_dir} is not a run directory of props-coord start (no {ckpt.CONFIG})")
     progress = ckpt.read_progress(run_dir)
-    out = [progress_table(progress), events_table(read_jsonl(run_dir / ckpt.EVENTS))]
+    out = [progress_table(progress), events_table(ckpt.read_jsonl(run_dir / ckpt.EVENTS))]
     for make in (batches_table, certificate_table):
         t = make(run_dir, progress)
         if t is not None:
