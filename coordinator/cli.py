@@ -306,15 +306,11 @@ def status(
     zenoh_config: ZenohConfigOpt = None,
 ) -> None:
     """Ask the coordinators on the bus for their run's state, settings and latest progress."""
-    import zenoh
-
     key = keys.RunKeys(run).status if run else keys.ALL_STATUS
     found = 0
     with _client(connect, zenoh_config, give_up_s=timeout) as session:
-        for reply in session.get(key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
-            if reply.ok is None:
-                continue
-            rec = decode_record(reply.ok.payload.to_bytes())
+        for payload in bus.ask_all(session, key, timeout):
+            rec = decode_record(payload)
             found += 1
             if as_json:
                 print(json.dumps(rec))

@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import zenoh
 from threadpoolctl import threadpool_limits
 
 from props.algorithms import make_algorithm
@@ -239,7 +238,7 @@ class Coordinator:
         ))
 
     # ---- the run -------------------------------------------------------------------------------
-    def run(self, session: zenoh.Session, stop: threading.Event | None = None) -> dict:
+    def run(self, session: bus.Session, stop: threading.Event | None = None) -> dict:
         """Run to a stopping rule on an open session; returns the final record."""
         stop = stop or threading.Event()
         self.t0 = time.monotonic()
@@ -629,7 +628,7 @@ class Coordinator:
         return final
 
     # ---- callbacks (zenoh threads) ---------------------------------------------------------------
-    def _reject(self, query: zenoh.Query, it: int, code: str, reason: str, count: bool = True) -> None:
+    def _reject(self, query: bus.Query, it: int, code: str, reason: str, count: bool = True) -> None:
         # A reason may quote the offending input: keep it short, or a huge field would make a Reject
         # over the message cap (no reply at all) or over the string cap (no reader could decode it).
         if len(reason) > MAX_REASON:
@@ -640,7 +639,7 @@ class Coordinator:
             self.outbox.put(("input_rejected", {"code": code, "reason": reason}))
         query.reply_err(Reject(run=self.keys.run, it=it, code=code, reason=reason).encode(), encoding=bus.MSGPACK)
 
-    def _decode(self, query: zenoh.Query, *types):
+    def _decode(self, query: bus.Query, *types):
         try:
             msg = decode(query.payload.to_bytes() if query.payload is not None else None, *types)
         except ProtocolError as e:
@@ -651,7 +650,7 @@ class Coordinator:
             return None
         return msg
 
-    def _on_lease(self, query: zenoh.Query) -> None:
+    def _on_lease(self, query: bus.Query) -> None:
         parked = False
         try:
             req = self._decode(query, LeaseRequest)
@@ -737,7 +736,7 @@ class Coordinator:
                 [r for w, r in self.measured.items() if w in self.workers]
         return float(np.median(peers)) if peers else 0.0
 
-    def _on_submit(self, query: zenoh.Query) -> None:
+    def _on_submit(self, query: bus.Query) -> None:
         with query:
             sub = self._decode(query, Submit)
             if sub is None:
@@ -792,7 +791,7 @@ class Coordinator:
                 if complete:
                     cur.done.set()
 
-    def _on_policy_query(self, query: zenoh.Query) -> None:
+    def _on_policy_query(self, query: bus.Query) -> None:
         with query:
             cur = getattr(self, "current", None)
             if cur is None:
@@ -815,15 +814,15 @@ class Coordinator:
             }
         return records.encode_record(records.STATUS, self.keys.run, cur.it if cur else self.iteration, body)
 
-    def _on_status_query(self, query: zenoh.Query) -> None:
+    def _on_status_query(self, query: bus.Query) -> None:
         with query:
             query.reply(self.keys.status, self.status_record(), encoding=bus.JSON)
 
-    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+    def _on_liveliness(self, sample: bus.Sample) -> None:
         worker = self.keys.worker_of(str(sample.key_expr))
         if worker is None:
             return
-        if sample.kind == zenoh.SampleKind.PUT:
+        if bus.appeared(sample):
             with self.lock:
                 self.workers.add(worker)
             self.outbox.put(("worker_joined", {"worker": worker}))
