@@ -128,6 +128,7 @@ def start(
     zenoh_config: Annotated[Optional[str], _setting("zenoh_config", metavar="FILE")] = None,
     worker_zenoh_config: Annotated[Optional[str], _setting("worker_zenoh_config", metavar="FILE")] = None,
     local_workers: Annotated[Optional[int], _setting("local_workers", metavar="N")] = None,
+    coordinator_threads: Annotated[Optional[int], _setting("coordinator_threads", metavar="N")] = None,
     config: Annotated[Optional[Path], typer.Option("--config", metavar="FILE", help="TOML file of settings (README, \"Commands\"); options given on the command line win.")] = None,
     resume: Annotated[Optional[Path], typer.Option(metavar="RUN_DIR", help="Continue the run in this directory from its last checkpoint; it keeps the settings that decide its result.")] = None,
     display: Annotated[bool, typer.Option(help="Live progress table; --no-display prints one JSON progress line per iteration on stdout (and everything else on stderr).")] = True,
@@ -146,6 +147,7 @@ def start(
         "pipeline_depth": pipeline_depth, "run_id": run_id, "run_dir": run_dir,
         "listen": listen or None, "connect": connect or None, "zenoh_config": zenoh_config,
         "worker_zenoh_config": worker_zenoh_config, "local_workers": local_workers,
+        "coordinator_threads": coordinator_threads,
     }
     say = console if display else err_console
     _need_tensorboard(tensorboard)

@@ -78,6 +78,7 @@ class RunConfig:
     zenoh_config: str = _doc("", "Zenoh config file (TLS, access control; see deploy/).")
     worker_zenoh_config: str = _doc("", "Zenoh config file of the local workers (their certificate, with a secure profile).")
     local_workers: int = _doc(-1, "Worker processes on this machine (default: one per core; 0 for remote workers only).")
+    coordinator_threads: int = _doc(-1, "Threads of the coordinator's bound computations (default: the cores its local workers leave, at least 1); never changes a result.")
     lease: LeasePolicy = _doc(None, "How leases are sized and timed ([lease] in TOML).", factory=LeasePolicy)
     link_lease_ms: int = _doc(3000, "Zenoh link lease in ms: how soon a silent worker's token is dropped.")
 
@@ -120,6 +121,8 @@ class RunConfig:
             bad("certify_samples", f"must be in [0, {MAX_SAMPLES}] (or -1 for 10 M), got {self.certify_samples}")
         if self.local_workers < -1:
             bad("local_workers", f"must be >= 0 (or -1 for one per core), got {self.local_workers}")
+        if not (self.coordinator_threads == -1 or 1 <= self.coordinator_threads <= 1024):
+            bad("coordinator_threads", f"must be in [1, 1024] (or -1 for the cores local workers leave), got {self.coordinator_threads}")
         if self.link_lease_ms < 100:
             bad("link_lease_ms", f"must be >= 100, got {self.link_lease_ms}")
         if self.run_id:
@@ -185,6 +188,7 @@ class RunConfig:
         """Fill the '' / -1 / None placeholders with concrete values (saved in the run directory).
         The run id is drawn here: resolve once and keep the result (the run directory depends on it)."""
         run_id = self.run_id or f"{self.task}-{secrets.token_hex(3)}"
+        workers = self.local_workers if self.local_workers >= 0 else (os.cpu_count() or 1)
         from rollout_worker.tasks import task_class
 
         threshold = self.bound_threshold if self.bound_threshold is not None else task_class(self.task).default_bound_threshold
@@ -192,7 +196,9 @@ class RunConfig:
             self,
             run_id=run_id,
             run_dir=self.run_dir or str(Path("runs") / run_id),
-            local_workers=self.local_workers if self.local_workers >= 0 else (os.cpu_count() or 1),
+            local_workers=workers,
+            # Measured (bench/bench_bound.py): beside workers on the same cores, one thread is as fast.
+            coordinator_threads=self.coordinator_threads if self.coordinator_threads > 0 else max(1, (os.cpu_count() or 1) - workers),
             bound_threshold=threshold,
             certify_samples=self.certify_samples if self.certify_samples >= 0 else min(10 * self.M, MAX_SAMPLES),
         )

@@ -23,7 +23,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from props.algorithms import make_algorithm
-from props.bound import certify, warm_up
+from props.bound import certify, set_threads, warm_up
 from props.replay import Batch, Replay
 from props.sampling import FixedGains, SamplingPlan, context_seeds, gains_from_draws, standard_draws
 from props.termination import check_termination
@@ -292,6 +292,7 @@ class Coordinator:
         checkpoint; the final record, or None when stopped. With pipeline_depth 1 the tell of the
         next policy runs beside the collection (tell_beside), on the window without this batch."""
         self.publish(self.iteration, self.alg.plan(self.alg_state))
+        set_threads(self.config.coordinator_threads)  # a resource, never a result (props/bound_kernel.py: fixed blocks)
         warm_up()  # while the first batch is out: the first update would pay for it
         while True:
             beside = self.tell_beside()

@@ -15,6 +15,9 @@ Choices made here (docs/algorithms.md, "The bound"):
 - float64, in log space: log x = log a + log J + log pi_nu - log pi_i, psi from exp(log x) (its
   asymptote beyond x = e^300), and the variance term as logsumexp of log(M_i b_i^2) + D2_i, so
   nothing overflows before the bound itself would exceed float64.
+- Every pass over the window's samples (J+ and its gradient, log l of a candidate, psi at the alphas
+  of the search) is a compiled kernel (props/bound_kernel.py), over fixed blocks of samples summed
+  in a fixed order, so the thread count (set_threads) changes the time, never the bits.
 - "Undefined" is a value, not an exception: `BoundResult(value=None, reason=...)` when the replay is
   empty or D2(nu || nu_i) is infinite for some batch in the window (nu outside the domain).
 - Antithetic batches (PGPE: rows 2k, 2k+1 = mu +- e_k) are not i.i.d. samples, so each pair counts as
@@ -40,9 +43,10 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.special import logsumexp
 
-from .bound_kernel import psi_sums
+from . import bound_kernel
+from .bound_kernel import log_l_diag, psi_sum_at, psi_sums, set_threads, threads  # noqa: F401 (API)
 from .policy import DomainError, GaussianPolicy, d2_diag, d2_full
-from .replay import Replay
+from .replay import Batch, Replay
 from .sampling import SamplingPlan
 
 KINDS = ("cost", "collision")
@@ -112,9 +116,16 @@ def _x_dpsi(lx: np.ndarray) -> np.ndarray:
 
 
 def warm_up() -> None:
-    """Load the compiled J+ kernel now (numba's cache: ~0.15 s on the first call), so that the first
-    update does not pay for it: the coordinator calls this while its first batch is simulated."""
-    psi_sums(np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.ones(1), 0.0)
+    """Load the compiled J+ kernels now (numba's cache), for the argument types a run passes them, and
+    start the helper threads, so that the first update does not pay for them: the coordinator calls
+    this while its first batch is simulated (after set_threads)."""
+    bound_kernel.warm_up()
+    plan = SamplingPlan(np.zeros(1), np.ones(1))
+    m = bound_kernel.BLOCK + 1  # two blocks: the blocked paths too
+    xi = np.linspace(-1.0, 1.0, m)[:, None]
+    data = BoundData(Replay(1).push(Batch(plan, xi, np.full(m, 0.5), np.zeros(m, bool), 1.0)), "cost")
+    data.value_and_grad(np.zeros(1), np.ones(1), 0.0, 1.0)
+    pac_bound(plan, data, 0.05)
 
 
 def _as_plan(policy: GaussianPolicy | SamplingPlan) -> SamplingPlan:
@@ -123,6 +134,13 @@ def _as_plan(policy: GaussianPolicy | SamplingPlan) -> SamplingPlan:
     if isinstance(policy, SamplingPlan):
         return policy
     raise TypeError(f"policy must be a GaussianPolicy or SamplingPlan, got {type(policy).__name__}")
+
+
+def exp_l(log_l: np.ndarray) -> np.ndarray:
+    """l = exp(log l), once per candidate nu for all the alphas evaluated at it (an overflow to inf or
+    an underflow is expected and not used: psi_sum_at falls back on exp(log alpha + log l) there)."""
+    with np.errstate(over="ignore", under="ignore"):
+        return np.exp(log_l)
 
 
 def _check_delta(delta: float) -> float:
@@ -172,6 +190,9 @@ class BoundData:
     log l = log_c + [log pi_nu(xi) + n/2 log(2 pi)]. starts: (U,) first member of each kept unit
     (None when each unit has one kept member). unit: (S,) unit of each member.
     log_mb2: (L,) log(M_i b_i^2), M_i in units. b: (L,) the b_i used (1 for collisions). mu_i, sigma_i: (L, n) for diagonal batch plans (else None).
+
+    Read-only once built (window_data shares one between the update and the certificate). Every
+    per-sample pass of an evaluation runs in props/bound_kernel.py; what is left here is O(L n).
     """
 
     def __init__(self, replay: Replay, kind: str = "cost") -> None:
@@ -191,7 +212,7 @@ class BoundData:
             if unit.size:
                 xs.append(xi)
                 cs.append(log_c)
-                units.append(n_units + unit)
+                units.append((n_units, unit))
                 grouped = grouped or batch.plan.antithetic
             n_units += m_units
             log_mb2.append(np.log(m_units) + 2.0 * np.log(b))
@@ -200,12 +221,12 @@ class BoundData:
         self.log_mb2 = np.array(log_mb2)
         self.b = np.array(bs)
         n = self.n or 0
-        self.xi = np.concatenate(xs) if xs else np.empty((0, n))
-        self.log_c = np.concatenate(cs) if cs else np.empty(0)
-        unit = np.concatenate(units) if units else np.empty(0, dtype=np.int64)
+        self.xi = np.ascontiguousarray(np.concatenate(xs) if xs else np.empty((0, n)))
+        self.log_c = np.ascontiguousarray(np.concatenate(cs) if cs else np.empty(0))
         self.starts = None
         self.unit = None
-        if grouped and unit.size:
+        if grouped:  # only antithetic pairs need the units (an i.i.d. window skips stacking them)
+            unit = np.concatenate([first + u for first, u in units])
             new = np.r_[True, unit[1:] != unit[:-1]]
             if not np.all(new):
                 self.starts = np.flatnonzero(new)
@@ -216,12 +237,20 @@ class BoundData:
             self.sigma_i = np.stack([p.factor for p in self.plans])
         else:
             self.mu_i = self.sigma_i = None
+        for arr in (self.log_mb2, self.b, self.xi, self.log_c, self.starts, self.unit, self.mu_i, self.sigma_i):
+            if arr is not None:
+                arr.setflags(write=False)
 
     # -- pieces of J+ -----------------------------------------------------------------------------
 
     def log_l(self, plan: SamplingPlan) -> np.ndarray:
-        """log l_u(nu) for every kept unit: (U,)."""
-        t = self.log_c + plan.log_pdf(self.xi) + 0.5 * self.n * _LOG2PI if self.xi.shape[0] else self.log_c
+        """log l_u(nu) for every kept unit: (U,). One compiled pass for a diagonal nu."""
+        if not self.xi.shape[0]:
+            t = self.log_c
+        elif plan.is_diagonal:
+            t = log_l_diag(self.xi, self.log_c, plan.mu, plan.factor)
+        else:
+            t = self.log_c + plan.log_pdf(self.xi) + 0.5 * self.n * _LOG2PI
         return t if self.starts is None else np.logaddexp.reduceat(t, self.starts)
 
     def d2(self, plan: SamplingPlan) -> tuple[np.ndarray, str | None]:
@@ -244,10 +273,15 @@ class BoundData:
             return d2, f"D2(nu || nu_i) is infinite for batch {i} of {self.L} in the window: 2 S_i - S is not positive definite"
         return d2, None
 
-    def value(self, log_l: np.ndarray, log_s: float, log_alpha, log_inv_delta: float):
-        """J+ at log alpha (scalar or (G,)) from log l (U,) and log_s = log sum_i M_i b_i^2 exp(D2_i)."""
+    def value(self, log_l: np.ndarray, log_s: float, log_alpha, log_inv_delta: float, l: np.ndarray | None = None):
+        """J+ at log alpha (scalar or (G,)) from log l (U,) and log_s = log sum_i M_i b_i^2 exp(D2_i).
+        The sums of psi over U take one compiled pass for all G alphas (psi_sum_at). l: exp(log l),
+        when the caller evaluates many alphas at the same nu (best_log_alpha computes it once)."""
         la = np.asarray(log_alpha, dtype=np.float64)
-        psi = _psi_log(la[..., None] + log_l).sum(axis=-1)
+        log_l = np.ascontiguousarray(log_l, dtype=np.float64)
+        if l is None:
+            l = exp_l(log_l)
+        psi = psi_sum_at(log_l, l, la.reshape(-1)).reshape(la.shape)
         return (psi + log_inv_delta) / (np.exp(la) * self.N) + np.exp(la + log_s - np.log(2.0 * self.N))
 
     # -- analytic gradient (diagonal policy and diagonal batch plans) ---------------------------
@@ -308,11 +342,36 @@ class BoundData:
         return float(value), g_mu, g_ls, float(g_la)
 
 
+# The last window's BoundData per kind, with the batches it was built from: the update (its window)
+# and the certificate (the same batches) share the cost one instead of stacking the samples twice.
+# One slot per kind, so it holds at most one window's arrays beyond what the replay holds.
+_WINDOWS: dict[str, tuple[tuple, BoundData]] = {}
+
+
+def window_data(replay: Replay, kind: str = "cost") -> BoundData:
+    """BoundData(replay, kind), reused while the replay holds the very same batches (by identity:
+    an audited batch is a new object, hence new data)."""
+    if not isinstance(replay, Replay):
+        raise TypeError(f"replay must be a Replay, got {type(replay).__name__}")
+    batches = replay.batches
+    hit = _WINDOWS.get(kind)
+    if hit is not None and len(hit[0]) == len(batches) and all(a is b for a, b in zip(hit[0], batches)):
+        return hit[1]
+    data = BoundData(replay, kind)
+    _WINDOWS[kind] = (batches, data)
+    return data
+
+
+def clear_window_cache() -> None:
+    """Forget the shared window data (benchmarks measure a cold window with it)."""
+    _WINDOWS.clear()
+
+
 def _prepare(policy, replay: Replay, delta: float, kind: str):
     """(plan, data, log l, log S, undefined BoundResult or None)."""
     plan = _as_plan(policy)
     delta = _check_delta(delta)
-    data = replay if isinstance(replay, BoundData) else BoundData(replay, kind)
+    data = replay if isinstance(replay, BoundData) else window_data(replay, kind)
     if data.L == 0:
         return plan, data, None, None, BoundResult(None, None, "the replay is empty: no data to bound with", delta, data.kind)
     if plan.n != data.n:
@@ -343,14 +402,16 @@ def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: floa
     Brent runs on [hint - 1, hint + 1] first, and the grid only when the minimum found there sits on
     that bracket's edge: 10-15 evaluations instead of about 45 when the hint is good."""
     c = float(np.log(1.0 / delta))
+    log_l = np.ascontiguousarray(log_l, dtype=np.float64)
+    l = exp_l(log_l)
     lo = float(np.log(seed_alpha(log_s, delta)))
-    j0 = float(data.value(log_l, log_s, lo, c))
+    j0 = float(data.value(log_l, log_s, lo, c, l))
     # In logs: 2 N J+(a0) overflows float64 when J+(a0) is finite but near its top (a policy far
     # from the window), and an infinite bracket would crash the search instead of giving a value.
     hi = float(np.log(2.0 * data.N) + np.log(j0) - log_s) if np.isfinite(j0) else lo
     if not hi > lo + 1e-9:
         return lo, j0
-    value = lambda la: float(data.value(log_l, log_s, la, c))  # noqa: E731
+    value = lambda la: float(data.value(log_l, log_s, la, c, l))  # noqa: E731
     if hint is not None and np.isfinite(hint):
         a, b = max(lo, hint - _HINT_HALF_WIDTH), min(hi, hint + _HINT_HALF_WIDTH)
         if b > a + 1e-9:
@@ -361,7 +422,7 @@ def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: floa
                 at_hint = value(hint) if lo <= hint <= hi else np.inf
                 return (float(res.x), float(res.fun)) if res.fun <= at_hint else (float(hint), float(at_hint))
     grid = np.linspace(lo, hi, _ALPHA_GRID)
-    values = data.value(log_l, log_s, grid, c)
+    values = data.value(log_l, log_s, grid, c, l)
     k = int(np.argmin(values))
     a, b = grid[max(k - 1, 0)], grid[min(k + 1, _ALPHA_GRID - 1)]
     res = minimize_scalar(value, bounds=(a, b), method="bounded", options={"xatol": 1e-7})
@@ -428,7 +489,7 @@ def bound_grad(policy: GaussianPolicy, replay: Replay, alpha: float, delta: floa
     """
     if not isinstance(policy, GaussianPolicy):
         policy = GaussianPolicy.from_plan(_as_plan(policy))
-    data = BoundData(replay, kind)
+    data = window_data(replay, kind)
     _, reason = data.d2(policy.to_plan())
     if reason is not None:
         raise DomainError(reason)

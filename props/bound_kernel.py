@@ -1,14 +1,37 @@
-"""The hot loop of the PROPS update, fused: one pass over the replay's kept samples per evaluation
-of J+ and its gradient (props.bound.BoundData.value_and_grad, i.i.d. batches).
+"""The hot loops of the PAC bound, compiled: every per-sample pass over a window's kept samples that
+J+ needs (props.bound.BoundData), so that outside them an evaluation costs O(L) Python, not O(U n).
 
-numpy needed a dozen passes over (U, n) temporaries for the same sums, 0.7 ms per evaluation at the
-paper's size (U = 6000, n = 4), and an update evaluates 10-15 times on the coordinator's critical
-path, beside the workers on the same cores. The numpy expressions stay in props.bound as the
-reference (antithetic pairs use them) and the tests hold the two to 1e-12.
+- psi_sums: J+ and its gradient for the PROPS optimizer (one pass per L-BFGS-B evaluation).
+- log_l_diag: log l_u(nu) for a diagonal nu, once per candidate of the alpha search.
+- psi_sum_at: sum_u psi(alpha l_u) at one or several alphas (each step of the alpha search).
+
+numpy needed a dozen passes over (U, n) temporaries for the same sums (0.7 ms per evaluation at
+the paper's size, U = 6000, n = 4), and the alpha search's log density and psi passes were numpy
+too: a third of an update and all of a certificate at M = 30000 (bench/bench_bound.py). The
+numpy expressions stay in props.bound as the reference (antithetic pairs use them) and the tests
+hold the kernels to them within 1e-12.
+
+Threads, and results that do not depend on them. Samples are cut into fixed blocks of BLOCK; each
+block's partial sums are taken in sample order by the same compiled loop, and the partials are then
+added in block order, one after another. The order of every addition is fixed by U alone, so the
+sums are the same to the bit for any number of threads (tests/test_bound_threads.py). For
+U <= BLOCK (the paper's window, L = 20 batches of M = 300, is U <= 6000) there is one block and
+psi_sums is, to the bit, the single loop it was before (psi_sums_serial).
+
+The blocks go to threads(), set by set_threads (the coordinator's --coordinator-threads): the
+calling thread and threads() - 1 helpers of a small pool take blocks one at a time until none is
+left, each running the block's loop with the GIL released. Plain threads, not numba's parallel
+loops (prange): those took ~50 s to compile on a first run here against ~5 s, and their OpenMP
+threads spin while they wait, which on 2 cores shared with other work made 2 threads up to 15x
+slower than 1 (bench/bench_bound.py, M = 3000); a helper here that waits sleeps, and one that is
+descheduled holds up one block, not its share.
 """
 from __future__ import annotations
 
+import itertools
 import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
@@ -16,11 +39,94 @@ import numpy as np
 _LOG2 = math.log(2.0)
 _LX_BIG = 300.0  # as props.bound: above it psi(x) = 2 log x - log 2 to float64 precision
 
+# Samples per block: a constant (never derived from the thread count, which would change the sums).
+# 8192 keeps the paper's window in one block (bit-identical to the former single loop), gives 8
+# blocks at M = 3000 and 74 at M = 30000 to share among threads, and makes a block's work (0.1-0.2
+# ms) large beside the few microseconds of handing it to a thread.
+BLOCK = 8192
+_MAX_THREADS = 1024  # a sanity cap: more threads than cores only oversubscribe them
+
+# -- threads --------------------------------------------------------------------------------------
+
+
+def default_threads() -> int:
+    """Every core numba sees in this process (NUMBA_NUM_THREADS: the process's CPU affinity unless set)."""
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))
+
+
+_threads = default_threads()
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def set_threads(n: int | None) -> int:
+    """Use n threads (the caller and n - 1 helpers, 1 <= n <= 1024) for the bound's passes over
+    more than one block, from every thread of this process; None: default_threads(). Returns the
+    count now in force. The results do not depend on it (see the module docstring), only the time."""
+    global _threads, _pool
+    if n is None:
+        n = default_threads()
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not (1 <= int(n) <= _MAX_THREADS):
+        raise ValueError(f"threads must be an integer in [1, {_MAX_THREADS}] (this process sees "
+                         f"{default_threads()} cores), got {n!r}")
+    with _pool_lock:
+        if int(n) != _threads and _pool is not None:
+            _pool.shutdown(wait=False)  # idle helpers leave; a pass in flight keeps its own
+            _pool = None
+        _threads = int(n)
+    return _threads
+
+
+def threads() -> int:
+    """The number of threads the bound's passes use (set_threads)."""
+    return _threads
+
+
+def _helpers(want: int) -> ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=want, thread_name_prefix="props-bound")
+        return _pool
+
+
+def _each_block(run_block, nb: int) -> None:
+    """run_block(b) for b = 0..nb-1, on the calling thread and up to threads() - 1 helpers; blocks are
+    claimed one at a time from a shared counter (atomic under the GIL), so whoever is running takes
+    the next one. Each block writes only its own partials, so the schedule cannot change a result."""
+    claim = itertools.count()
+
+    def work():
+        for b in iter(claim.__next__, None):
+            if b >= nb:
+                return
+            run_block(b)
+
+    extra = min(_threads, nb) - 1
+    if extra <= 0:
+        work()
+        return
+    pool = _helpers(_threads - 1)
+    helpers = [pool.submit(work) for _ in range(extra)]
+    try:
+        work()
+    finally:
+        for h in helpers:
+            h.result()
+
 
 @numba.njit(cache=True, nogil=True)
-def psi_sums(xi, log_c, mu, sigma, log_alpha):
-    """For x_u = alpha l_u(nu), l_u = exp(log_c_u - |z_u|^2/2 - sum log sigma), z_u = (xi_u - mu)/sigma:
-    (sum_u psi(x_u), sum_u x_u psi'(x_u), sum_u x_u psi'(x_u) z_u (n,), sum_u x_u psi'(x_u) z_u^2 (n,))."""
+def n_blocks(U):
+    return (U + BLOCK - 1) // BLOCK
+
+
+# -- J+ and its gradient --------------------------------------------------------------------------
+
+@numba.njit(cache=True, nogil=True)
+def psi_sums_serial(xi, log_c, mu, sigma, log_alpha):
+    """psi_sums as one loop over all U samples: the kernel as it was before the blocks, unchanged. It
+    is what each block runs (on its slices of the samples, so one block is this loop to the bit), and
+    the whole-window reference of the tests and of bench/bench_bound.py's "before"."""
     U, n = xi.shape
     log_norm = 0.0
     for k in range(n):
@@ -52,3 +158,156 @@ def psi_sums(xi, log_c, mu, sigma, log_alpha):
             gz[k] += xd * z[k]
             gz2[k] += xd * z[k] * z[k]
     return sum_psi, sum_xd, gz, gz2
+
+
+@numba.njit(cache=True, nogil=True)
+def _grad_blocks(xi, log_c, mu, sigma, log_alpha, b0, b1, part_psi, part_xd, part_gz, part_gz2):
+    """Blocks b0..b1-1 of psi_sums into their rows of the partials (slices, not index ranges, so that
+    the loop is psi_sums_serial itself and knows its indices are in range)."""
+    for b in range(b0, b1):
+        lo = b * BLOCK
+        part_psi[b], part_xd[b], part_gz[b], part_gz2[b] = psi_sums_serial(
+            xi[lo:lo + BLOCK], log_c[lo:lo + BLOCK], mu, sigma, log_alpha)
+
+
+@numba.njit(cache=True, nogil=True)
+def _grad_combine(part_psi, part_xd, part_gz, part_gz2):
+    """The blocks' partials added in block order (the only cross-block additions)."""
+    nb, n = part_gz.shape
+    sum_psi = 0.0
+    sum_xd = 0.0
+    gz = np.zeros(n)
+    gz2 = np.zeros(n)
+    for b in range(nb):
+        sum_psi += part_psi[b]
+        sum_xd += part_xd[b]
+        for k in range(n):
+            gz[k] += part_gz[b, k]
+            gz2[k] += part_gz2[b, k]
+    return sum_psi, sum_xd, gz, gz2
+
+
+def psi_sums(xi, log_c, mu, sigma, log_alpha):
+    """For x_u = alpha l_u(nu), l_u = exp(log_c_u - |z_u|^2/2 - sum log sigma), z_u = (xi_u - mu)/sigma:
+    (sum_u psi(x_u), sum_u x_u psi'(x_u), sum_u x_u psi'(x_u) z_u (n,), sum_u x_u psi'(x_u) z_u^2 (n,)).
+
+    xi: (U, n) C-contiguous float64, log_c: (U,), mu, sigma: (n,), log_alpha: float."""
+    U, n = xi.shape
+    if U <= BLOCK:
+        return psi_sums_serial(xi, log_c, mu, sigma, log_alpha)
+    nb = n_blocks(U)
+    part_psi, part_xd, part_gz, part_gz2 = np.zeros(nb), np.zeros(nb), np.zeros((nb, n)), np.zeros((nb, n))
+    if _threads <= 1:
+        _grad_blocks(xi, log_c, mu, sigma, log_alpha, 0, nb, part_psi, part_xd, part_gz, part_gz2)
+    else:
+        _each_block(lambda b: _grad_blocks(xi, log_c, mu, sigma, log_alpha, b, b + 1,
+                                           part_psi, part_xd, part_gz, part_gz2), nb)
+    return _grad_combine(part_psi, part_xd, part_gz, part_gz2)
+
+
+# -- log l for a candidate nu (elementwise: no order to fix) -----------------------------------------
+
+@numba.njit(cache=True, nogil=True)
+def _log_l_rows(xi, log_c, mu, inv, log_norm, out):
+    U, n = xi.shape
+    for u in range(U):
+        q = 0.0
+        for k in range(n):
+            zk = (xi[u, k] - mu[k]) * inv[k]
+            q += zk * zk
+        out[u] = log_c[u] - 0.5 * q - log_norm
+
+
+@numba.njit(cache=True, nogil=True)
+def _log_l_blocks(xi, log_c, mu, sigma, b0, b1, out):
+    inv = 1.0 / sigma
+    log_norm = 0.0
+    for k in range(sigma.shape[0]):
+        log_norm += math.log(sigma[k])
+    for b in range(b0, b1):
+        lo = b * BLOCK
+        _log_l_rows(xi[lo:lo + BLOCK], log_c[lo:lo + BLOCK], mu, inv, log_norm, out[lo:lo + BLOCK])
+
+
+def log_l_diag(xi, log_c, mu, sigma):
+    """log_c_u - |z_u|^2/2 - sum log sigma for every sample, z_u = (xi_u - mu)/sigma: (U,).
+    (log l_u(nu) of props.bound, whose log_c carries the -n/2 log(2 pi) of the density.)"""
+    out = np.empty(xi.shape[0])
+    nb = n_blocks(xi.shape[0])
+    if _threads <= 1 or nb <= 1:
+        _log_l_blocks(xi, log_c, mu, sigma, 0, nb, out)
+    else:
+        _each_block(lambda b: _log_l_blocks(xi, log_c, mu, sigma, b, b + 1, out), nb)
+    return out
+
+
+# -- sum of psi at given alphas ---------------------------------------------------------------------
+
+_TINY = 2.2250738585072014e-308  # the smallest normal float64: below it l = exp(log l) has lost digits
+
+
+@numba.njit(cache=True, nogil=True)
+def _psi_block(log_l, l, log_alphas, out):
+    """out[g] = sum_u psi(alpha_g l_u) over the block (log_l, l: its slices), in sample order.
+
+    x = alpha l_u is a product (l = exp(log l) is taken once per candidate nu, by numpy's vectorized
+    exp, not once per alpha: that exp was a third of this loop), or exp(log alpha + log l_u) where
+    l_u or alpha is not a normal float64 (overflow, underflow)."""
+    for g in range(log_alphas.shape[0]):
+        la = log_alphas[g]
+        a = math.exp(la)
+        scaled = a >= _TINY and a < math.inf
+        s = 0.0
+        for u in range(log_l.shape[0]):
+            lx = la + log_l[u]
+            if lx > _LX_BIG:
+                s += 2.0 * lx - _LOG2
+            else:
+                lu = l[u]
+                x = a * lu if scaled and lu >= _TINY and lu < math.inf else math.exp(lx)
+                s += math.log1p(x * (1.0 + 0.5 * x))
+        out[g] = s
+
+
+@numba.njit(cache=True, nogil=True)
+def _psi_blocks(log_l, l, log_alphas, b0, b1, part):
+    for b in range(b0, b1):
+        lo = b * BLOCK
+        _psi_block(log_l[lo:lo + BLOCK], l[lo:lo + BLOCK], log_alphas, part[b])
+
+
+@numba.njit(cache=True, nogil=True)
+def _psi_combine(part):
+    nb, G = part.shape
+    out = np.zeros(G)
+    for b in range(nb):
+        for g in range(G):
+            out[g] += part[b, g]
+    return out
+
+
+def psi_sum_at(log_l, l, log_alphas):
+    """sum_u psi(alpha_g l_u) for each alpha_g: log_l (U,) C-contiguous float64 (entries may be
+    -inf), l = exp(log_l) (U,) (its overflowed or subnormal entries are not used), log_alphas (G,)
+    float64 -> (G,)."""
+    nb = n_blocks(log_l.shape[0])
+    part = np.zeros((nb, log_alphas.shape[0]))
+    if _threads <= 1 or nb <= 1:
+        _psi_blocks(log_l, l, log_alphas, 0, nb, part)
+    else:
+        _each_block(lambda b: _psi_blocks(log_l, l, log_alphas, b, b + 1, part), nb)
+    return _psi_combine(part)
+
+
+def warm_up() -> None:
+    """Load every kernel now from numba's cache (or compile it, ~2 s on the first run of an install),
+    and start the helper threads, so that the first update and certificate pay for neither."""
+    xi, c, mu, s = np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.ones(1)
+    psi_sums_serial(xi, c, mu, s, 0.0)
+    psi_sums_serial(xi[:0], c[:0], mu, s, 0.0)
+    _grad_blocks(xi, c, mu, s, 0.0, 0, 0, c, c, xi, xi)
+    _grad_combine(c, c, xi, xi)
+    log_l_diag(xi, c, mu, s)
+    psi_sum_at(c, s, c)
+    if _threads > 1:
+        _each_block(lambda b: None, _threads)

@@ -85,3 +85,13 @@ def test_the_command_line_refuses_a_pipelined_baseline_before_anything_starts(tm
                           "--pipeline-depth", "1", "--run-dir", str(tmp_path / "r"), "--no-display"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "pipeline_depth" in out.stderr and not (tmp_path / "r").exists()
+
+
+def test_the_coordinators_thread_count_never_changes_a_result(tmp_path):
+    """--coordinator-threads is a resource: J+ is summed over fixed blocks of samples in a fixed order
+    (props/bound_kernel.py), so a window of several blocks (3 x 3000 > 8192) gives the same bits."""
+    kw = dict(M=3000, L=3, max_iterations=4)
+    one = go(tmp_path, "t1", coordinator_threads=1, **kw)
+    two = go(tmp_path, "t2", coordinator_threads=2, **kw)
+    assert policies(one.progress) == policies(two.progress)
+    assert [r["bound"] for r in one.progress] == [r["bound"] for r in two.progress]

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from ..bound import BoundData, best_log_alpha, seed_alpha
+from ..bound import best_log_alpha, seed_alpha, window_data
 from ..replay import Replay
 from ..sampling import SamplingPlan
 from .base import Algorithm, AlgorithmConfig, DiagState, _require, doc, frozen_array, info_dict
@@ -81,7 +81,7 @@ class PROPSStep:
 
 def minimize_bound(replay: Replay, mu_c, sigma_c, config: PROPSConfig, alpha0: float | None = None) -> PROPSStep:
     """Minimize J+(nu, alpha) over the replay, whitened around nu_c = (mu_c (n,), sigma_c (n,))."""
-    data = BoundData(replay, "cost")
+    data = window_data(replay, "cost")
     if data.L == 0:
         raise ValueError("PROPS needs at least one batch in the replay")
     if not data.diagonal:
