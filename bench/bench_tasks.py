@@ -5,6 +5,11 @@ side by side with a naive loop over one rollout at a time, and peak memory. Run 
 
 Rows per task:
   batched         task.simulate on the whole batch (contexts, kernel, fcl, costs: what a worker does)
+  kernel alone    task.simulate(prepared=task.prepare(seeds)): the same with the seed-only work
+                  (contexts, the quadrotor's noise) done ahead, i.e. the compiled rollout loop with
+                  its fcl calls and costs; measured interleaved with `batched`, in CPU time of this
+                  process (time.process_time: what another process on a shared core does not add)
+                  and wall time; "simulate / kernel" is their ratio (goal: <= 1.10)
   one at a time   the same compiled simulate called once per rollout (B = 1)
   naive           one rollout at a time through plain Python: for the car, the very same code with
                   numba disabled (NUMBA_DISABLE_JIT=1, in a subprocess); for the quadrotor, its
@@ -19,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -35,6 +39,9 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))  # common.py, also when imported as bench.bench_tasks
+
+from common import machine  # noqa: E402  (bench/, the script's own folder)
 
 from rollout_worker.tasks import default_task  # noqa: E402
 
@@ -56,6 +63,26 @@ def timed(fn, repeats: int) -> float:
         fn()
         ts.append(time.perf_counter() - t0)
     return statistics.median(ts)
+
+
+def versus_kernel(task, gains, seeds, repeats: int) -> dict:
+    """simulate against simulate(prepared=...) (the kernel alone), interleaved, median CPU and wall seconds."""
+    prepared = task.prepare(seeds)
+    cpu_s, cpu_k, wall_s, wall_k, prep = [], [], [], [], []
+    for _ in range(repeats):
+        c0, w0 = time.process_time(), time.perf_counter()
+        task.simulate(gains, seeds)
+        c1, w1 = time.process_time(), time.perf_counter()
+        task.simulate(gains, seeds, prepared=prepared)
+        c2, w2 = time.process_time(), time.perf_counter()
+        task.prepare(seeds)
+        c3 = time.process_time()
+        cpu_s.append(c1 - c0), cpu_k.append(c2 - c1), wall_s.append(w1 - w0), wall_k.append(w2 - w1), prep.append(c3 - c2)
+    med = statistics.median
+    nominal = len(seeds) * task.n_steps
+    return {"simulate_cpu_s": med(cpu_s), "kernel_cpu_s": med(cpu_k), "prepare_cpu_s": med(prep),
+            "simulate_steps_per_cpu_s": nominal / med(cpu_s), "kernel_steps_per_cpu_s": nominal / med(cpu_k),
+            "simulate_over_kernel_cpu": med(cpu_s) / med(cpu_k), "simulate_over_kernel_wall": med(wall_s) / med(wall_k)}
 
 
 def peak_memory(fn) -> float:
@@ -96,6 +123,7 @@ def bench_car(b: int, repeats: int, n_naive: int) -> list[dict]:
         stats: dict = {}
         res, steps = task._run(task.check_inputs(gains, seeds)[0], seeds, task.contexts(seeds), False, stats)
         t_one = timed(lambda: [task.simulate(gains[i:i + 1], seeds[i:i + 1]) for i in range(b)], 1)
+        vs = versus_kernel(task, gains, seeds, 3 * repeats)
         naive = naive_car(n_naive, None if mu is None else mu.tolist())
         t_naive_per = naive["seconds"] / n_naive
         nominal = b * task.n_steps
@@ -112,6 +140,7 @@ def bench_car(b: int, repeats: int, n_naive: int) -> list[dict]:
             "ratio_batched_vs_naive": (nominal / t_batch) / (task.n_steps / t_naive_per),
             "peak_traced_MiB": peak_memory(lambda: task.simulate(gains, seeds)),
             "peak_traced_MiB_with_trajectories": peak_memory(lambda: task.simulate(gains, seeds, trajectories=True)),
+            **vs,
         })
     return rows
 
@@ -127,6 +156,7 @@ def bench_quadrotor(b: int, repeats: int, n_naive: int) -> list[dict]:
     task.simulate(gains[:2], seeds[:2])
     t_batch = timed(lambda: task.simulate(gains, seeds), repeats)
     res = task.simulate(gains, seeds)
+    vs = versus_kernel(task, gains, seeds, 3 * repeats)
     t_one = timed(lambda: [task.simulate(gains[i:i + 1], seeds[i:i + 1]) for i in range(b)], 1)
     ctxs = task.contexts(seeds[:n_naive])
     t0 = time.perf_counter()
@@ -143,6 +173,7 @@ def bench_quadrotor(b: int, repeats: int, n_naive: int) -> list[dict]:
         "ratio_batched_vs_naive": (nominal / t_batch) / (task.n_steps / t_naive_per),
         "peak_traced_MiB": peak_memory(lambda: task.simulate(gains, seeds)),
         "peak_traced_MiB_with_trajectories": peak_memory(lambda: task.simulate(gains, seeds, trajectories=True)),
+        **vs,
     }]
 
 
@@ -154,8 +185,7 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help="print the rows as JSON too")
     args = ap.parse_args()
     rows = bench_car(args.batch, args.repeats, args.naive) + bench_quadrotor(args.batch, args.repeats, args.naive)
-    print(f"# {platform.processor() or platform.machine()}, python {platform.python_version()}, numpy {np.__version__}, "
-          f"{os.cpu_count()} cpus visible, single-threaded")
+    print(f"# {machine()}, single-threaded")
     head = f"{'task':10s} {'policy':20s} {'coll':>5s} {'batched':>12s} {'one-at-a-time':>14s} {'naive':>10s} {'ratio':>7s} {'peak MiB':>9s}"
     print(head)
     for r in rows:
@@ -168,6 +198,9 @@ def main() -> None:
                   f"batch time {1e3 * r['batched_s']:.1f} ms")
         else:
             print(f"{'':31s} batch time {1e3 * r['batched_s']:.1f} ms")
+        print(f"{'':31s} simulate {r['simulate_steps_per_cpu_s'] / 1e6:.2f} M/s against the kernel alone "
+              f"{r['kernel_steps_per_cpu_s'] / 1e6:.2f} M/s (CPU time): simulate / kernel {r['simulate_over_kernel_cpu']:.3f} "
+              f"(wall {r['simulate_over_kernel_wall']:.3f}); prepare {1e3 * r['prepare_cpu_s']:.2f} ms a batch")
     print(f"process max RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
     if args.json:
         print(json.dumps(rows, indent=1))

@@ -34,6 +34,13 @@ def _list_tasks(value: bool) -> None:
         raise typer.Exit(0)
 
 
+def _warm_cache(value: bool) -> None:
+    if value:
+        from .process import warm_cache
+
+        raise typer.Exit(1 if warm_cache(say=typer.echo) else 0)
+
+
 @app.command()
 def serve(
     connect: Annotated[Optional[list[str]], typer.Option("--connect", "-c", help="Router endpoint(s) to join, e.g. tcp/10.0.0.5:7447 (repeatable); default: the --zenoh-config file's, else tcp/127.0.0.1:7447.")] = None,
@@ -44,6 +51,7 @@ def serve(
     exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes (or its coordinator is gone) instead of waiting for it to come back; for an evaluation's many runs use props-coord follow.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
     list_tasks: Annotated[bool, typer.Option("--list-tasks", is_eager=True, callback=_list_tasks, help="List the tasks this worker can run (the props.tasks entry points of the installed packages) and exit.")] = False,
+    warm_cache: Annotated[bool, typer.Option("--warm-cache", is_eager=True, callback=_warm_cache, help="Compile every task's kernels into numba's cache and exit (1 if a task failed to simulate; tasks this host cannot load are skipped). Run once per host after installing or upgrading, as the workers' user and with their NUMBA_CACHE_DIR: a worker then reaches its first result in about a second instead of compiling first (5-10 s).")] = False,
 ) -> None:
     """Pull leases of sample indices, simulate them, and submit the costs until acknowledged.
 

@@ -21,7 +21,7 @@ from . import car_model as cm
 from .base import SimResult, Task
 from .collision import Shape, collide, rotation_z
 from .contexts import BOX, CYLINDER, STATIC_SET_NAMES, Context, ContextBatch, ObstacleBatch, ObstacleSampler, \
-    ObstacleSet, generators, rejection_sample, static_obstacle_set
+    ObstacleSet, generators, rejection_sample, rejection_sample_streams, seeded_states, static_obstacle_set
 
 STATE_NAMES = ("px", "py", "v", "psi", "psidot", "beta")
 
@@ -180,7 +180,45 @@ class CarTask(Task):
     # -- contexts ------------------------------------------------------------------------------
     def contexts(self, seeds) -> ContextBatch:
         """Start states (B, 6), goals (B, 3), obstacles: row b a pure function of seeds[b] alone
-        (np.random.default_rng(seeds[b]): obstacles first, then the start, by rejection sampling)."""
+        (np.random.default_rng(seeds[b]): obstacles first, then the start, by rejection sampling).
+        Drawn in compiled code (contexts.py, streams.py), bit for bit contexts_reference."""
+        p = self.params
+        seeds = np.asarray(seeds, dtype=np.uint64).reshape(-1)
+        b = len(seeds)
+        states = seeded_states(seeds)
+        goal = np.array([p.goal[0], p.goal[1], 0.0])
+        sure = np.ones(b, dtype=bool)
+        if self._static is not None:
+            obstacles = ObstacleBatch.repeat(self._static, b)
+        else:
+            obstacles, sure = self._sampler.sample_streams(states, p.n_obstacles, goal[None], (p.goal_clearance,), planar=True)
+        start = np.zeros((0, 6))
+        if b:
+            x0, x1, y0, y1 = p.start_region
+            u, sure_start = rejection_sample_streams(states, (x0, y0), (x1 - x0, y1 - y0), obstacles.center,
+                                                     self._start_reach(obstacles), 4)
+            start = self._propose_starts(u)
+            sure &= sure_start
+        if not sure.all():  # a clearance test too close to call in compiled code: the reference decides
+            rows = np.flatnonzero(~sure)
+            ref = self.contexts_reference(seeds[rows])
+            start[rows] = ref.start
+            if self._static is None:
+                for name in ("kind", "center", "size", "yaw"):
+                    getattr(obstacles, name)[rows] = getattr(ref.obstacles, name)
+                obstacles = ObstacleBatch(obstacles.kind, obstacles.center, obstacles.size, obstacles.yaw)  # no stale radii
+        return ContextBatch(start=start, goal=np.broadcast_to(goal, (b, 3)), obstacles=obstacles)
+
+    def _start_reach(self, obstacles: ObstacleBatch) -> np.ndarray:
+        """(B, K): how far a start's centre must stay from each obstacle's: the car's bounding circle, the
+        clearance and the obstacle's bounding circle (conservative, so an accepted start is
+        collision-free for the exact shapes)."""
+        p = self.params
+        return math.hypot(p.body_half[0], p.body_half[1]) + p.start_clearance + obstacles.planar_radius
+
+    def contexts_reference(self, seeds) -> ContextBatch:
+        """contexts() through numpy Generators (the definition the compiled draws reproduce; tests
+        compare both, and contexts() falls back on it for a row it cannot decide exactly)."""
         p = self.params
         rngs = generators(seeds)
         b = len(rngs)
@@ -189,7 +227,7 @@ class CarTask(Task):
             obstacles = ObstacleBatch.repeat(self._static, b)
         else:
             obstacles = self._sampler.sample_batch(rngs, p.n_obstacles, goal[None], (p.goal_clearance,), planar=True)
-        reach = math.hypot(p.body_half[0], p.body_half[1]) + p.start_clearance + obstacles.planar_radius  # (B, K)
+        reach = self._start_reach(obstacles)  # (B, K)
 
         def accept(c: np.ndarray, rows: np.ndarray) -> np.ndarray:
             # Car bounding circle + clearance vs obstacle bounding circles: conservative, so an

@@ -22,20 +22,43 @@ API:
     ObstacleSampler(...).sample_batch(rngs, count, keep_clear, clearance, planar=False)
                                               random sets, obstacles near keep_clear points redrawn
     rejection_sample(rngs, propose, accept, n_uniform)   first accepted candidate per row (B, d)
+    seeded_states(seeds)                      (B, 4) PCG64 states of np.random.default_rng(seed), for
+                                              the compiled samplers below (streams.py)
+    ObstacleSampler(...).sample_streams(states, count, keep_clear, clearance, planar=False)
+                                              sample_batch in compiled code, bit for bit
+    rejection_sample_streams(states, lo, span, centers, reach, n_uniform)
+                                              rejection_sample for starts that must clear obstacles
+                                              by `reach`, in compiled code: the chosen uniforms
+    first_integers(states, lo, hi)            Generator.integers(lo, hi + 1) as each row's first draw
     clear_of(points, radius, obstacles)       conservative clearance by bounding spheres / circles
     static_obstacle_set(name)                 the named literal sets (STATIC_SET_NAMES), for figures
 
 Determinism: `np.random.default_rng(seed)` is the only source of randomness of a context, and each
 row of a batch draws from its own generator only (rejection rounds included), so the same seed gives
 the same context on any host, whatever else is sampled in the same batch.
+
+Two implementations, one result. The Generator-based ones (sample_batch, rejection_sample) are the
+reference; the compiled ones (*_streams) draw the very same numbers from numpy's PCG64 stream
+reproduced in numba (streams.py) and make the same accept/reject decisions row by row, without a
+Python object per rollout (a worker's contexts cost 7-10 ms a batch of 300 in Python). Their
+arithmetic is numpy's, operation for operation (no fastmath, sums in numpy's order); where a
+clearance test is within streams.TIE of its threshold, so close that a last-bit difference of a
+radius (hypot) could decide it, the row is reported not `sure` and the task draws it again with the
+reference. Transcendental functions numpy may vectorise differently (arctan2, cos, sin) stay in
+numpy, applied to the chosen uniforms. tests/test_contexts_compiled.py compares both on thousands
+of seeds.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Callable
 
 import numpy as np
+from numba import njit
+
+from . import streams
 
 NONE, SPHERE, BOX, CYLINDER = -1, 0, 1, 2
 
@@ -262,6 +285,41 @@ class ObstacleSampler:
             rows = rows[todo[rows].any(axis=1)]
         raise RuntimeError(f"could not place {count} obstacles clear of the keep-clear points in {max_rounds} rounds")
 
+    def sample_streams(
+        self,
+        states: np.ndarray,
+        count: int,
+        keep_clear=np.zeros((0, 3)),
+        clearance=(),
+        *,
+        planar: bool = False,
+        tries: int = 4,
+        max_rounds: int = 64,
+    ) -> tuple[ObstacleBatch, np.ndarray]:
+        """sample_batch for the generators whose PCG64 states are `states` (B, 4) (seeded_states), in
+        compiled code: the same obstacles bit for bit, the states advanced in place as the generators'
+        would be. Returns (the batch, sure (B,) bool); a row that is not sure (a clearance test within
+        streams.TIE of its threshold) must be drawn again with sample_batch."""
+        b = states.shape[0]
+        points = np.asarray(keep_clear, dtype=np.float64)
+        points = np.ascontiguousarray(np.broadcast_to(points, (b,) + points.shape[-2:]) if points.ndim == 2 else points)
+        clearance = np.ascontiguousarray(clearance, dtype=np.float64).reshape(-1)
+        kind = np.full((b, count), NONE, dtype=np.int8)
+        center, size, yaw = np.zeros((b, count, 3)), np.ones((b, count, 3)), np.zeros((b, count))
+        sure = np.ones(b, dtype=np.bool_)
+        if b and count:
+            lo, hi = np.asarray(self.region_lo, dtype=np.float64), np.asarray(self.region_hi, dtype=np.float64)
+            cum = np.cumsum(self.kind_probs) / np.sum(self.kind_probs)
+            (r0, r1), (e0, e1), (z0, z1) = self.radius, self.half_extent, self.half_height
+            # The spans as the reference computes them (Python or numpy arithmetic), then used alike.
+            shape = np.array([r0, r1 - r0, e0, e1 - e0, z0, z1 - z0], dtype=np.float64)
+            failed = _obstacle_rows(states, count, tries, max_rounds, np.ascontiguousarray(cum, dtype=np.float64),
+                                    np.asarray(self.kinds, dtype=np.int8), lo, np.ascontiguousarray(hi - lo, dtype=np.float64),
+                                    shape, self.random_yaw, planar, points, clearance, kind, center, size, yaw, sure)
+            if failed:
+                raise RuntimeError(f"could not place {count} obstacles clear of the keep-clear points in {max_rounds} rounds")
+        return ObstacleBatch(kind, center, size, yaw), sure
+
     def sample(self, rng: np.random.Generator, count: int, keep_clear=np.zeros((0, 3)), clearance=(), *,
                planar: bool = False) -> ObstacleSet:
         """One set: exactly what sample_batch gives for this generator."""
@@ -311,6 +369,169 @@ def rejection_sample(
         out[rows[found]] = chosen[found]
         rows = rows[~found]
     raise RuntimeError(f"rejection sampling found no acceptable candidate in {max_rounds * tries} tries")
+
+
+def seeded_states(seeds) -> np.ndarray:
+    """(B, 4) uint64: the PCG64 state of np.random.default_rng(int(seed)) for each seed (streams.py), what
+    the compiled samplers draw from and advance in place, in a row's order of draws."""
+    return streams.seed_states(seeds)
+
+
+def first_integers(states: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """(B,) int64: Generator.integers(lo, hi + 1) drawn first from each fresh generator of `states`
+    (hi - lo < 2**32 - 1); states advanced in place."""
+    if not 0 <= hi - lo < 0xFFFFFFFF:
+        raise ValueError(f"first_integers: need 0 <= hi - lo < 2**32 - 1, got lo={lo}, hi={hi}")
+    out = np.empty(states.shape[0], dtype=np.int64)
+    _integer_rows(states, np.int64(lo), np.int64(hi), out)
+    return out
+
+
+def rejection_sample_streams(states: np.ndarray, lo, span, centers: np.ndarray, reach: np.ndarray, n_uniform: int, *,
+                             tries: int = 16, max_rounds: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """rejection_sample, compiled, for a candidate whose position is lo + span * u[:D] (D = len(lo)),
+    accepted when it clears every obstacle k of its row: reach[b, k] < 0 (none there) or the squared
+    distance over the first D coordinates of centers[b, k] exceeds reach[b, k]**2 (summed in numpy's
+    order). Returns (the accepted candidates' uniforms (B, n_uniform), sure (B,)); states advanced
+    in place. The caller turns the uniforms into its candidates (the same elementwise arithmetic
+    as for all tries, applied to the chosen ones)."""
+    b = states.shape[0]
+    lo = np.ascontiguousarray(lo, dtype=np.float64).reshape(-1)
+    span = np.ascontiguousarray(span, dtype=np.float64).reshape(-1)
+    if lo.size > min(n_uniform, 3) or span.size != lo.size:
+        raise ValueError(f"rejection_sample_streams: lo {lo.shape} and span {span.shape} must name at most "
+                         f"min(n_uniform, 3) = {min(n_uniform, 3)} position coordinates")
+    centers = np.ascontiguousarray(centers, dtype=np.float64)
+    reach = np.ascontiguousarray(reach, dtype=np.float64)
+    out = np.zeros((b, n_uniform))
+    sure = np.ones(b, dtype=np.bool_)
+    if b and _start_rows(states, lo, span, centers, reach, n_uniform, tries, max_rounds, out, sure):
+        raise RuntimeError(f"rejection sampling found no acceptable candidate in {max_rounds * tries} tries")
+    return out, sure
+
+
+# -- the compiled samplers (numba): one row at a time, each from its own stream ---------------------
+@njit(cache=True)
+def _integer_rows(states, lo, hi, out):  # pragma: no cover - compiled
+    for b in range(states.shape[0]):
+        out[b], st = streams.first_integer((states[b, 0], states[b, 1], states[b, 2], states[b, 3]), lo, hi)
+        states[b, 0], states[b, 1], states[b, 2], states[b, 3] = st
+
+
+@njit(cache=True)
+def _obstacle_rows(states, count, tries, max_rounds, cum, kinds, lo, span, shape, random_yaw, planar, points,
+                   clearance, kind, center, size, yaw, sure):  # pragma: no cover - compiled
+    """ObstacleSampler.sample_batch, one row after the other. True if some row ran out of rounds."""
+    r0, dr, e0, de, z0, dz = shape[0], shape[1], shape[2], shape[3], shape[4], shape[5]
+    n_cum = cum.shape[0]
+    per_try = count * 8
+    u = np.empty(tries * per_try)
+    todo = np.empty(count, dtype=np.bool_)
+    failed = False
+    for b in range(states.shape[0]):
+        st = (states[b, 0], states[b, 1], states[b, 2], states[b, 3])
+        todo[:] = True
+        left = count
+        done = False
+        for _ in range(max_rounds):
+            if left == 0:
+                done = True
+                break
+            # One round: (tries, count, 8) uniforms in C order, as Generator.random((tries, count, 8)).
+            for i in range(u.shape[0]):
+                u[i], st = streams.next_double(st)
+            for j in range(count):
+                if not todo[j]:
+                    continue
+                for t in range(tries):
+                    o = t * per_try + j * 8
+                    k = 0
+                    while k < n_cum and cum[k] <= u[o]:  # searchsorted(cum, u, side="right")
+                        k += 1
+                    kd = kinds[min(k, n_cum - 1)]
+                    cx = lo[0] + span[0] * u[o + 1]
+                    cy = lo[1] + span[1] * u[o + 2]
+                    cz = lo[2] + span[2] * u[o + 3]
+                    is_box = kd == BOX
+                    s0 = e0 + de * u[o + 4] if is_box else r0 + dr * u[o + 4]
+                    s1 = e0 + de * u[o + 5] if is_box else s0
+                    s2 = s0 if kd == SPHERE else z0 + dz * u[o + 6]
+                    if planar:
+                        rad = math.hypot(s0, s1) if is_box else s0  # libm's, as np.hypot
+                    elif kd == SPHERE:
+                        rad = s0
+                    elif is_box:
+                        rad = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
+                    else:
+                        rad = np.sqrt(s0 * s0 + s2 * s2)
+                    ok = True
+                    for q in range(clearance.shape[0]):
+                        dx, dy = cx - points[b, q, 0], cy - points[b, q, 1]
+                        d2 = dx * dx + dy * dy
+                        if not planar:
+                            dz_ = cz - points[b, q, 2]
+                            d2 = d2 + dz_ * dz_
+                        thr = clearance[q] + rad
+                        thr = thr * thr
+                        if abs(d2 - thr) <= streams.TIE * thr:
+                            sure[b] = False
+                        if not d2 > thr:
+                            ok = False
+                    if ok:
+                        kind[b, j] = kd
+                        center[b, j, 0], center[b, j, 1], center[b, j, 2] = cx, cy, cz
+                        size[b, j, 0], size[b, j, 1], size[b, j, 2] = s0, s1, s2
+                        yaw[b, j] = np.pi * u[o + 7] if (random_yaw and is_box) else 0.0
+                        todo[j] = False
+                        left -= 1
+                        break
+        if not done:
+            failed = True
+        states[b, 0], states[b, 1], states[b, 2], states[b, 3] = st
+    return failed
+
+
+@njit(cache=True)
+def _start_rows(states, lo, span, centers, reach, n_uniform, tries, max_rounds, out, sure):  # pragma: no cover - compiled
+    """rejection_sample of positions clear of obstacles, one row after the other. True if some row ran out of rounds."""
+    dims = lo.shape[0]
+    n_obs = reach.shape[1]
+    u = np.empty(tries * n_uniform)
+    failed = False
+    for b in range(states.shape[0]):
+        st = (states[b, 0], states[b, 1], states[b, 2], states[b, 3])
+        found = done = False
+        for _ in range(max_rounds):  # the reference's loop: a row found in the last round still fails
+            if found:
+                done = True
+                break
+            for i in range(u.shape[0]):  # Generator.random((tries, n_uniform))
+                u[i], st = streams.next_double(st)
+            for t in range(tries):
+                o = t * n_uniform
+                ok = True
+                for k in range(n_obs):
+                    r = reach[b, k]
+                    if r < 0.0:
+                        continue
+                    d2 = 0.0
+                    for d in range(dims):
+                        x = lo[d] + span[d] * u[o + d] - centers[b, k, d]
+                        d2 = x * x if d == 0 else d2 + x * x
+                    thr = r * r
+                    if abs(d2 - thr) <= streams.TIE * thr:
+                        sure[b] = False
+                    if not d2 > thr:
+                        ok = False
+                if ok:
+                    for i in range(n_uniform):
+                        out[b, i] = u[o + i]
+                    found = True
+                    break
+        if not done:
+            failed = True
+        states[b, 0], states[b, 1], states[b, 2], states[b, 3] = st
+    return failed
 
 
 @dataclass(frozen=True)
@@ -364,5 +585,6 @@ def static_obstacle_set(name: str) -> ObstacleSet:
 __all__ = [
     "NONE", "SPHERE", "BOX", "CYLINDER", "ObstacleSet", "ObstacleBatch", "ObstacleSampler",
     "Context", "ContextBatch", "generators", "bounding_radius", "planar_radius", "clear_of", "first_accepted",
-    "rejection_sample", "static_obstacle_set", "STATIC_SET_NAMES",
+    "rejection_sample", "static_obstacle_set", "STATIC_SET_NAMES", "seeded_states", "first_integers",
+    "rejection_sample_streams",
 ]

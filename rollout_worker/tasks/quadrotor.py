@@ -26,7 +26,9 @@ The floor z = floor_z is a half-space tested exactly and analytically in the ker
 
 Randomness: the context of seed s (obstacles, then start) comes from np.random.default_rng(s) alone,
 the force noise (T, 3) from np.random.default_rng([s, NOISE_STREAM]); a row of simulate() depends on
-(gains[b], seeds[b]) only, bit for bit, whatever the batch.
+(gains[b], seeds[b]) only, bit for bit, whatever the batch. Both are drawn in compiled code that
+reproduces those Generators' numbers exactly (streams.py; make_contexts_reference and force_noise
+are the Generator-based definitions, compared in tests/test_contexts_compiled.py).
 """
 from __future__ import annotations
 
@@ -39,7 +41,8 @@ from . import quadrotor_model as qm
 from .base import SimResult, Task
 from .collision import Shape, collide, rotation_z
 from .contexts import BOX, CYLINDER, NONE, SPHERE, Context, ContextBatch, ObstacleBatch, ObstacleSampler, ObstacleSet, \
-    bounding_radius, generators, rejection_sample
+    bounding_radius, first_integers, generators, rejection_sample, rejection_sample_streams, seeded_states
+from .streams import standard_normals
 
 STATIC_SET_NAME = "quadrotor-fig4"  # the named static obstacle set for figures (paper Fig. 4)
 NOISE_STREAM = 0x51  # second entropy word of the noise generator (the context uses the seed alone)
@@ -215,7 +218,39 @@ def sampler(p: QuadrotorParams) -> ObstacleSampler:
 def make_contexts(p: QuadrotorParams, seeds) -> ContextBatch:
     """Row b from np.random.default_rng(seeds[b]) alone: the obstacle count, the obstacles (clear of
     the goal; or the static set), then a start rejection-sampled clear of them. Start (B, 20) is a
-    full state (STATE_FIELDS), level, hovering thrust, random position, velocity and heading."""
+    full state (STATE_FIELDS), level, hovering thrust, random position, velocity and heading.
+    Drawn in compiled code (contexts.py, streams.py), bit for bit make_contexts_reference."""
+    seeds = np.asarray(seeds, dtype=np.uint64).reshape(-1)
+    b = len(seeds)
+    states = seeded_states(seeds)
+    goal = np.asarray(p.goal, dtype=np.float64)
+    sure = np.ones(b, dtype=bool)
+    if p.obstacle_set == STATIC_SET_NAME:
+        obstacles = ObstacleBatch.repeat(static_obstacle_set(), b)
+    else:
+        counts = first_integers(states, p.obstacles_min, p.obstacles_max)
+        full, sure = sampler(p).sample_streams(states, p.obstacles_max, goal[None], (p.goal_clearance + p.bounding_radius,))
+        obstacles = _keep_first(full, counts, p.obstacles_max)
+    start = np.zeros((0, qm.NX))
+    if b:
+        lo, hi = np.asarray(p.start_lo), np.asarray(p.start_hi)
+        u, sure_start = rejection_sample_streams(states, lo, hi - lo, obstacles.center, _start_reach(p, obstacles), 7)
+        start = _start_states(p, _propose_starts(p, u))
+        sure &= sure_start
+    if not sure.all():  # a clearance test too close to call in compiled code: the reference decides
+        rows = np.flatnonzero(~sure)
+        ref = make_contexts_reference(p, seeds[rows])
+        start[rows] = ref.start
+        if p.obstacle_set != STATIC_SET_NAME:
+            for name in ("kind", "center", "size", "yaw"):
+                getattr(obstacles, name)[rows] = getattr(ref.obstacles, name)
+            obstacles = ObstacleBatch(obstacles.kind, obstacles.center, obstacles.size, obstacles.yaw)  # no stale radii
+    return ContextBatch(start=start, goal=np.broadcast_to(goal, (b, 3)), obstacles=obstacles)
+
+
+def make_contexts_reference(p: QuadrotorParams, seeds) -> ContextBatch:
+    """make_contexts through numpy Generators (the definition the compiled draws reproduce; tests
+    compare both, and make_contexts falls back on it for a row it cannot decide exactly)."""
     rngs = generators(seeds)
     b = len(rngs)
     goal = np.asarray(p.goal, dtype=np.float64)
@@ -224,37 +259,54 @@ def make_contexts(p: QuadrotorParams, seeds) -> ContextBatch:
     else:
         counts = np.array([int(r.integers(p.obstacles_min, p.obstacles_max + 1)) for r in rngs], dtype=np.int64)
         full = sampler(p).sample_batch(rngs, p.obstacles_max, goal[None], (p.goal_clearance + p.bounding_radius,))
-        drop = np.arange(p.obstacles_max)[None, :] >= counts[:, None]  # row b keeps its first counts[b]
-        obstacles = ObstacleBatch(
-            np.where(drop, NONE, full.kind).astype(np.int8), np.where(drop[..., None], 0.0, full.center),
-            np.where(drop[..., None], 1.0, full.size), np.where(drop, 0.0, full.yaw))
+        obstacles = _keep_first(full, counts, p.obstacles_max)
     start = sample_starts(p, rngs, obstacles) if b else np.zeros((0, qm.NX))
     return ContextBatch(start=start, goal=np.broadcast_to(goal, (b, 3)), obstacles=obstacles)
 
 
-def sample_starts(p: QuadrotorParams, rngs, obstacles: ObstacleBatch) -> np.ndarray:
-    """(B, 20) starts whose body bounding sphere clears every obstacle's by start_clearance.
+def _keep_first(full: ObstacleBatch, counts: np.ndarray, k: int) -> ObstacleBatch:
+    """Row b keeps its first counts[b] obstacles, the rest become padding."""
+    drop = np.arange(k)[None, :] >= counts[:, None]
+    return ObstacleBatch(
+        np.where(drop, NONE, full.kind).astype(np.int8), np.where(drop[..., None], 0.0, full.center),
+        np.where(drop[..., None], 1.0, full.size), np.where(drop, 0.0, full.yaw))
 
-    Bounding spheres are conservative, so an accepted start is collision-free for the exact shapes."""
+
+def _start_reach(p: QuadrotorParams, obstacles: ObstacleBatch) -> np.ndarray:
+    """(B, K): the distance a start's centre keeps from each obstacle's (bounding spheres and the
+    clearance), -1 where there is none."""
+    return np.where(obstacles.kind != NONE, p.bounding_radius + p.start_clearance + obstacles.bounding_radius, -1.0)
+
+
+def _propose_starts(p: QuadrotorParams, u: np.ndarray) -> np.ndarray:
+    """u (..., 7) -> (..., 7): position, velocity, yaw."""
     lo, hi = np.asarray(p.start_lo), np.asarray(p.start_hi)
-    reach = np.where(obstacles.kind != NONE, p.bounding_radius + p.start_clearance + obstacles.bounding_radius, -1.0)
+    return np.concatenate([lo + (hi - lo) * u[..., :3], p.start_speed * (2 * u[..., 3:6] - 1),
+                           p.start_yaw * (2 * u[..., 6:7] - 1)], axis=-1)
 
-    def propose(u):  # u (R, tries, 7) -> (R, tries, 7): position, velocity, yaw
-        return np.concatenate([lo + (hi - lo) * u[..., :3], p.start_speed * (2 * u[..., 3:6] - 1),
-                               p.start_yaw * (2 * u[..., 6:7] - 1)], axis=-1)
 
-    def accept(c, rows):
-        d2 = np.sum((c[:, :, None, :3] - obstacles.center[rows][:, None]) ** 2, axis=-1)  # (R, tries, K)
-        r = reach[rows][:, None]
-        return np.all((r < 0) | (d2 > r * r), axis=2)
-
-    c = rejection_sample(rngs, propose, accept, 7)
+def _start_states(p: QuadrotorParams, c: np.ndarray) -> np.ndarray:
+    """(B, 20) level, hovering states from (B, 7) position, velocity, yaw."""
     x = np.zeros((len(c), qm.NX))
     x[:, qm.IP:qm.IP + 3] = c[:, :3]
     x[:, qm.IV:qm.IV + 3] = c[:, 3:6]
     x[:, qm.IR:qm.IR + 9] = rotation_z(c[:, 6]).reshape(-1, 9)
     x[:, qm.IU] = p.mass * p.gravity
     return x
+
+
+def sample_starts(p: QuadrotorParams, rngs, obstacles: ObstacleBatch) -> np.ndarray:
+    """(B, 20) starts whose body bounding sphere clears every obstacle's by start_clearance.
+
+    Bounding spheres are conservative, so an accepted start is collision-free for the exact shapes."""
+    reach = _start_reach(p, obstacles)
+
+    def accept(c, rows):
+        d2 = np.sum((c[:, :, None, :3] - obstacles.center[rows][:, None]) ** 2, axis=-1)  # (R, tries, K)
+        r = reach[rows][:, None]
+        return np.all((r < 0) | (d2 > r * r), axis=2)
+
+    return _start_states(p, rejection_sample(rngs, lambda u: _propose_starts(p, u), accept, 7))
 
 
 def force_noise(p: QuadrotorParams, seed: int) -> np.ndarray:
@@ -339,7 +391,8 @@ class QuadrotorTask(Task):
         return self.contexts(seeds), self._noise(seeds)
 
     def _noise(self, seeds) -> np.ndarray:
-        return np.stack([force_noise(self.params, int(s)) for s in seeds]) if len(seeds) else np.zeros((0, self.n_steps, 3))
+        """(B, T, 3): row b is force_noise(params, seeds[b]), bit for bit, drawn in compiled code."""
+        return standard_normals(seeds, (NOISE_STREAM,), (self.n_steps, 3), self.params.force_noise)
 
     def simulate(self, gains, seeds, *, trajectories: bool = False, contexts: ContextBatch | None = None,
                  prepared: tuple[ContextBatch, np.ndarray] | None = None) -> SimResult:
