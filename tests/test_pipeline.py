@@ -13,7 +13,7 @@ from coordinator.config import ConfigError, RunConfig
 from helpers import free_port, policies
 from props.algorithms import make_algorithm
 from props.replay import Batch, Replay
-from props.sampling import SamplingPlan, context_seeds, draw_gains
+from props.sampling import context_seeds, draw_gains
 from rollout_worker.tasks import default_task
 
 pytestmark = pytest.mark.slow
