@@ -121,3 +121,31 @@ def test_plot_trajectories_draws_the_first_and_last_policy_as_published(tmp_path
     paths = plot_trajectories(run_dir, tmp_path / "figs", 6)
     assert [p.name for p in paths] == ["trajectories_first.png", "trajectories_last.png"]
     assert all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in paths)
+
+
+def test_the_evaluations_fig6_marks_vacuous_bounds_at_b_and_leaves_gaps():
+    """One trial's bound of 36000 with b = 20 is drawn at b as a hollow marker, named vacuous; an
+    undefined one (NaN) leaves a gap; the mean of the others is not swamped."""
+    from types import SimpleNamespace
+
+    import matplotlib.pyplot as plt
+
+    from coordinator.evaluation.figures import convergence_figure
+
+    ec = SimpleNamespace(task="car", trials=2, iterations=4, M=300, L=20, delta=0.05, algorithms=("reps",))
+    bound = np.array([[10.0, 36000.0, 8.0, np.nan], [12.0, 9.0, 7.0, 6.0]])
+    curves = {"reps": {"cost": bound * 0 + 5, "collision_rate": bound * 0 + 0.1, "bound_cost": bound,
+                       "bound_collision": np.array([[0.5, 2.0, 0.3, 0.2], [0.4, 0.3, 0.3, 0.2]])}}
+    fig = convergence_figure(ec, curves, b=20.0)
+    try:
+        ax_cost, ax_coll = fig.axes[2], fig.axes[3]
+        marks = [line for line in ax_cost.get_lines() if "vacuous" in line.get_label()]
+        assert len(marks) == 1 and list(marks[0].get_xdata()) == [1] and list(marks[0].get_ydata()) == [20.0]
+        assert marks[0].get_markerfacecolor() == "none"
+        mean = [line for line in ax_cost.get_lines() if line.get_label() == "REPS"][0].get_ydata()
+        assert mean[1] == (20.0 + 9.0) / 2 and np.isnan(mean[3])  # clipped at b; a gap where undefined
+        assert ax_cost.get_ylim()[1] <= 1.02 * 20.0 + 1e-9
+        coll = [line for line in ax_coll.get_lines() if "vacuous" in line.get_label()]
+        assert len(coll) == 1 and list(coll[0].get_ydata()) == [1.0]
+    finally:
+        plt.close(fig)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..plots import VACUOUS_STYLE
+
 COLORS = {"props": "tab:red", "rwr": "tab:blue", "reps": "tab:green", "pgpe": "tab:purple", "lsfd": "tab:orange", "cmaes": "tab:brown"}
 PANELS = (
     ("cost", "Empirical cost", "cost"),
@@ -34,6 +36,15 @@ def _band(ax, x, values: np.ndarray, color: str, label: str) -> None:
 
 
 def plot_convergence(ec, curves: dict, path: Path, b: float | None = None) -> Path:
+    """Fig. 6 as a PNG (convergence_figure)."""
+    plt = _plt()
+    fig = convergence_figure(ec, curves, b)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def convergence_figure(ec, curves: dict, b: float | None = None):
     """Fig. 6: one panel per quantity, one curve per algorithm (mean, min/max band over trials)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 4, figsize=(18, 4.2))
@@ -45,7 +56,11 @@ def plot_convergence(ec, curves: dict, path: Path, b: float | None = None) -> Pa
         for alg in ec.algorithms:
             values = curves[alg][key]
             if cap.get(key) is not None:
+                vacuous = _vacuous(values, cap[key])
                 values = np.minimum(values, cap[key])  # NaN (undefined) stays NaN
+                if vacuous.any():  # marked, so that a band at the ceiling is not read as a computed bound
+                    ax.plot(x[vacuous], np.full(vacuous.sum(), cap[key]), color=COLORS.get(alg, "k"),
+                            label=f"{alg.upper()}: vacuous (>= {cap[key]:g}) in some trial", **VACUOUS_STYLE)
             _band(ax, x, values, COLORS.get(alg, "k"), alg.upper())
         ax.set(title=title, xlabel="iteration", ylabel=ylabel)
         if ylabel == "probability":
@@ -57,18 +72,26 @@ def plot_convergence(ec, curves: dict, path: Path, b: float | None = None) -> Pa
         axes[0].set_ylim(0, 1.02 * b)
         axes[2].set_ylim(0, 1.02 * b)
     axes[0].legend(fontsize=8)
+    for ax in axes[2:]:
+        if any(line.get_label().endswith("in some trial") for line in ax.get_lines()):
+            ax.legend(fontsize=7)
     fig.suptitle(f"{ec.task}: {ec.trials} trials, M = {ec.M}, L = {ec.L}, delta = {ec.delta}; mean, min-max band; "
                  f"gaps: bound undefined in some trial; bounds above b = {b:g} (or 1) drawn at b (or 1)" if b is not None else
                  f"{ec.task}: {ec.trials} trials (gaps: bound undefined in some trial)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
-def plot_bound(ec, training: dict, path: Path) -> Path | None:
+def _vacuous(values: np.ndarray, ceiling: float) -> np.ndarray:
+    """Iterations where some trial's bound is at or above its trivial value (NaN, undefined, is not)."""
+    with np.errstate(invalid="ignore"):
+        return np.any(np.nan_to_num(values, nan=-np.inf) >= ceiling, axis=0)
+
+
+def plot_bound(ec, training: dict, path: Path, b: float | None = None) -> Path | None:
     """Figs. 3, 5: the reference's predicted bound for nu_{i+1} against the empirical cost of the batch
-    nu_{i+1} drew; the collision rate and its bound beside it."""
+    nu_{i+1} drew; the collision rate and its bound beside it. Bounds at or above b (or 1) are drawn
+    at b (or 1) as hollow markers: vacuous, not numbers."""
     from .stats import convergence
 
     ref = ec.reference
@@ -78,18 +101,25 @@ def plot_bound(ec, training: dict, path: Path) -> Path | None:
     plt = _plt()
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.4))
     x = np.arange(ec.iterations)
-    marked = False
+    marked, vacuous_marked = False, {}
     for t in range(ec.trials):
         bold = t == 0
         kw = dict(linewidth=1.5 if bold else 0.7, alpha=1.0 if bold else 0.3)
         ax.plot(x, c["cost"][t], color="tab:blue", label="empirical cost of the batch" if bold else None, **kw)
-        ax.plot(x, c["predicted_bound"][t], color="tab:red", label="95% bound predicted for its policy" if bold else None, **kw)
+        predicted = c["predicted_bound"][t] if b is None else np.minimum(c["predicted_bound"][t], b)
+        ax.plot(x, predicted, color="tab:red", label="95% bound predicted for its policy" if bold else None, **kw)
         over = c["cost"][t] > c["predicted_bound"][t]
         if over.any():
             ax.plot(x[over], c["cost"][t][over], "kx", markersize=6, label=None if marked else "bound exceeded")
             marked = True
         ax2.plot(x, c["collision_rate"][t], color="tab:blue", label="collision rate of the batch" if bold else None, **kw)
-        ax2.plot(x, c["bound_collision"][t], color="tab:red", label="PAC bound on P(collision)" if bold else None, **kw)
+        ax2.plot(x, np.minimum(c["bound_collision"][t], 1.0), color="tab:red", label="PAC bound on P(collision)" if bold else None, **kw)
+        for a, values, ceiling in ((ax, c["predicted_bound"][t], b), (ax2, c["bound_collision"][t], 1.0)):
+            vacuous = _vacuous(values[None, :], ceiling) if ceiling is not None else np.zeros(x.size, bool)
+            if vacuous.any():
+                a.plot(x[vacuous], np.full(vacuous.sum(), ceiling), color="tab:red",
+                       label=None if vacuous_marked.get(id(a)) else "bound vacuous (at or above its trivial value)", **VACUOUS_STYLE)
+                vacuous_marked[id(a)] = True
     ax.set(title=f"{ref.upper()} on {ec.task}: bound vs next batch's cost", xlabel="iteration", ylabel="cost")
     ax2.set(title="Collisions", xlabel="iteration", ylabel="probability", ylim=(0, 1.02))
     ax.set_ylim(bottom=0)
@@ -133,7 +163,7 @@ def all_figures(ec, eval_dir: Path, curves: dict, training: dict, results_algori
     out_dir = Path(eval_dir) / "figures"
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"convergence": plot_convergence(ec, curves, out_dir / "convergence.png", b)}
-    bound = plot_bound(ec, training, out_dir / "bound.png")
+    bound = plot_bound(ec, training, out_dir / "bound.png", b)
     if bound is not None:
         paths["bound"] = bound
     if results_algorithms is not None:
