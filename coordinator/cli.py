@@ -113,6 +113,7 @@ def start(
     task: Annotated[Optional[str], _setting("task", metavar="NAME")] = None,
     algorithm: Annotated[Optional[str], _setting("algorithm", "--algorithm", "-a", metavar="NAME")] = None,
     M: Annotated[Optional[int], _setting("M", "-M", metavar="N")] = None,
+    batch_seconds: Annotated[Optional[float], _setting("batch_seconds", metavar="S")] = None,
     L: Annotated[Optional[int], _setting("L", "-L", metavar="N")] = None,
     delta: Annotated[Optional[float], _setting("delta", metavar="P")] = None,
     seed: Annotated[Optional[int], _setting("seed", metavar="N")] = None,
@@ -142,7 +143,7 @@ def start(
     the run directory. Kill it at any time and continue with --resume RUN_DIR.
     """
     options = {
-        "task": task, "algorithm": algorithm, "M": M, "L": L, "delta": delta, "seed": seed, "bound_threshold": bound_threshold,
+        "task": task, "algorithm": algorithm, "M": M, "batch_seconds": batch_seconds, "L": L, "delta": delta, "seed": seed, "bound_threshold": bound_threshold,
         "collision_threshold": collision_threshold, "max_iterations": max_iterations, "certify_samples": certify_samples,
         "pipeline_depth": pipeline_depth, "run_id": run_id, "run_dir": run_dir,
         "listen": listen or None, "connect": connect or None, "zenoh_config": zenoh_config,

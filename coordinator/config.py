@@ -60,7 +60,8 @@ class RunConfig:
     task_params: dict = _doc(None, "Overrides of the task's parameters ([task_params] in TOML; docs/vehicles.md).", factory=dict)
     algorithm: str = _doc("props", "props | rwr | reps | pgpe | lsfd | cmaes.")
     algorithm_config: dict = _doc(None, "The algorithm's hyperparameters ([algorithm_config] in TOML; docs/algorithms.md).", factory=dict)
-    M: int = _doc(300, "Samples per batch (paper: 300).")
+    M: int = _doc(300, "Samples per batch (paper: 300); with --batch-seconds, the smallest batch it may choose.")
+    batch_seconds: float = _doc(0.0, "Size M from the workers present, measured while iteration 0 is drawn: M = this many seconds of their work (at least -M, at most 100000); recorded, kept on --resume. 0: use -M.")
     L: int = _doc(20, "Batches kept in the replay, the window the bound is computed on (paper: 20).")
     delta: float = _doc(0.05, "The cost and collision bounds hold jointly with probability >= 1 - delta (paper: 0.05).")
     seed: int = _doc(0, "Seed root: sample j of iteration i depends on (seed, i, j) alone, whatever the workers.")
@@ -92,8 +93,12 @@ class RunConfig:
             task_class(self.task)
         except TaskSpecError as e:
             bad("task", f"{e} (props-worker --list-tasks; a plugin's task needs its package installed here)")
-        if self.M < 2:
-            bad("M", f"must be an integer >= 2, got {self.M!r}")
+        if not 2 <= self.M <= MAX_SAMPLES:
+            bad("M", f"must be an integer in [2, {MAX_SAMPLES}] (the protocol's MAX_SAMPLES), got {self.M!r}")
+        if not (self.batch_seconds == 0 or (math.isfinite(self.batch_seconds) and 0.05 <= self.batch_seconds <= 3600)):
+            bad("batch_seconds", f"must be 0 (use -M) or seconds in [0.05, 3600], got {self.batch_seconds!r}")
+        if self.batch_seconds and self.algorithm.startswith(CUSTOM_ALGORITHM):
+            bad("batch_seconds", f"{self.algorithm!r} is an algorithm object, built for its own batch size: give M instead")
         if self.L < 1:
             bad("L", f"must be an integer >= 1, got {self.L!r}")
         if not 0 < self.delta < 1:

@@ -240,9 +240,11 @@ class LeaseBook:
         return self.leases.get(lease)
 
     def accept(self, rec: LeaseRecord, start: int, xi: np.ndarray, costs: np.ndarray, collided: np.ndarray) -> tuple[int, int]:
-        """Store results for indices start.. not yet filled; return (accepted, duplicates)."""
+        """Store results for indices start.. not yet filled; return (accepted, duplicates). Indices at
+        or beyond M (a lease granted before the book was shrunk) count as duplicates: not needed."""
         idx = np.arange(start, start + costs.shape[0])
-        new = ~self.filled[idx]
+        new = idx < self.M
+        new[new] = ~self.filled[idx[new]]
         take = idx[new]
         self.xi[take] = xi[new]
         self.costs[take] = costs[new]
@@ -285,6 +287,20 @@ class LeaseBook:
             self.counts["expired"] += 1
         return out
 
+    def shrink(self, M: int) -> None:
+        """The batch is the first M indices (M <= self.M): what is filled there stays, leases wholly
+        beyond are void, a lease across M keeps its record (its holder submits the range it was given;
+        accept keeps the part below M). A batch sized while it was drawn (--batch-seconds) ends so."""
+        if not 1 <= M <= self.M:
+            raise ValueError(f"shrink to M = {M}: must be in [1, {self.M}]")
+        for rec in self.leases.values():
+            if rec.open and rec.start >= M:
+                self._close(rec)
+        self.M = M
+        for name in ("xi", "costs", "collided", "filled", "cover", "source", "_owner"):
+            setattr(self, name, getattr(self, name)[:M].copy())
+        self.affinity = {w: r for w, r in self.affinity.items() if r[1] <= M}
+
     def first_ranges(self) -> dict[str, tuple[int, int]]:
         """Each worker's first (non-backup) lease of this book: the next book's affinity."""
         out: dict[str, tuple[int, int]] = {}
@@ -295,6 +311,17 @@ class LeaseBook:
 
     def outstanding(self) -> int:
         return sum(1 for r in self.leases.values() if r.open)
+
+
+def batch_size(seconds: float, rate: float, *, floor: int, cap: int, even: bool = False) -> int:
+    """M for a batch of about `seconds` of work at `rate` samples/s (the workers' throughput as
+    measured by the coordinator), within [floor, cap]; even for antithetic plans (pairs)."""
+    if not (math.isfinite(rate) and rate >= 0):
+        raise ValueError(f"rate must be finite and >= 0, got {rate!r}")
+    M = min(cap, max(floor, round(seconds * rate)))
+    if even and M % 2:
+        M = M + 1 if M < cap else M - 1
+    return int(M)
 
 
 def check_submit(sub: Submit, rec: LeaseRecord | None, *, quarantined, n: int, expected, b: float) -> tuple[str, str] | None:

@@ -28,13 +28,14 @@ from props.replay import Batch, Replay
 from props.sampling import FixedGains, SamplingPlan, context_seeds, gains_from_draws, standard_draws
 from props.termination import check_termination
 from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, decode
+from protocol.messages import MAX_SAMPLES
 from protocol import bus, records
 from rollout_worker.tasks import make_task, published_spec
 
 from .evaluation import certification
 from . import checkpoint as ckpt
 from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig
-from .leases import LeaseBook, check_submit
+from .leases import LeaseBook, batch_size, check_submit
 
 log = logging.getLogger("props.coordinator")
 AUDIT_TOLERANCE = 1e-6  # of b: an audited cost differing by more is a lie (the simulators are deterministic float64)
@@ -42,6 +43,9 @@ MAX_STRIKES = 3  # expired leases after which a worker gets no more in this batc
 REJECTION_WINDOW_S = 1.0  # at most one input_rejected event per window (a flood costs bounded bytes)
 REJECTION_EXAMPLE_CHARS = 200
 MAX_REASON = 512  # characters of a refusal's reason (UTF-8: at most 2 KiB, under the 4 KiB string cap)
+# --batch-seconds: the workers' throughput is measured over this long (clamped to [MIN, MAX]) after
+# the first accepted result, which excludes their start; leases of about 0.25 s make it a dozen each.
+SIZING_WINDOW_S = (1.0, 5.0)
 
 @dataclass
 class IterationState:
@@ -149,6 +153,9 @@ class Coordinator:
         self.finished_reason: dict | None = None
         self.history_predicted: float | None = None
         self.elapsed_before = 0.0
+        # --batch-seconds on a fresh run: M is measured while iteration 0 is drawn (size_batch).
+        self.needs_sizing = bool(self.config.batch_seconds) and certify_only is None and not resume
+        self._certify_default = config.certify_samples == -1  # "10 M": of the M found, once sized
         if certify_only is not None:
             self.iteration = int(certify_only[0]["iteration"])
             self.finished_reason = certify_only[0].get("stopped_by") or {}
@@ -162,7 +169,8 @@ class Coordinator:
             self.replay = Replay(self.config.L)
             self._init_run_dir()
             self.t0 = time.monotonic()
-            self._checkpoint()  # so that a run killed during its first batch resumes too
+            if not self.needs_sizing:  # else once M is known: a run killed before has nothing to resume
+                self._checkpoint()  # so that a run killed during its first batch resumes too
 
     # ---- run directory ---------------------------------------------------------------------
     def _init_run_dir(self) -> None:
@@ -291,9 +299,11 @@ class Coordinator:
         """The search: publish, collect, close, tell (ahead), report, check the stopping rule,
         checkpoint; the final record, or None when stopped. With pipeline_depth 1 the tell of the
         next policy runs beside the collection (tell_beside), on the window without this batch."""
-        self.publish(self.iteration, self.alg.plan(self.alg_state))
+        self.publish(self.iteration, self.alg.plan(self.alg_state), M=MAX_SAMPLES if self.needs_sizing else None)
         set_threads(self.config.coordinator_threads)  # a resource, never a result (props/bound_kernel.py: fixed blocks)
         warm_up()  # while the first batch is out: the first update would pay for it
+        if self.needs_sizing and not self.size_batch(stop):
+            return None
         while True:
             beside = self.tell_beside()
             if not self.collect(stop):
@@ -314,6 +324,57 @@ class Coordinator:
             self.history_predicted = info.get("bound") if isinstance(info, dict) else None
             self.iteration += 1
             self._checkpoint()
+
+    # size the batch (--batch-seconds): M from the workers' throughput, measured on iteration 0 itself
+    def size_batch(self, stop: threading.Event) -> bool:
+        """Iteration 0 is published with room for MAX_SAMPLES; leases go lowest index first. Once the
+        workers' throughput is measured (accepted samples per second on this coordinator's clock over
+        SIZING_WINDOW_S after the first result: claimed rates never count, and a worker that hoards
+        only lowers it), M = batch_seconds x throughput within [-M, MAX_SAMPLES], and the batch
+        shrinks to its first M indices. Sample j depends on (seed, 0, j) alone, so the run is the one
+        -M <that M> gives, bit for bit; M is written to config.json, which --resume keeps. False
+        when stopped meanwhile (nothing checkpointed: the run starts again)."""
+        cur, S = self.current, self.config.batch_seconds
+        window = min(max(S, SIZING_WINDOW_S[0]), SIZING_WINDOW_S[1])
+        first = None  # (time, samples in) at the first accepted result
+        while True:
+            if stop.is_set():
+                return False
+            cur.done.wait(0.02)
+            self._flush()
+            self._expire(cur)
+            now = time.monotonic()
+            with self.lock:
+                got, complete = cur.book.counts["accepted"], cur.book.complete
+            if first is None and got:
+                first = (now, got)
+            elif first is not None and (complete or now - first[0] >= window):
+                break
+        rate = (got - first[1]) / max(now - first[0], 1e-9)
+        M = batch_size(S, rate, floor=self.config.M, cap=MAX_SAMPLES, even=cur.plan.antithetic)
+        with self.lock:
+            cur.book.shrink(M)
+            workers = sorted(self.working)
+        certify_samples = min(10 * M, MAX_SAMPLES) if self._certify_default else self.config.certify_samples
+        self.config = dataclasses.replace(self.config, M=M, certify_samples=certify_samples)
+        if not self.config.algorithm.startswith(CUSTOM_ALGORITHM):
+            self.alg = make_algorithm(self.config.algorithm, self.config.algorithm_hyperparameters())
+            mu0, sigma0 = self.task.default_policy()
+            state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
+            plan = self.alg.plan(state)
+            if not (np.array_equal(plan.mu, cur.plan.mu) and np.array_equal(plan.factor, cur.plan.factor)):
+                raise RuntimeError(f"{self.config.algorithm}: the first policy depends on M; --batch-seconds cannot size it")
+            self.alg_state = state
+        ckpt.write_config(self.run_dir, self._parts, {"config": self.config.to_dict(), "task_spec": self.task.spec})
+        self._checkpoint()
+        self._event("batch_sized", it=0, M=M, batch_seconds=S, rollouts_per_s=rate, measured_s=now - first[0],
+                    samples_measured=got - first[1], workers=workers)
+        log.info("--batch-seconds %g: %.0f rollouts/s measured over %.1f s from %d worker(s): M = %d", S, rate,
+                 now - first[0], len(workers), M)
+        with self.lock:
+            if cur.book.complete:
+                cur.done.set()
+        return True
 
     def _linger(self, stop: threading.Event, grace_s: float = 5.0) -> None:
         """Keep answering "finished" for a moment so workers learn the run ended and leave cleanly."""
@@ -367,15 +428,19 @@ class Coordinator:
                 self._flush()
                 if stop.is_set():
                     return False
-                with self.lock:
-                    expired = cur.book.expire(time.monotonic())
-                for rec in expired:
-                    self.strikes[rec.worker] += 1
-                    self._event("lease_expired", lease=rec.lease, worker=rec.worker, start=rec.start, stop=rec.stop, why="deadline")
+                self._expire(cur)
             if not self.audit(cur):
                 break
         self._flush()
         return True
+
+    def _expire(self, cur: IterationState) -> None:
+        """Leases past their deadline closed: their indices are free again, their holders struck."""
+        with self.lock:
+            expired = cur.book.expire(time.monotonic())
+        for rec in expired:
+            self.strikes[rec.worker] += 1
+            self._event("lease_expired", lease=rec.lease, worker=rec.worker, start=rec.start, stop=rec.stop, why="deadline")
 
     # audit: re-simulate an unpredictable share of every worker's samples before the batch is used
     def audit(self, cur: IterationState) -> bool:

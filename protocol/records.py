@@ -19,6 +19,7 @@ ENCODING = "application/json"
 
 EVENT_KINDS = (
     "run_started",
+    "batch_sized",
     "worker_joined",
     "worker_left",
     "lease_expired",

@@ -231,3 +231,14 @@ def test_contexts_and_noise_are_what_the_code_before_the_compiled_path_produced(
         ctx = QuadrotorTask(QuadrotorParams(**QUAD_CASES[case])).contexts(seeds_for(1000, 2))
         got = digest(ctx.obstacles.kind, ctx.obstacles.center, ctx.obstacles.size, ctx.obstacles.yaw, ctx.start[:, QUAD_COLS])
     assert got == BEFORE[name]
+
+
+def test_quadratic_noise_is_one_generator_per_seed_bit_for_bit():
+    # The quadratic task's definition (version 2): cost noise = default_rng(seed).standard_normal().
+    from rollout_worker.tasks.quadratic import QuadraticParams, QuadraticTask
+    task = QuadraticTask(QuadraticParams(noise=0.3, collision_radius=1e9, bound=1e9))
+    seeds = mixed_seeds(800, 8)
+    gains = np.random.default_rng(1).normal(1.0, 0.5, size=(seeds.size, 4))
+    noise = np.array([np.random.default_rng(int(s)).standard_normal() for s in seeds])
+    want = np.clip(np.sum((gains - 1.0) ** 2, axis=1) + 0.3 * noise, 0.0, 1e9)
+    np.testing.assert_array_equal(task.simulate(gains, seeds).costs, want, strict=True)

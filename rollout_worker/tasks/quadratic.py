@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import streams
 from .base import SimResult, Task
 
 
@@ -59,7 +60,10 @@ class QuadraticTask(Task):
     def simulate(self, gains, seeds, *, trajectories=False, prepared=None):
         gains, seeds = self.check_inputs(gains, seeds)
         p = self.params
-        noise = np.array([np.random.default_rng(int(s)).standard_normal() for s in seeds])
+        # np.random.default_rng(seed).standard_normal() per rollout, bit for bit, drawn in compiled code:
+        # one Generator per rollout in Python capped a worker at ~50k rollouts/s, and this task exists to
+        # measure the runtime's ceiling, not numpy's constructor.
+        noise = streams.standard_normals(seeds, (), ())
         dist2 = np.sum((gains - p.target) ** 2, axis=1)
         for _ in range(p.work):
             np.sum(gains * gains)
