@@ -40,11 +40,11 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize_scalar
+from scipy.optimize import minimize_scalar, root_scalar
 from scipy.special import logsumexp
 
 from . import bound_kernel
-from .bound_kernel import log_l_diag, psi_sum_at, psi_sums, set_threads, threads  # noqa: F401 (API)
+from .bound_kernel import log_l_diag, psi_derivs_at, psi_sum_at, psi_sums, set_threads, threads  # noqa: F401 (API)
 from .policy import DomainError, GaussianPolicy, d2_diag, d2_full
 from .replay import Batch, Replay
 from .sampling import SamplingPlan
@@ -394,13 +394,47 @@ def seed_alpha(log_s: float, delta: float) -> float:
     return float(np.exp(0.5 * (np.log(2.0 * np.log(1.0 / delta)) - log_s)))
 
 
+def _newton_log_alpha(data: BoundData, log_l: np.ndarray, l: np.ndarray, log_s: float, c: float, t0: float,
+                      a: float, b: float) -> tuple[float, float] | None:
+    """(t*, J+(t0)) for the stationary point t* of J+ in t = log alpha reached by Newton's method from
+    t0, or None when it leaves [a, b], does not converge, or is not a minimum (g' <= 0). With
+    A, B, C = sum psi, sum x psi', sum x^2 psi'' (x = e^t l_u; psi_derivs_at, one pass):
+        J(t)   = (A + c) e^-t / N + e^t S / (2N)
+        g(t)   = J'(t) = (B - A - c) e^-t / N + e^t S / (2N)
+        g'(t)  = (C - B + A + c) e^-t / N + e^t S / (2N)   (dB/dt = B + C)
+    From a hint near the optimum it converges in 3-5 passes where the bounded Brent search took
+    about 17 (measured on a car-sized window: bench/bench_bound.py)."""
+    N, half_s = data.N, float(np.exp(log_s - np.log(2.0 * data.N)))
+    seen = {}
+
+    def g(t: float):
+        A, B, C = psi_derivs_at(log_l, l, t)
+        e, ei = float(np.exp(t)), float(np.exp(-t))
+        seen[t] = ((A + c) * ei / N + e * half_s, (C - B + A + c) * ei / N + e * half_s)
+        return (B - A - c) * ei / N + e * half_s, seen[t][1]
+
+    try:
+        res = root_scalar(g, x0=t0, fprime=True, method="newton", xtol=1e-10, rtol=1e-12, maxiter=20)
+    except (ArithmeticError, RuntimeError, ValueError):
+        return None
+    t = float(res.root)
+    if not (res.converged and np.isfinite(t) and a <= t <= b):
+        return None
+    # The curvature at the last point evaluated (the root is one step of < 1e-10 beyond it; no pass
+    # more): a maximum or an inflection is not ours.
+    if list(seen.values())[-1][1] <= 0:
+        return None
+    return t, seen[t0][0]
+
+
 def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: float,
                    hint: float | None = None) -> tuple[float, float]:
     """(log alpha*, J+ at it) for fixed nu: grid on the bracket [a0, 2 N J+(a0) / S], then Brent.
 
     hint: a log alpha believed near the optimum (the optimizer's own, or the last iteration's). Then
-    Brent runs on [hint - 1, hint + 1] first, and the grid only when the minimum found there sits on
-    that bracket's edge: 10-15 evaluations instead of about 45 when the hint is good."""
+    Newton's method on J+'s derivative runs from it first (_newton_log_alpha: 3-5 passes over the
+    samples), Brent on [hint - 1, hint + 1] when Newton fails, and the grid only when the minimum
+    found there sits on that bracket's edge (about 45 evaluations in all)."""
     c = float(np.log(1.0 / delta))
     log_l = np.ascontiguousarray(log_l, dtype=np.float64)
     l = exp_l(log_l)
@@ -414,6 +448,13 @@ def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: floa
     value = lambda la: float(data.value(log_l, log_s, la, c, l))  # noqa: E731
     if hint is not None and np.isfinite(hint):
         a, b = max(lo, hint - _HINT_HALF_WIDTH), min(hi, hint + _HINT_HALF_WIDTH)
+        # From the hint, or the nearest end of the bracket when the hint lies beyond [a0, ...].
+        found = _newton_log_alpha(data, log_l, l, log_s, c, min(max(hint, a), b), a, b) if b > a + 1e-9 else None
+        if found is not None:
+            # The value is J+ as every other evaluation computes it (psi_sum_at), not the Newton sums.
+            t, at_start = found
+            j = value(t)
+            return (t, j) if j <= at_start else (min(max(float(hint), a), b), float(value(min(max(hint, a), b))))
         if b > a + 1e-9:
             res = minimize_scalar(value, bounds=(a, b), method="bounded", options={"xatol": 1e-7})
             edge = 1e-4 * (b - a)

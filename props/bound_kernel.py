@@ -299,6 +299,55 @@ def psi_sum_at(log_l, l, log_alphas):
     return _psi_combine(part)
 
 
+@numba.njit(cache=True, nogil=True)
+def _alpha_block(log_l, l, la, out):
+    """out = (sum psi(x_u), sum x_u psi'(x_u), sum x_u^2 psi''(x_u)) over the block, x_u = alpha l_u:
+    J+ and its first two derivatives in log alpha at one alpha, in one pass (best_log_alpha's Newton
+    steps). psi' = (1 + x)/q, psi'' = -(x + x^2/2)/q^2 with q = 1 + x + x^2/2, written through
+    r = x/q so nothing overflows below _LX_BIG; above it psi = 2 log x - log 2 exactly as _psi_block."""
+    a = math.exp(la)
+    scaled = a >= _TINY and a < math.inf
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for u in range(log_l.shape[0]):
+        lx = la + log_l[u]
+        if lx > _LX_BIG:
+            s0 += 2.0 * lx - _LOG2
+            s1 += 2.0
+            s2 -= 2.0
+        else:
+            lu = l[u]
+            x = a * lu if scaled and lu >= _TINY and lu < math.inf else math.exp(lx)
+            q1 = x * (1.0 + 0.5 * x)
+            s0 += math.log1p(q1)
+            r = x / (1.0 + q1)
+            s1 += r * (1.0 + x)
+            s2 -= r * (x - r)
+    out[0] = s0
+    out[1] = s1
+    out[2] = s2
+
+
+@numba.njit(cache=True, nogil=True)
+def _alpha_blocks(log_l, l, la, b0, b1, part):
+    for b in range(b0, b1):
+        lo = b * BLOCK
+        _alpha_block(log_l[lo:lo + BLOCK], l[lo:lo + BLOCK], la, part[b])
+
+
+def psi_derivs_at(log_l, l, log_alpha: float) -> np.ndarray:
+    """(sum_u psi(x_u), sum_u x_u psi'(x_u), sum_u x_u^2 psi''(x_u)) at x_u = alpha l_u: (3,), summed
+    over the fixed blocks like psi_sum_at (the same value whatever the thread count)."""
+    nb = n_blocks(log_l.shape[0])
+    part = np.zeros((nb, 3))
+    if _threads <= 1 or nb <= 1:
+        _alpha_blocks(log_l, l, float(log_alpha), 0, nb, part)
+    else:
+        _each_block(lambda b: _alpha_blocks(log_l, l, float(log_alpha), b, b + 1, part), nb)
+    return part.sum(axis=0)
+
+
 def warm_up() -> None:
     """Load every kernel now from numba's cache (or compile it, ~2 s on the first run of an install),
     and start the helper threads, so that the first update and certificate pay for neither."""
@@ -309,5 +358,6 @@ def warm_up() -> None:
     _grad_combine(c, c, xi, xi)
     log_l_diag(xi, c, mu, s)
     psi_sum_at(c, s, c)
+    psi_derivs_at(c, s, 0.0)
     if _threads > 1:
         _each_block(lambda b: None, _threads)

@@ -385,3 +385,58 @@ def test_fused_kernel_sums_equal_the_numpy_expressions(log_alpha):
     got = psi_sums(xi, log_c, mu, sigma, log_alpha)
     for g, w in zip(got, want):
         np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("log_alpha", [-40.0, -5.0, 0.0, 5.0, 299.0, 320.0])
+def test_the_alpha_derivative_sums_match_mpmath(log_alpha):
+    """psi_derivs_at: (sum psi, sum x psi', sum x^2 psi'') against 50-digit arithmetic, across the
+    switch to psi's asymptote."""
+    import mpmath
+
+    from props.bound import exp_l
+    from props.bound_kernel import psi_derivs_at
+
+    mpmath.mp.dps = 50
+    log_l = np.random.default_rng(3).normal(-1.0, 3.0, 2000)
+    log_l[:5] = -np.inf  # zero costs
+    got = psi_derivs_at(log_l, exp_l(log_l), log_alpha)
+    want = [mpmath.mpf(0)] * 3
+    for v in log_l[5:]:
+        lx = mpmath.mpf(float(log_alpha)) + mpmath.mpf(float(v))
+        x = mpmath.exp(lx)
+        q = 1 + x + x**2 / 2
+        want[0] += 2 * lx - mpmath.log(2) if lx > 300 else mpmath.log(q)
+        want[1] += 2 if lx > 300 else x * (1 + x) / q
+        want[2] += -2 if lx > 300 else -x**2 * (x + x**2 / 2) / q**2
+    for g, w in zip(got, want):
+        assert abs(g - float(w)) <= 1e-12 * max(1.0, abs(float(w))), (g, w)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.3, -0.6, 0.95])
+def test_the_newton_alpha_search_finds_brents_minimum_in_a_few_passes(offset, monkeypatch):
+    """From a hint within the bracket, Newton's steps reach the minimum the bounded Brent search finds
+    (the search before them), to 1e-12 of J+, in a handful of passes over the samples."""
+    import props.bound as B
+    from props.bound import _prepare, best_log_alpha, exp_l
+
+    rng = np.random.default_rng(11)
+    replay = Replay(5)
+    for i in range(5):
+        plan = SamplingPlan(np.array([0.1 * i, -0.05 * i, 0.0]), np.array([1.0, 0.9, 1.1]))
+        xi = draw_gains(plan, 7, i, range(4000))
+        costs = np.minimum(np.sum((xi - 0.5) ** 2, axis=1) + rng.gamma(2.0, 0.3, 4000), 10.0)
+        replay = replay.push(Batch(plan, xi, costs, costs >= 10.0, 10.0))
+    nu = GaussianPolicy(np.array([0.45, -0.2, 0.05]), np.array([0.8, 0.85, 1.0]))
+    for kind in ("cost", "collision"):
+        _, data, log_l, log_s, undefined = _prepare(nu, replay, 0.025, kind)
+        assert undefined is None
+        t_brent, j_brent = best_log_alpha(data, log_l, log_s, 0.025)  # no hint: the grid, then Brent
+        passes = []
+        real = B.psi_derivs_at
+        monkeypatch.setattr(B, "psi_derivs_at", lambda *a: passes.append(1) or real(*a))
+        t, j = best_log_alpha(data, log_l, log_s, 0.025, hint=t_brent + offset)
+        monkeypatch.setattr(B, "psi_derivs_at", real)
+        assert 1 <= len(passes) <= 8, (kind, len(passes))
+        assert j == pytest.approx(j_brent, rel=1e-12) and j <= j_brent * (1 + 1e-12)
+        assert t == pytest.approx(t_brent, abs=1e-4)
+        assert j == float(data.value(log_l, log_s, t, math.log(1 / 0.025), exp_l(log_l)))  # J+ as reported
