@@ -34,6 +34,8 @@ The machine and its load are printed with the figures; on a shared machine compa
 from __future__ import annotations
 
 import argparse
+import importlib
+import itertools
 import json
 import multiprocessing
 import os
@@ -99,7 +101,7 @@ def chunks(M: int, W: int) -> list[tuple[int, int]]:
     leases: concatenated in order they give the batch in sample-index order, row j = sample j, which
     the bound's sums need to come out bit-identical (a strided split would reorder the rows)."""
     edges = np.linspace(0, M, W + 1).round().astype(int)
-    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+    return [(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
 
 
 # ---- the loop the pool and ray runners share -----------------------------------------------------
@@ -142,7 +144,8 @@ def props_loop(simulate, M: int, W: int, N: int, t0: float, memory=None) -> dict
             cost_bound, collision_bound = certify(alg.policy(state), replay, DELTA, alpha_hints=hints)
             hints = (cost_bound.alpha, collision_bound.alpha)
             policy = alg.policy(state)
-            mus.append(np.array(policy.mu)), factors.append(np.array(policy.factor))
+            mus.append(np.array(policy.mu))
+            factors.append(np.array(policy.factor))
             bounds.append(cost_bound.value)
             elapsed.append(time.perf_counter() - t0)
             if it == N - 1 and memory is not None:
@@ -311,8 +314,8 @@ def main() -> int:
         ap.error("--iterations must be >= 5 (steady state leaves out iterations 0-2)")
     # Imported once before any run, so that the first run of the session does not pay for loading
     # zenoh, scipy and the bound's modules in this process (end to end is about starting the runs).
-    import coordinator.api  # noqa: F401
-    import props.algorithms, props.bound, threadpoolctl  # noqa: F401, E401
+    for module in ("coordinator.api", "props.algorithms", "props.bound", "threadpoolctl"):
+        importlib.import_module(module)
 
     rows, failures, refs = [], [], {}
     for rep in range(args.repeats):

@@ -37,13 +37,18 @@ def one(task: str, D: int, *, M: int, iterations: int, workers: int, seed: int =
                         listen=f"tcp/127.0.0.1:{free_port()}", run_dir=str(Path(tmp) / "run"), task_params=task_params or {})
         if threshold is not None:
             settings["bound_threshold"] = threshold
-        result = run(task, "props", **settings)
+        cpu = []  # this process's CPU seconds (the coordinator: local workers are processes of their own) at each report
+        result = run(task, "props", **settings, on_progress=lambda r: cpu.append(time.process_time()))
         wall = time.perf_counter() - t0
     records = result.progress
     inside = records[-1]["elapsed_s"] - (records[0]["elapsed_s"] - records[0]["batch_wall_s"])
+    steady = [b - a for a, b in zip(cpu[1:], cpu[2:])]  # from iteration 1 on: no start-up, no first compile
+    cpu_per_it = statistics.median(steady) if steady else float("nan")
     return {"task": task, "D": D, "M": M, "seed": seed, "iterations": len(records), "wall_s": wall,
             "rollouts_per_s": M * len(records) / inside, "stopped_by": result.stopped_by,
-            "final_bound": records[-1]["bound"]["cost"]}
+            "final_bound": records[-1]["bound"]["cost"], "coordinator_cpu_s_per_iteration": cpu_per_it,
+            # What one coordinator core sustains if it had that core to itself: M / its CPU per batch.
+            "coordinator_ceiling": M / cpu_per_it if cpu_per_it > 0 else float("nan")}
 
 
 def ceiling(workers: int, repeats: int) -> list[dict]:
@@ -53,7 +58,10 @@ def ceiling(workers: int, repeats: int) -> list[dict]:
         for M, iterations in plan:
             for D in (0, 1):
                 rows.append(one("quadratic", D, M=M, iterations=iterations, workers=workers))
-                print(f"  quadratic M={M:>6} D={D}: {rows[-1]['rollouts_per_s']:>10.0f} rollouts/s", flush=True)
+                r = rows[-1]
+                print(f"  quadratic M={M:>6} D={D}: {r['rollouts_per_s']:>10.0f} rollouts/s end to end; coordinator "
+                      f"{1e3 * r['coordinator_cpu_s_per_iteration']:.1f} ms CPU per batch -> {r['coordinator_ceiling']:.0f} "
+                      "rollouts/s on a core of its own", flush=True)
     return rows
 
 
@@ -72,12 +80,14 @@ def learning(workers: int, seeds: int, max_iterations: int) -> list[dict]:
 def summary(rows: list[dict], part: str) -> str:
     out = []
     if part == "ceiling":
-        out.append("| M | D = 0 rollouts/s | D = 1 rollouts/s | D1 / D0 |")
-        out.append("|---|---|---|---|")
+        out.append("| M | D = 0 rollouts/s | D = 1 rollouts/s | D1 / D0 | coordinator CPU ms per batch (D = 0 / 1) "
+                   "| M / that: rollouts/s on a core of its own (D = 0 / 1) |")
+        out.append("|---|---|---|---|---|---|")
         for M in sorted({r["M"] for r in rows}):
-            r0 = statistics.median(r["rollouts_per_s"] for r in rows if r["M"] == M and r["D"] == 0)
-            r1 = statistics.median(r["rollouts_per_s"] for r in rows if r["M"] == M and r["D"] == 1)
-            out.append(f"| {M} | {r0:.0f} | {r1:.0f} | {r1 / r0:.2f} |")
+            med = lambda key, D: statistics.median(r[key] for r in rows if r["M"] == M and r["D"] == D)  # noqa: E731
+            r0, r1 = med("rollouts_per_s", 0), med("rollouts_per_s", 1)
+            c0, c1 = med("coordinator_cpu_s_per_iteration", 0), med("coordinator_cpu_s_per_iteration", 1)
+            out.append(f"| {M} | {r0:.0f} | {r1:.0f} | {r1 / r0:.2f} | {1e3 * c0:.1f} / {1e3 * c1:.1f} | {M / c0:.0f} / {M / c1:.0f} |")
     else:
         out.append("| task | D | iterations to threshold: median [min, max] | wall s: median | reached |")
         out.append("|---|---|---|---|---|")

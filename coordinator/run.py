@@ -141,6 +141,8 @@ class Coordinator:
         self.audited = 0  # samples re-simulated by audits
         self.working: set[str] = set()  # workers with results accepted in this batch
         self.working_before: set[str] = set()  # ... and in the one before
+        self.asking: set[str] = set()  # live workers that asked for a lease in this batch
+        self.asking_before: set[str] = set()  # ... and in the one before
         self.alpha_hints: tuple = (None, None)  # the last certified (cost, collision) alphas
         self.rejected: Counter = Counter()
         self.lease_counts: Counter = Counter()
@@ -412,6 +414,7 @@ class Coordinator:
             draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
             self.current = IterationState(it, plan, policy, book, time.monotonic(), draws)
             self.working_before, self.working = self.working, set()
+            self.asking_before, self.asking = self.asking, set()
             self.strikes = Counter()  # a worker locked out by expired leases gets a new chance each batch
             self.phase = "collect"
         self.pub_policy.put(policy.encode())
@@ -742,6 +745,8 @@ class Coordinator:
     def _lease_reply(self, req: LeaseRequest) -> Lease | Wait:
         """The answer to a lease request now (under the lock): a lease, or why to wait."""
         cur, phase = getattr(self, "current", None), self.phase
+        if req.worker in self.workers and req.worker not in self.quarantined:
+            self.asking.add(req.worker)
         if phase == "finished":
             return Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
         if phase != "collect" or cur is None:
@@ -777,9 +782,16 @@ class Coordinator:
 
     def _active(self, worker: str) -> set[str]:
         """The workers that count (under the lock): those with a live token that had results accepted
-        in this batch or the last, and the one asking. Counted by work, not by tokens: 2000 tokens of
-        one client shrank every lease to one sample (measured)."""
-        return ((self.working | self.working_before) & self.workers) | {worker}
+        in this batch or the last, the one asking, and live workers that asked for work in this batch
+        or the last and have none accepted yet, at most as many of these as work (one when none does).
+        Counted by work, not by tokens: 2000 tokens of one client shrank every lease to one sample
+        (measured), and requests under made-up ids are capped the same way. But a worker waiting for
+        work counts: without it the first asker of every batch (the worker whose request was held
+        during the update) took the whole batch, and a second worker got no lease for 20 to 40
+        batches (measured: W = 2 no faster than W = 1 on the car)."""
+        working = (self.working | self.working_before) & self.workers
+        waiting = sorted(((self.asking | self.asking_before) & self.workers) - working - {worker})
+        return working | set(waiting[:max(1, len(working))]) | {worker}
 
     def _pool_rate(self, worker: str, rate: float, active: set[str]) -> float:
         """The active workers' summed speed (under the lock), a worker not measured yet counted at the

@@ -437,6 +437,16 @@ class Worker:
         except Exception as e:  # never into zenoh's thread; take_push raises nothing it knows of
             self._complain("push", f"ignoring a pushed policy: {type(e).__name__}: {e}")
 
+    def _forget_pushed_before(self, it: int) -> None:
+        """Told to wait in iteration `it`: pushes of earlier iterations are history. A worker that
+        only waits installs no policy, so without this its MAX_PUSHED slots stayed full of the
+        iterations just after its last lease, every later push was "farther" and dropped, nothing
+        woke it, and it asked only every retry_s: a worker that joined a run of fast batches got a
+        lease once in 6 batches (measured)."""
+        with self._lock:
+            for old in [k for k in self._pushed if k < it]:
+                del self._pushed[old]
+
     def _take_push(self, raw: bytes) -> bool:
         """A pushed policy is a hint, not an order: it is kept for its iteration (at most MAX_PUSHED
         of them), unless another push or the cached policy says otherwise for that iteration; then
@@ -512,6 +522,8 @@ class Worker:
             if isinstance(msg, Wait):
                 if msg.finished and may_leave:
                     return "finished"
+                if not msg.finished:
+                    self._forget_pushed_before(msg.it)
                 if not msg.finished and self.config.prepare_ahead:
                     self._prepare_next(msg.it)
                 self._wake.wait(wait_seconds(msg))

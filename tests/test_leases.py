@@ -95,6 +95,19 @@ def test_lease_shares_follow_measured_speed_with_a_floor_against_liars():
     assert book.grant("slow", 40.0, 1, 0.0, pool_rate=40.0).stop == 10
 
 
+def test_the_first_asker_leaves_every_peer_half_an_even_share_whatever_their_rates():
+    # A peer whose only lease was its first (compiling) claims 2 samples/s: the fast worker took the
+    # whole batch, the peer got nothing and never measured a better rate (before: stop == 300).
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    fast = book.grant("fast", 1.2e4, 2, 0.0, pool_rate=1.2e4 + 2.0)
+    assert (fast.start, fast.stop) == (0, 225)
+    peer = book.grant("peer", 2.0, 2, 0.0, pool_rate=1.2e4 + 2.0)
+    assert peer is not None and peer.stop - peer.start >= 1  # its own rate sizes what it takes of the rest
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    assert book.grant("fast", 1e6, 4, 0.0, pool_rate=1e6 + 3.0).stop == 300 - 3 * 38  # 3 peers, ceil(75 / 2) each
+    assert LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024)).grant("alone", 1e6, 1, 0.0, pool_rate=1e6).stop == 300
+
+
 def test_affinity_offers_each_worker_its_previous_range_and_others_leave_it_for_last():
     prev = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
     a = prev.grant("a", 1e4, 2, 0.0, pool_rate=2e4)
@@ -203,6 +216,24 @@ def test_pool_rate_counts_working_workers_and_ignores_made_up_ids(tmp_path):
     assert c._pool_rate("nobody", 1e6, c._active("nobody")) == (100.0 + 300.0 + 1e6) * 3 / 3
     assert "nobody" not in c.rates and set(c.rates) == {"a", "b"}
     assert c._pool_rate("a", 0.0, c._active("a")) == 400.0  # an unknown rate keeps the last measured one
+
+
+def test_a_worker_waiting_for_work_counts_but_made_up_askers_only_as_many_as_work(tmp_path):
+    from coordinator.config import RunConfig
+    from coordinator.run import Coordinator
+
+    c = Coordinator(RunConfig(task="quadratic", run_dir=str(tmp_path / "run"), local_workers=0))
+    c.workers = {"a", "late"} | {f"ghost-{i}" for i in range(2000)}
+    c.working = {"a"}
+    # "late" joined and asked in the last batch, got nothing (a had taken it all): it counts now, so a
+    # leaves it a share (before: _active("a") == {"a"}, a's leases took every batch, "late" starved).
+    c.asking_before = {"late"}
+    assert c._active("a") == {"a", "late"}
+    # 2000 ids asking for leases count as at most as many as the workers with results.
+    c.asking = {f"ghost-{i}" for i in range(2000)}
+    assert len(c._active("a")) == 2 and "a" in c._active("a")
+    c.working = set()
+    assert len(c._active("new")) == 2  # nobody works yet: the asker and one other
 
 
 def test_check_submit_binds_a_lease_to_its_holder_and_key():

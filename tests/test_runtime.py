@@ -251,3 +251,37 @@ def test_a_lease_request_after_the_batch_is_in_is_held_and_answered_with_the_nex
     # After the last batch there is no next policy: the held request learns that the run finished.
     assert isinstance(lease, Wait) and lease.finished
     assert run.join(30)["iteration"] == 1
+
+
+@pytest.mark.slow
+def test_a_worker_that_joins_a_running_batch_loop_gets_a_share_of_every_batch(tmp_path, endpoint, run_in_thread):
+    """Measured before: the worker whose lease request was held during the update asked first in every
+    batch and was sized as if alone, so a second worker got "batch fully leased" for 20 to 40 batches
+    (W = 2 no faster than W = 1 on the car)."""
+    cfg = quadratic(tmp_path, endpoint, task="car", M=120, L=20, max_iterations=2000, certify_samples=0,
+                    lease=LeasePolicy(max_size=1024))
+    run = run_in_thread(cfg)
+    first = workers(endpoint, cfg.run_id, 1)
+
+    def wait(cond, timeout=60):
+        deadline = time.monotonic() + timeout
+        while not cond() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert cond()
+
+    wait(lambda: len(run.records) >= 3)
+    second = workers(endpoint, cfg.run_id, 1, worker_id="late")
+    try:
+        wait(lambda: "late" in run.coordinator.workers)  # its token: it is on the bus, asking for leases
+        joined = len(run.records)
+        wait(lambda: len(run.records) >= joined + 25)
+        run.stop.set()
+        run.thread.join(30)
+    finally:
+        stop_all(first + second)
+    sources = run.coordinator.window_sources  # the last L batches: who delivered their samples
+    served = [it for it, (source, names) in sorted(sources.items()) if "late" in names]
+    assert served, "the late worker never had a result accepted"
+    after = [it for it in sorted(sources) if it > served[0]]
+    missed = [it for it in after if "late" not in sources[it][1]]
+    assert len(missed) <= 2, (served[0], missed)
