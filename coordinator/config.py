@@ -205,7 +205,8 @@ class RunConfig:
             # Measured (bench/bench_bound.py): beside workers on the same cores, one thread is as fast.
             coordinator_threads=self.coordinator_threads if self.coordinator_threads > 0 else max(1, (os.cpu_count() or 1) - workers),
             bound_threshold=threshold,
-            certify_samples=self.certify_samples if self.certify_samples >= 0 else min(10 * self.M, MAX_SAMPLES),
+            # With --batch-seconds, "10 M" is of the M found: the coordinator resolves it once it is sized.
+            certify_samples=self.certify_samples if self.certify_samples >= 0 or self.batch_seconds else min(10 * self.M, MAX_SAMPLES),
         )
 
     def to_dict(self) -> dict:

@@ -164,11 +164,6 @@ class LeaseBook:
             # Speeds within EVEN_BAND of each other count as equal: measured rates jitter, and a
             # share that moves with them moves the ranges workers prepared ahead.
             share = max(share, math.ceil(even if abs(by_speed - even) <= self.EVEN_BAND * even else by_speed))
-            # ... and never more than leaves every other worker half an even share: a peer whose only
-            # lease was slow (its first, compiling) claims a tiny rate, which gave the first asker the
-            # whole batch, and that peer, given nothing, never measured a better one (measured: a
-            # second car worker idle for 20 to 40 batches, W = 2 no faster than W = 1).
-            share = min(share, max(1, self.M - (workers - 1) * math.ceil(even / 2)))
         return int(min(k, share, self.policy.max_size))
 
     def _deadline(self, k: int, rate: float) -> float:

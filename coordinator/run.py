@@ -141,8 +141,8 @@ class Coordinator:
         self.audited = 0  # samples re-simulated by audits
         self.working: set[str] = set()  # workers with results accepted in this batch
         self.working_before: set[str] = set()  # ... and in the one before
-        self.asking: set[str] = set()  # live workers that asked for a lease in this batch
-        self.asking_before: set[str] = set()  # ... and in the one before
+        self.asking: dict[str, None] = {}  # live workers that asked for a lease in this batch, in order of asking
+        self.asking_before: dict[str, None] = {}  # ... and in the one before
         self.alpha_hints: tuple = (None, None)  # the last certified (cost, collision) alphas
         self.rejected: Counter = Counter()
         self.lease_counts: Counter = Counter()
@@ -157,7 +157,7 @@ class Coordinator:
         self.elapsed_before = 0.0
         # --batch-seconds on a fresh run: M is measured while iteration 0 is drawn (size_batch).
         self.needs_sizing = bool(self.config.batch_seconds) and certify_only is None and not resume
-        self._certify_default = config.certify_samples == -1  # "10 M": of the M found, once sized
+        self._certify_default = self.config.certify_samples == -1  # "10 M" of the M found, once sized (resolved keeps -1)
         if certify_only is not None:
             self.iteration = int(certify_only[0]["iteration"])
             self.finished_reason = certify_only[0].get("stopped_by") or {}
@@ -194,7 +194,15 @@ class Coordinator:
     def _load(self) -> None:
         """The run as its checkpoint left it; CheckpointError (naming the file) if anything in it is
         not exactly what was written, and nothing of it is ever executed (docs/run-directory.md)."""
-        manifest = ckpt.read_manifest(self.run_dir)
+        try:
+            manifest = ckpt.read_manifest(self.run_dir)
+        except FileNotFoundError:
+            if self.config.batch_seconds and (self.run_dir / ckpt.CONFIG).is_file():
+                raise FileNotFoundError(
+                    f"--resume {self.run_dir}: the run was stopped while it sized its batch (--batch-seconds), before its "
+                    f"first checkpoint: nothing to resume; start it again with props-coord start --run-dir {self.run_dir}"
+                ) from None
+            raise
         if manifest["finished"]:
             raise ValueError(
                 f"--resume {self.run_dir}: this run already finished (see {ckpt.FINAL}); start a new run instead"
@@ -338,7 +346,7 @@ class Coordinator:
         when stopped meanwhile (nothing checkpointed: the run starts again)."""
         cur, S = self.current, self.config.batch_seconds
         window = min(max(S, SIZING_WINDOW_S[0]), SIZING_WINDOW_S[1])
-        first = None  # (time, samples in) at the first accepted result
+        first = None  # (time, samples in by worker) at the first accepted result
         while True:
             if stop.is_set():
                 return False
@@ -349,14 +357,20 @@ class Coordinator:
             with self.lock:
                 got, complete = cur.book.counts["accepted"], cur.book.complete
             if first is None and got:
-                first = (now, got)
+                first = (now, self._delivered(cur))
             elif first is not None and (complete or now - first[0] >= window):
                 break
-        rate = (got - first[1]) / max(now - first[0], 1e-9)
+        # Audited before they count: a worker returning made-up costs fast would otherwise set M (up
+        # to 100000) for the whole run. A liar caught is quarantined, its samples discarded and
+        # re-leased, and what it delivered does not count; the audit's picks are unpredictable as always.
+        self.audit(cur)
+        delivered = self._delivered(cur)
+        samples = sum(max(0, k - first[1].get(w, 0)) for w, k in delivered.items() if w not in self.quarantined)
+        rate = samples / max(now - first[0], 1e-9)
         M = batch_size(S, rate, floor=self.config.M, cap=MAX_SAMPLES, even=cur.plan.antithetic)
+        workers = sorted(w for w, k in delivered.items() if k and w not in self.quarantined)
         with self.lock:
             cur.book.shrink(M)
-            workers = sorted(self.working)
         certify_samples = min(10 * M, MAX_SAMPLES) if self._certify_default else self.config.certify_samples
         self.config = dataclasses.replace(self.config, M=M, certify_samples=certify_samples)
         if not self.config.algorithm.startswith(CUSTOM_ALGORITHM):
@@ -370,13 +384,20 @@ class Coordinator:
         ckpt.write_config(self.run_dir, self._parts, {"config": self.config.to_dict(), "task_spec": self.task.spec})
         self._checkpoint()
         self._event("batch_sized", it=0, M=M, batch_seconds=S, rollouts_per_s=rate, measured_s=now - first[0],
-                    samples_measured=got - first[1], workers=workers)
+                    samples_measured=samples, workers=workers)
         log.info("--batch-seconds %g: %.0f rollouts/s measured over %.1f s from %d worker(s): M = %d", S, rate,
                  now - first[0], len(workers), M)
         with self.lock:
             if cur.book.complete:
                 cur.done.set()
         return True
+
+    def _delivered(self, cur: IterationState) -> dict[str, int]:
+        """Samples of the batch in, by the worker that delivered them."""
+        with self.lock:
+            source, names = cur.book.source, list(cur.book.sources)
+            counts = np.bincount(source[source >= 0], minlength=len(names))
+        return {w: int(k) for w, k in zip(names, counts)}
 
     def _linger(self, stop: threading.Event, grace_s: float = 5.0) -> None:
         """Keep answering "finished" for a moment so workers learn the run ended and leave cleanly."""
@@ -414,7 +435,7 @@ class Coordinator:
             draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
             self.current = IterationState(it, plan, policy, book, time.monotonic(), draws)
             self.working_before, self.working = self.working, set()
-            self.asking_before, self.asking = self.asking, set()
+            self.asking_before, self.asking = self.asking, {}
             self.strikes = Counter()  # a worker locked out by expired leases gets a new chance each batch
             self.phase = "collect"
         self.pub_policy.put(policy.encode())
@@ -746,7 +767,7 @@ class Coordinator:
         """The answer to a lease request now (under the lock): a lease, or why to wait."""
         cur, phase = getattr(self, "current", None), self.phase
         if req.worker in self.workers and req.worker not in self.quarantined:
-            self.asking.add(req.worker)
+            self.asking[req.worker] = None
         if phase == "finished":
             return Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
         if phase != "collect" or cur is None:
@@ -790,17 +811,23 @@ class Coordinator:
         during the update) took the whole batch, and a second worker got no lease for 20 to 40
         batches (measured: W = 2 no faster than W = 1 on the car)."""
         working = (self.working | self.working_before) & self.workers
-        waiting = sorted(((self.asking | self.asking_before) & self.workers) - working - {worker})
-        return working | set(waiting[:max(1, len(working))]) | {worker}
+        waiting = [w for w in {**self.asking_before, **self.asking} if w in self.workers and w not in working and w != worker]
+        return working | set(waiting[:max(1, len(working))]) | {worker}  # the first to ask: ids cannot be chosen to win
 
     def _pool_rate(self, worker: str, rate: float, active: set[str]) -> float:
         """The active workers' summed speed (under the lock), a worker not measured yet counted at the
         mean of those that are: lease shares follow speed. Rates are kept for live workers only, so
-        requests under made-up ids cannot grow this table."""
+        requests under made-up ids cannot grow this table. Only the rates of workers with results in
+        this batch or the last count (and the asker's own): a waiting worker's rate is stale or
+        claimed, and is counted at the mean too. A stale one was the rate of a worker's first,
+        compiling lease (a few samples/s): the first asker of every batch took it whole, and that
+        worker, given nothing, never measured another (measured: a second car worker idle for 20
+        to 40 batches, W = 2 no faster than W = 1)."""
         ok = rate > 0 and math.isfinite(rate)
         if ok and worker in self.workers:
             self.rates[worker] = rate
-        known = {w: self.rates[w] for w in active if w in self.rates}
+        current = self.working | self.working_before
+        known = {w: self.rates[w] for w in active if w in self.rates and w in current}
         if ok:
             known[worker] = rate
         if not known:

@@ -36,6 +36,7 @@ empirical one, as in the paper: the theorem is for (nu, alpha) fixed before the 
 """
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass
 
@@ -404,14 +405,16 @@ def _newton_log_alpha(data: BoundData, log_l: np.ndarray, l: np.ndarray, log_s: 
         g'(t)  = (C - B + A + c) e^-t / N + e^t S / (2N)   (dB/dt = B + C)
     From a hint near the optimum it converges in 3-5 passes where the bounded Brent search took
     about 17 (measured on a car-sized window: bench/bench_bound.py)."""
-    N, half_s = data.N, float(np.exp(log_s - np.log(2.0 * data.N)))
+    N, log_half_s = data.N, float(log_s - np.log(2.0 * data.N))
     seen = {}
 
     def g(t: float):
+        if not a - 1.0 <= t <= b + 1.0:  # a step far out of the bracket: Newton has failed here
+            raise ArithmeticError(f"log alpha {t} left [{a - 1.0}, {b + 1.0}]")
         A, B, C = psi_derivs_at(log_l, l, t)
-        e, ei = float(np.exp(t)), float(np.exp(-t))
-        seen[t] = ((A + c) * ei / N + e * half_s, (C - B + A + c) * ei / N + e * half_s)
-        return (B - A - c) * ei / N + e * half_s, seen[t][1]
+        ei, var = math.exp(-t) / N, math.exp(t + log_half_s)  # e^t S / (2N) in one exponent (S may overflow)
+        seen[t] = ((A + c) * ei + var, (C - B + A + c) * ei + var)
+        return (B - A - c) * ei + var, seen[t][1]
 
     try:
         res = root_scalar(g, x0=t0, fprime=True, method="newton", xtol=1e-10, rtol=1e-12, maxiter=20)

@@ -304,7 +304,8 @@ def _alpha_block(log_l, l, la, out):
     """out = (sum psi(x_u), sum x_u psi'(x_u), sum x_u^2 psi''(x_u)) over the block, x_u = alpha l_u:
     J+ and its first two derivatives in log alpha at one alpha, in one pass (best_log_alpha's Newton
     steps). psi' = (1 + x)/q, psi'' = -(x + x^2/2)/q^2 with q = 1 + x + x^2/2, written through
-    r = x/q so nothing overflows below _LX_BIG; above it psi = 2 log x - log 2 exactly as _psi_block."""
+    r = x/q so nothing overflows below _LX_BIG and no difference cancels at small x; above it
+    psi = 2 log x - log 2 exactly as _psi_block."""
     a = math.exp(la)
     scaled = a >= _TINY and a < math.inf
     s0 = 0.0
@@ -323,7 +324,7 @@ def _alpha_block(log_l, l, la, out):
             s0 += math.log1p(q1)
             r = x / (1.0 + q1)
             s1 += r * (1.0 + x)
-            s2 -= r * (x - r)
+            s2 -= r * r * q1  # x^2 psi'' = -(x/q)^2 (x + x^2/2): products only (x - r cancelled at small x)
     out[0] = s0
     out[1] = s1
     out[2] = s2

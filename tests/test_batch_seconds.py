@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -13,7 +14,8 @@ from coordinator.config import ConfigError, RunConfig
 from coordinator.leases import LeaseBook, batch_size
 from helpers import free_port, policies
 
-COMMON = dict(M=20, L=20, max_iterations=4, bound_threshold=1e-9, certify_samples=0, seed=5, local_workers=1)
+# certify_samples left at its default, 10 M: of the M found, as the -M run's (the certificates must agree).
+COMMON = dict(M=20, L=20, max_iterations=4, bound_threshold=1e-9, seed=5, local_workers=1)
 
 
 def events(run_dir, kind):
@@ -72,7 +74,7 @@ def test_a_sized_run_is_the_run_of_its_M_and_a_resume_keeps_it(tmp_path):
     assert M == batch_size(0.05, rate, floor=COMMON["M"], cap=100_000) and rate > 0
     assert len(sized[0]["detail"]["workers"]) == 1  # the one local worker, counted by its results
     saved = json.loads((tmp_path / "sized" / "config.json").read_text())["config"]
-    assert saved["M"] == M and saved["batch_seconds"] == 0.05
+    assert saved["M"] == M and saved["batch_seconds"] == 0.05 and saved["certify_samples"] == min(10 * M, 100_000)
     assert {r["M"] for r in first.progress} == {M}
 
     resumed = run(resume=True, run_dir=str(tmp_path / "sized"), local_workers=1, listen=f"tcp/127.0.0.1:{port}")
@@ -87,3 +89,26 @@ def test_a_sized_run_is_the_run_of_its_M_and_a_resume_keeps_it(tmp_path):
     assert [r["bound"] for r in progress] == [r["bound"] for r in plain.progress]
     np.testing.assert_array_equal(resumed.mu, plain.mu)
     np.testing.assert_array_equal(resumed.factor, plain.factor)
+    targets = lambda result: [{k: v for k, v in t.items() if k != "iteration"} for t in result.certificate["targets"]]  # noqa: E731
+    assert targets(resumed) == targets(plain) and resumed.certificate["targets"][0]["K"] == min(10 * M, 100_000)
+
+
+def test_a_run_stopped_while_it_sizes_its_batch_says_to_start_again(tmp_path):
+    # No worker: the sizing waits for a first result until stopped, with the run directory written
+    # but no checkpoint (M is not known yet, so there is nothing a resume could continue).
+    stop = threading.Event()
+    out = {}
+    settings = {**COMMON, "local_workers": 0, "batch_seconds": 1.0, "listen": f"tcp/127.0.0.1:{free_port()}",
+                "run_dir": str(tmp_path / "cut")}
+    thread = threading.Thread(target=lambda: out.update(result=run("quadratic", "props", **settings, stop=stop)))
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not (tmp_path / "cut" / "config.json").is_file() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    stop.set()
+    thread.join(30)
+    assert out["result"].interrupted and (tmp_path / "cut" / "config.json").is_file()
+    assert not (tmp_path / "cut" / "checkpoint.json").exists()
+    with pytest.raises(FileNotFoundError, match=r"stopped while it sized its batch .* start it again with props-coord start --run-dir"):
+        run(resume=True, run_dir=str(tmp_path / "cut"), local_workers=0, listen=f"tcp/127.0.0.1:{free_port()}")

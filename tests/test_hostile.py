@@ -15,7 +15,7 @@ from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
 from props.sampling import SamplingPlan, context_seeds, draw_gains
 from rollout_worker.tasks import make_task
-from protocol import Ack, Lease, LeaseRequest, Policy, Reject, RunKeys, Submit, bus, decode
+from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, RunKeys, Submit, bus, decode
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -266,3 +266,61 @@ def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_p
             again = task.simulate(batch.xi, context_seeds(cfg.seed, it, np.arange(cfg.M)))
             np.testing.assert_array_equal(again.costs, batch.costs)
     assert result["iteration"] == 2
+
+
+@pytest.mark.slow
+def test_a_liar_returning_made_up_costs_fast_cannot_size_the_batch(tmp_path, endpoint, run_in_thread, client):
+    """--batch-seconds: a client that claims a huge rate and sends the right gains with made-up costs
+    as fast as it can would, counted, raise M towards 100000 for the whole run. Its deliveries are
+    audited before they count: it is quarantined and M comes from the honest worker alone."""
+    from helpers import stop_all
+    from rollout_worker.worker import WorkerConfig, start_processes
+
+    cfg = quick(tmp_path, endpoint, task="car", M=20, batch_seconds=0.05, max_iterations=2, lease=LeasePolicy(max_size=1024))
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+    sent, stop = [], threading.Event()
+
+    def lie():
+        while not stop.is_set():
+            try:
+                lie_once()
+            except (ProtocolError, TypeError):  # refused (an error reply) or unanswered: it keeps trying anyway
+                time.sleep(0.01)
+
+    def lie_once():
+        got = bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=0, worker="liar", rate=1e6).encode(), 2.0)
+        msg = decode(got[1]) if got else None
+        if not isinstance(msg, Lease) or msg.it != 0:
+            time.sleep(0.01)
+            return
+        policy = decode(bus.request(session, keys.policy, b"", 2.0)[1], Policy)
+        idx = np.arange(msg.start, msg.stop)
+        xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, 0, idx)
+        sub = Submit(run=cfg.run_id, it=0, lease=msg.lease, worker="liar", start=msg.start, stop=msg.stop, xi=xi, key=msg.key,
+                     costs=np.zeros(idx.size), collided=np.zeros(idx.size, bool), sim_s=1e-4)
+        ok, raw = bus.request(session, keys.submit, sub.encode(), 2.0)
+        if ok and isinstance(decode(raw), Ack):
+            sent.append(idx.size)
+
+    token = session.liveliness().declare_token(keys.alive_worker("liar"))  # a live worker, as far as anyone can tell
+    deadline = time.monotonic() + 60
+    while not (run.coordinator is not None and run.coordinator.working) and time.monotonic() < deadline:
+        time.sleep(0.005)  # the honest worker's first result opens the measuring window; the liar joins it
+    thread = threading.Thread(target=lie, daemon=True)
+    thread.start()
+    try:
+        run.join(120)
+    finally:
+        stop.set()
+        thread.join(5)
+        token.undeclare()
+        stop_all(procs)
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    kinds = [e["event"] for e in events]
+    sized = next(e["detail"] for e in events if e["event"] == "batch_sized")
+    assert sum(sent) > sized["samples_measured"] >= 0, (sum(sent), sized)  # it delivered more than everything counted
+    assert "liar" in run.coordinator.quarantined and "liar" not in sized["workers"] and len(sized["workers"]) == 1
+    assert kinds.index("worker_quarantined") < kinds.index("batch_sized")
+    assert all(r["M"] == sized["M"] for r in run.records)

@@ -95,19 +95,6 @@ def test_lease_shares_follow_measured_speed_with_a_floor_against_liars():
     assert book.grant("slow", 40.0, 1, 0.0, pool_rate=40.0).stop == 10
 
 
-def test_the_first_asker_leaves_every_peer_half_an_even_share_whatever_their_rates():
-    # A peer whose only lease was its first (compiling) claims 2 samples/s: the fast worker took the
-    # whole batch, the peer got nothing and never measured a better rate (before: stop == 300).
-    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
-    fast = book.grant("fast", 1.2e4, 2, 0.0, pool_rate=1.2e4 + 2.0)
-    assert (fast.start, fast.stop) == (0, 225)
-    peer = book.grant("peer", 2.0, 2, 0.0, pool_rate=1.2e4 + 2.0)
-    assert peer is not None and peer.stop - peer.start >= 1  # its own rate sizes what it takes of the rest
-    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
-    assert book.grant("fast", 1e6, 4, 0.0, pool_rate=1e6 + 3.0).stop == 300 - 3 * 38  # 3 peers, ceil(75 / 2) each
-    assert LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024)).grant("alone", 1e6, 1, 0.0, pool_rate=1e6).stop == 300
-
-
 def test_affinity_offers_each_worker_its_previous_range_and_others_leave_it_for_last():
     prev = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
     a = prev.grant("a", 1e4, 2, 0.0, pool_rate=2e4)
@@ -227,13 +214,23 @@ def test_a_worker_waiting_for_work_counts_but_made_up_askers_only_as_many_as_wor
     c.working = {"a"}
     # "late" joined and asked in the last batch, got nothing (a had taken it all): it counts now, so a
     # leaves it a share (before: _active("a") == {"a"}, a's leases took every batch, "late" starved).
-    c.asking_before = {"late"}
+    c.asking_before = {"late": None}
     assert c._active("a") == {"a", "late"}
-    # 2000 ids asking for leases count as at most as many as the workers with results.
-    c.asking = {f"ghost-{i}" for i in range(2000)}
-    assert len(c._active("a")) == 2 and "a" in c._active("a")
+    # Its rate is the one of its first, compiling lease, or a claim: counted at the mean of the
+    # working workers instead (before: a's share was M x 1.2e4 / (1.2e4 + 2), the whole batch).
+    c.rates = {"a": 1.2e4, "late": 2.0}
+    assert c._pool_rate("a", 1.2e4, c._active("a")) == 2.4e4
+    book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
+    lease = book.grant("a", 1.2e4, len(c._active("a")), 0.0, c._pool_rate("a", 1.2e4, c._active("a")))
+    assert (lease.start, lease.stop) == (0, 150)
+    # 2000 ids asking for leases count as at most as many as the workers with results, the first to ask
+    # (ids cannot be chosen to come first), and their claimed rates do not enter the pool.
+    c.asking = {f"ghost-{i}": None for i in range(2000)}
+    c.rates.update({f"ghost-{i}": 1e12 for i in range(2000)})
+    assert c._active("a") == {"a", "late"}
+    assert c._pool_rate("a", 1.2e4, c._active("a")) == 2.4e4
     c.working = set()
-    assert len(c._active("new")) == 2  # nobody works yet: the asker and one other
+    assert c._active("new") == {"new", "late"}  # nobody works yet: the asker and the first waiting
 
 
 def test_check_submit_binds_a_lease_to_its_holder_and_key():

@@ -409,7 +409,7 @@ def test_the_alpha_derivative_sums_match_mpmath(log_alpha):
         want[1] += 2 if lx > 300 else x * (1 + x) / q
         want[2] += -2 if lx > 300 else -x**2 * (x + x**2 / 2) / q**2
     for g, w in zip(got, want):
-        assert abs(g - float(w)) <= 1e-12 * max(1.0, abs(float(w))), (g, w)
+        assert abs(g - float(w)) <= 1e-12 * abs(float(w)), (g, w)  # relative: at log alpha -40, C is ~1e-39
 
 
 @pytest.mark.parametrize("offset", [0.0, 0.3, -0.6, 0.95])
@@ -434,9 +434,29 @@ def test_the_newton_alpha_search_finds_brents_minimum_in_a_few_passes(offset, mo
         passes = []
         real = B.psi_derivs_at
         monkeypatch.setattr(B, "psi_derivs_at", lambda *a: passes.append(1) or real(*a))
+
+        def no_brent(*a, **k):
+            raise AssertionError("Brent ran: Newton's result was not taken")
+
+        monkeypatch.setattr(B, "minimize_scalar", no_brent)  # the answer must be Newton's
         t, j = best_log_alpha(data, log_l, log_s, 0.025, hint=t_brent + offset)
-        monkeypatch.setattr(B, "psi_derivs_at", real)
+        monkeypatch.undo()
         assert 1 <= len(passes) <= 8, (kind, len(passes))
         assert j == pytest.approx(j_brent, rel=1e-12) and j <= j_brent * (1 + 1e-12)
         assert t == pytest.approx(t_brent, abs=1e-4)
         assert j == float(data.value(log_l, log_s, t, math.log(1 / 0.025), exp_l(log_l)))  # J+ as reported
+
+
+def test_the_newton_alpha_search_falls_back_to_brent_where_it_cannot_run(monkeypatch):
+    """A Newton step that leaves the bracket (here: every pass answering nonsense) gives way to the
+    bounded Brent search, with the same minimum as without a hint."""
+    import props.bound as B
+    from props.bound import _prepare, best_log_alpha
+
+    replay = _golden_replay()
+    nu = GaussianPolicy(np.array([0.1, 0.05]), np.array([0.9, 1.0]))
+    _, data, log_l, log_s, _ = _prepare(nu, replay, 0.05, "cost")
+    plain = best_log_alpha(data, log_l, log_s, 0.05)
+    monkeypatch.setattr(B, "psi_derivs_at", lambda *a: np.array([0.0, 1e300, -1e300]))
+    t, j = best_log_alpha(data, log_l, log_s, 0.05, hint=plain[0] + 0.2)
+    assert j == pytest.approx(plain[1], rel=1e-9) and t == pytest.approx(plain[0], abs=1e-3)

@@ -280,8 +280,11 @@ def test_a_worker_that_joins_a_running_batch_loop_gets_a_share_of_every_batch(tm
     finally:
         stop_all(first + second)
     sources = run.coordinator.window_sources  # the last L batches: who delivered their samples
-    served = [it for it, (source, names) in sorted(sources.items()) if "late" in names]
+    def delivered(it):  # a name in the list is not enough: a worker whose results were all duplicates is listed too
+        source, names = sources[it]
+        return "late" in names and bool((source == names.index("late")).any())
+
+    served = [it for it in sorted(sources) if delivered(it)]
     assert served, "the late worker never had a result accepted"
-    after = [it for it in sorted(sources) if it > served[0]]
-    missed = [it for it in after if "late" not in sources[it][1]]
+    missed = [it for it in sorted(sources) if it > served[0] and not delivered(it)]
     assert len(missed) <= 2, (served[0], missed)
