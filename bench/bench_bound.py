@@ -12,7 +12,8 @@ For each M (L = 20 batches of a car-like window, n = 4 gains, b = 20) it prints,
   L-BFGS-B evaluation its wall time (the figure the issue measured) and what is outside the kernels;
 - certify: the cost and collision bounds of the new policy, alpha searched without a hint (grid,
   then Brent), and hinted: from alphas 10% off the optimum, as the coordinator passes the last
-  iteration's (Brent on a bracket around them; 10-15 evaluations).
+  iteration's ("after": Newton's steps from the hint, 3-5 passes; "before": Brent on a bracket
+  around it, 10-15 evaluations).
 Repeats are interleaved across the implementations (so that load on a shared machine falls on all
 alike); each figure is the median. It then checks that "after" gives the same bits at every thread
 count, and how far it is from "before".
@@ -109,18 +110,21 @@ def implementation(name: str, threads: int):
     """Run the bound as `name` ("before" or "after") with `threads` kernel threads ("after" only), its
     compiled passes clocked into IN_KERNELS."""
     saved = [(bound.BoundData, "log_l"), (bound.BoundData, "value"), (bound, "psi_sums"), (bound, "exp_l"),
-             (bound, "window_data"), (props_module, "window_data"), (bound, "log_l_diag"), (bound, "psi_sum_at")]
+             (bound, "window_data"), (props_module, "window_data"), (bound, "log_l_diag"), (bound, "psi_sum_at"),
+             (bound, "_newton_log_alpha"), (bound, "psi_derivs_at")]
     old = [getattr(o, a) for o, a in saved]
     old_threads = bound_kernel.threads()
     bound.clear_window_cache()
     try:
         if name == "before":
+            # Before: no Newton step in the alpha search (Brent from the hint, as it was).
             new = [_before_log_l, _before_value, _clocked(bound_kernel.psi_sums_serial), lambda log_l: None,
-                   _before_window_data, _before_window_data, None, None]
+                   _before_window_data, _before_window_data, None, None, lambda *a: None, None]
         else:
             bound_kernel.set_threads(threads)
             new = old[:2] + [_clocked(bound_kernel.psi_sums)] + old[3:6] + [_clocked(bound_kernel.log_l_diag),
-                                                                           _clocked(bound_kernel.psi_sum_at)]
+                                                                           _clocked(bound_kernel.psi_sum_at), old[8],
+                                                                           _clocked(bound_kernel.psi_derivs_at)]
         for (o, a), v in zip(saved, new):
             setattr(o, a, v)
         yield
