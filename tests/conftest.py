@@ -7,12 +7,20 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import uuid
 
 import pytest
 
 from helpers import RunInThread, _ip, free_port
 from protocol import bus
+
+# A test run started as a background job of a non-interactive shell (`.ci/run &`) inherits SIGINT
+# ignored, and so would every command the tests start: Python then installs no Ctrl-C handler, and
+# the tests that stop a command with SIGINT failed (measured: 3 of them). A handler here is reset
+# to the default at each exec, so the commands start as from a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
