@@ -7,7 +7,7 @@ thread drains, so no callback ever blocks on the bus.
 from __future__ import annotations
 
 import dataclasses
-
+import itertools
 import logging
 import math
 import queue
@@ -766,8 +766,8 @@ class Coordinator:
     def _lease_reply(self, req: LeaseRequest) -> Lease | Wait:
         """The answer to a lease request now (under the lock): a lease, or why to wait."""
         cur, phase = getattr(self, "current", None), self.phase
-        if req.worker in self.workers and req.worker not in self.quarantined:
-            self.asking[req.worker] = None
+        if req.worker in self.workers and req.worker not in self.quarantined and req.worker not in self.working:
+            self.asking[req.worker] = None  # only those waiting for work matter (_active)
         if phase == "finished":
             return Wait(run=self.keys.run, it=cur.it if cur else 0, retry_s=1.0, reason="run finished", finished=True)
         if phase != "collect" or cur is None:
@@ -811,8 +811,15 @@ class Coordinator:
         during the update) took the whole batch, and a second worker got no lease for 20 to 40
         batches (measured: W = 2 no faster than W = 1 on the car)."""
         working = (self.working | self.working_before) & self.workers
-        waiting = [w for w in {**self.asking_before, **self.asking} if w in self.workers and w not in working and w != worker]
-        return working | set(waiting[:max(1, len(working))]) | {worker}  # the first to ask: ids cannot be chosen to win
+        need, waiting = max(1, len(working)), set()
+        # The first to ask (ids cannot be chosen to win), looked through only until enough are found:
+        # this runs for every lease request, and 2000 made-up ids may be asking.
+        for w in itertools.chain(self.asking_before, self.asking):
+            if len(waiting) == need:
+                break
+            if w in self.workers and w not in working and w != worker:
+                waiting.add(w)
+        return working | waiting | {worker}
 
     def _pool_rate(self, worker: str, rate: float, active: set[str]) -> float:
         """The active workers' summed speed (under the lock), a worker not measured yet counted at the
