@@ -406,15 +406,15 @@ def _newton_log_alpha(data: BoundData, log_l: np.ndarray, l: np.ndarray, log_s: 
     From a hint near the optimum it converges in 3-5 passes where the bounded Brent search took
     about 17 (measured on a car-sized window: bench/bench_bound.py)."""
     N, log_half_s = data.N, float(log_s - np.log(2.0 * data.N))
-    seen = {}
+    seen = []  # (J, g') at each point evaluated, in order: the first is t0's
 
     def g(t: float):
         if not a - 1.0 <= t <= b + 1.0:  # a step far out of the bracket: Newton has failed here
             raise ArithmeticError(f"log alpha {t} left [{a - 1.0}, {b + 1.0}]")
         A, B, C = psi_derivs_at(log_l, l, t)
         ei, var = math.exp(-t) / N, math.exp(t + log_half_s)  # e^t S / (2N) in one exponent (S may overflow)
-        seen[t] = ((A + c) * ei + var, (C - B + A + c) * ei + var)
-        return (B - A - c) * ei + var, seen[t][1]
+        seen.append(((A + c) * ei + var, (C - B + A + c) * ei + var))
+        return (B - A - c) * ei + var, seen[-1][1]
 
     try:
         res = root_scalar(g, x0=t0, fprime=True, method="newton", xtol=1e-10, rtol=1e-12, maxiter=20)
@@ -425,9 +425,9 @@ def _newton_log_alpha(data: BoundData, log_l: np.ndarray, l: np.ndarray, log_s: 
         return None
     # The curvature at the last point evaluated (the root is one step of < 1e-10 beyond it; no pass
     # more): a maximum or an inflection is not ours.
-    if list(seen.values())[-1][1] <= 0:
+    if seen[-1][1] <= 0:
         return None
-    return t, seen[t0][0]
+    return t, seen[0][0]
 
 
 def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: float,
@@ -451,13 +451,13 @@ def best_log_alpha(data: BoundData, log_l: np.ndarray, log_s: float, delta: floa
     value = lambda la: float(data.value(log_l, log_s, la, c, l))  # noqa: E731
     if hint is not None and np.isfinite(hint):
         a, b = max(lo, hint - _HINT_HALF_WIDTH), min(hi, hint + _HINT_HALF_WIDTH)
-        # From the hint, or the nearest end of the bracket when the hint lies beyond [a0, ...].
-        found = _newton_log_alpha(data, log_l, l, log_s, c, min(max(hint, a), b), a, b) if b > a + 1e-9 else None
+        start = min(max(float(hint), a), b)  # the hint, or the nearest end of the bracket when it lies beyond
+        found = _newton_log_alpha(data, log_l, l, log_s, c, start, a, b) if b > a + 1e-9 else None
         if found is not None:
             # The value is J+ as every other evaluation computes it (psi_sum_at), not the Newton sums.
             t, at_start = found
             j = value(t)
-            return (t, j) if j <= at_start else (min(max(float(hint), a), b), float(value(min(max(hint, a), b))))
+            return (t, j) if j <= at_start else (start, value(start))
         if b > a + 1e-9:
             res = minimize_scalar(value, bounds=(a, b), method="bounded", options={"xatol": 1e-7})
             edge = 1e-4 * (b - a)
