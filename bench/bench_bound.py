@@ -162,7 +162,7 @@ def run_m(M: int, L: int, thread_counts: list[int], repeats: int) -> None:
     times = {k: {c: [] for c in columns} for k in impls}
     inner = max(1, 200_000 // max(U, 1))  # calls per burst for the J+ eval and kernel figures
     with implementation("after", thread_counts[0]):
-        cost0, collision0 = bound.certify(alg.policy(alg.tell(state, replay)[0]), replay, delta)
+        cost0, collision0 = bound.inrun_bound(alg.policy(alg.tell(state, replay)[0]), replay, delta)
     # The coordinator passes the last iteration's alphas as hints: here, the ones found without, 10% off.
     hints = (1.1 * cost0.alpha, 0.9 * collision0.alpha)
     outputs = {}
@@ -182,10 +182,10 @@ def run_m(M: int, L: int, thread_counts: list[int], repeats: int) -> None:
                 bound.clear_window_cache()
                 policy = alg.policy(new)
                 IN_KERNELS[0] = 0.0
-                t_certify, (cost, collision) = timed(lambda: bound.certify(policy, replay, delta))
+                t_certify, (cost, collision) = timed(lambda: bound.inrun_bound(policy, replay, delta))
                 k_certify = IN_KERNELS[0]
                 bound.clear_window_cache()
-                t_hinted, hinted = timed(lambda: bound.certify(policy, replay, delta, alpha_hints=hints))
+                t_hinted, hinted = timed(lambda: bound.inrun_bound(policy, replay, delta, alpha_hints=hints))
             if rep:
                 for k, v in zip(columns, (t_eval, t_kernel, t_update, k_update, t_certify, k_certify, t_hinted)):
                     times[key][k].append(v)

@@ -111,7 +111,7 @@ def props_loop(simulate, M: int, W: int, N: int, t0: float, memory=None) -> dict
     from threadpoolctl import threadpool_limits
 
     from props.algorithms import make_algorithm
-    from props.bound import certify, set_threads, warm_up
+    from props.bound import inrun_bound, set_threads, warm_up
     from props.replay import Batch, Replay
 
     task = default_task(TASK)
@@ -141,7 +141,7 @@ def props_loop(simulate, M: int, W: int, N: int, t0: float, memory=None) -> dict
             # report: the paper's bound of the policy that drew this batch, jointly at delta, its
             # alpha searches started from the last iteration's. Included because the coordinator
             # computes it every iteration (progress, the stopping rule): the same work on both sides.
-            cost_bound, collision_bound = certify(alg.policy(state), replay, DELTA, alpha_hints=hints)
+            cost_bound, collision_bound = inrun_bound(alg.policy(state), replay, DELTA, alpha_hints=hints)
             hints = (cost_bound.alpha, collision_bound.alpha)
             policy = alg.policy(state)
             mus.append(np.array(policy.mu))

@@ -28,7 +28,7 @@ import scipy
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from props.algorithms import make_algorithm  # noqa: E402
-from props.bound import BoundData, certify, pac_bound  # noqa: E402
+from props.bound import BoundData, inrun_bound, pac_bound  # noqa: E402
 from props.replay import Batch, Replay  # noqa: E402
 from props.sampling import draw_gains  # noqa: E402
 
@@ -81,7 +81,7 @@ def main() -> None:
         t_update, (new, info) = median_time(update, args.repeats)
         cpu_update = CPU_TIMES[id(update)]
         policy = alg.policy(new)
-        t_certify, (cost, collision) = median_time(lambda: certify(policy, replay, alg.config.delta), args.repeats)
+        t_certify, (cost, collision) = median_time(lambda: inrun_bound(policy, replay, alg.config.delta), args.repeats)
         t_fixed, _ = median_time(lambda: pac_bound(policy, replay, alg.config.delta, alpha=new.alpha), args.repeats)
         data = BoundData(replay, "cost")
         c = np.log(1 / alg.config.delta)

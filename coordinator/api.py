@@ -36,8 +36,10 @@ from .evaluation.certification import CERTIFICATE
 
 log = logging.getLogger("props.api")
 
-# What an algorithm object must have (props/algorithms/base.py): the run calls these and nothing else.
-ALGORITHM_CONTRACT = ("name", "needs_history", "init", "plan", "tell", "policy", "certify", "state_to_data", "state_from_data")
+# What an algorithm object must have (props/algorithms/base.py): the run calls these and nothing else
+# (inrun_bound: the in-run bound each progress record reports, on the run's window at its delta).
+ALGORITHM_CONTRACT = ("name", "needs_history", "init", "plan", "tell", "policy", "inrun_bound", "state_to_data",
+                      "state_from_data")
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from props.algorithms import make_algorithm
-from props.bound import certify, set_threads, warm_up
+from props.bound import set_threads, warm_up
 from props.replay import Batch, Replay
 from props.sampling import FixedGains, SamplingPlan, context_seeds, gains_from_draws, standard_draws
 from props.termination import check_termination
@@ -586,8 +586,8 @@ class Coordinator:
         batch = self.replay.newest
         # The searches for alpha start from the last iteration's (checkpointed, so a resumed run
         # certifies exactly as an uninterrupted one).
-        cost_bound, collision_bound = certify(self.alg.policy(self.alg_state), self.replay, self.config.delta,
-                                              alpha_hints=self.alpha_hints)
+        cost_bound, collision_bound = self.alg.inrun_bound(self.alg_state, self.replay, self.config.delta,
+                                                           alpha_hints=self.alpha_hints)
         self.alpha_hints = (cost_bound.alpha, collision_bound.alpha)
         wall = cur.wall
         policy = self.alg.policy(self.alg_state)

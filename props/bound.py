@@ -28,7 +28,7 @@ Choices made here (docs/algorithms.md, "The bound"):
   seed, S = sum_i M_i b_i^2 exp(D2_i)); a log-spaced grid on that bracket, then a bounded Brent
   search on log a around the best grid point.
 - The collision bound is the same bound with J = 1{collision} and b = 1.
-- `certify` claims the cost bound and the collision bound JOINTLY, so each uses delta / 2 (union
+- `inrun_bound` claims the cost bound and the collision bound JOINTLY, so each uses delta / 2 (union
   bound); `joint=False` gives two separate claims at delta each.
 
 Minimising over alpha (and over nu, as PROPS does) on the same data makes the certificate an
@@ -511,8 +511,8 @@ def collision_bound(policy, replay: Replay, delta: float, alpha: float | None = 
     return pac_bound(policy, replay, delta, "collision", alpha)
 
 
-def certify(policy: GaussianPolicy | SamplingPlan, replay: Replay, delta: float,
-            joint: bool = True, alpha_hints: tuple[float | None, float | None] = (None, None)) -> tuple[BoundResult, BoundResult]:
+def inrun_bound(policy: GaussianPolicy | SamplingPlan, replay: Replay, delta: float,
+                joint: bool = True, alpha_hints: tuple[float | None, float | None] = (None, None)) -> tuple[BoundResult, BoundResult]:
     """(cost bound, collision bound) of nu on the replay, each minimised over its own alpha.
 
     joint=True (the default, what progress publishes): both claims hold together with probability

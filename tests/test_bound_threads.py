@@ -14,9 +14,9 @@ from props.algorithms import make_algorithm
 from props.bound import (
     BoundData,
     _psi_log,
-    certify,
     clear_window_cache,
     exp_l,
+    inrun_bound,
     pac_bound,
     set_threads,
     window_data,
@@ -100,8 +100,8 @@ def test_a_props_update_and_its_certificate_are_bit_identical_with_one_and_two_t
         set_threads(threads)
         clear_window_cache()
         new, info = alg.tell(state, replay)
-        cost, collision = certify(alg.policy(new), replay, alg.config.delta)
-        hinted = certify(alg.policy(new), replay, alg.config.delta, alpha_hints=(cost.alpha * 1.3, collision.alpha * 0.8))
+        cost, collision = inrun_bound(alg.policy(new), replay, alg.config.delta)
+        hinted = inrun_bound(alg.policy(new), replay, alg.config.delta, alpha_hints=(cost.alpha * 1.3, collision.alpha * 0.8))
         runs.append(_bits([new.mu, new.sigma, new.alpha, new.bound, info["props/bound_start"], cost.value, cost.alpha,
                            collision.value, collision.alpha, [r.value for r in hinted]]))
         evaluations = info["optimizer/evaluations"]
@@ -119,7 +119,7 @@ def test_a_short_run_gives_the_same_bits_for_one_to_four_threads():
         bits = []
         for state, replay in steps[1:]:
             new, _ = alg.tell(state, replay)
-            bits += _bits([new.mu, new.sigma, new.alpha, new.bound] + [r.value for r in certify(alg.policy(new), replay, 0.05)])
+            bits += _bits([new.mu, new.sigma, new.alpha, new.bound] + [r.value for r in inrun_bound(alg.policy(new), replay, 0.05)])
         runs[threads] = bits
     assert runs[1] == runs[2] == runs[3] == runs[4] and len(runs[1]) == 3 * 12
 

@@ -19,7 +19,7 @@ import pytest
 gym = pytest.importorskip("gymnasium")
 
 from props.algorithms import make_algorithm
-from props.bound import certify
+from props.bound import inrun_bound
 from props.replay import Batch, Replay
 from props.sampling import context_seeds, draw_gains
 from rollout_worker.tasks import TaskSpecError, make_task
@@ -309,7 +309,7 @@ def test_props_reaches_the_default_bound_threshold_in_21_iterations_at_M_300():
         xi = draw_gains(plan, 0, it, range(300))
         res = task.simulate(xi, context_seeds(0, it, range(300)))
         replay = replay.push(Batch(plan, xi, res.costs, res.collided, task.cost_bound))
-        bounds.append(certify(alg.policy(state), replay.window(20), alg.config.delta)[0].value)
+        bounds.append(inrun_bound(alg.policy(state), replay.window(20), alg.config.delta)[0].value)
         rates.append(res.collided.mean())
         state, _ = alg.tell(state, replay)
     assert rates[0] > 0.7 and rates[-1] < 0.05

@@ -197,14 +197,14 @@ def test_tell_refuses_a_batch_not_drawn_from_plan_or_of_the_wrong_size(name):
 
 
 @pytest.mark.parametrize("name", ALGORITHM_NAMES)
-def test_every_algorithm_certifies_its_current_policy(name):
+def test_every_algorithm_bounds_its_current_policy(name):
     alg = make_algorithm(name, {"M": 40, "L": 5, "delta": 0.1})
     _, states, _ = run(name, {"M": 40, "L": 5, "delta": 0.1}, iterations=4, b=50.0)
     state = states[-2]
     plan = alg.plan(state)
     xi = draw_gains(plan, 3, 0, range(40))
     replay = Replay(5).push(Batch(plan, xi, np.clip(sphere(xi), 0, 50), sphere(xi) > 4, 50.0))
-    cost, collision = alg.certify(state, replay)
+    cost, collision = alg.inrun_bound(state, replay.window(alg.config.L), alg.config.delta)
     # the policy that drew the batch is inside its own domain: both bounds are numbers
     assert cost.defined and collision.defined and cost.delta == collision.delta == 0.05
     assert 0 < collision.value and cost.value > np.mean(replay.newest.costs) * 0.5
@@ -220,7 +220,7 @@ def test_a_baseline_whose_sigma_grows_past_sqrt2_reports_the_bound_undefined():
     replay = Replay(20).push(Batch(plan, xi, costs, costs > 5, 10.0))
     new, _ = alg.tell(state, replay)
     assert np.any(new.sigma >= math.sqrt(2.0) * state.sigma)
-    cost, collision = alg.certify(new, replay)
+    cost, collision = alg.inrun_bound(new, replay.window(alg.config.L), alg.config.delta)
     assert cost.value is None and collision.value is None and "D2" in cost.reason
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from scipy.stats import binomtest
 
-from props.bound import BoundData, BoundResult, bound_grad, certify, collision_bound, cost_bound, pac_bound
+from props.bound import BoundData, BoundResult, bound_grad, collision_bound, cost_bound, inrun_bound, pac_bound
 from props.bound_torch import bound_torch
 from props.policy import DomainError, GaussianPolicy
 from props.replay import Batch, Replay
@@ -150,14 +150,14 @@ def test_bound_is_undefined_outside_the_domain_and_on_an_empty_replay():
         cost_bound(GaussianPolicy(np.zeros(3), np.ones(3)), replay, 0.05)
 
 
-def test_certify_splits_delta_for_a_joint_claim():
+def test_inrun_bound_splits_delta_for_a_joint_claim():
     replay = _golden_replay()
     nu = GaussianPolicy(np.array([0.1, 0.0]), np.array([0.9, 1.0]))
-    cost, collision = certify(nu, replay, 0.05)
+    cost, collision = inrun_bound(nu, replay, 0.05)
     assert cost.delta == collision.delta == 0.025
     assert cost.value == pytest.approx(cost_bound(nu, replay, 0.025).value, rel=1e-12)
     assert collision.value == pytest.approx(collision_bound(nu, replay, 0.025).value, rel=1e-12)
-    cost_1, _ = certify(nu, replay, 0.05, joint=False)
+    cost_1, _ = inrun_bound(nu, replay, 0.05, joint=False)
     assert cost_1.delta == 0.05 and cost_1.value < cost.value  # a smaller delta costs margin
     assert cost.to_dict()["kind"] == "cost"
 

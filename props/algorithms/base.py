@@ -4,7 +4,7 @@
     state = alg.init(mu0, sigma0)                 # immutable
     plan = alg.plan(state)                        # the distribution of the next batch (workers draw it)
     state, info = alg.tell(state, replay)         # replay.newest was drawn from plan(state)
-    cost, collision = alg.certify(state, replay)  # PAC bounds of alg.policy(state), BoundResult each
+    cost, collision = alg.inrun_bound(state, replay.window(L), delta)  # PAC bounds of alg.policy(state)
 
 The algorithms never draw samples: workers do, from the plan, with props.sampling.draw_gains, so a
 run is the same whatever the number of workers. States are frozen dataclasses of read-only arrays
@@ -33,7 +33,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ..bound import BoundResult, certify
+from ..bound import BoundResult, inrun_bound
 from ..replay import Batch, Replay
 from ..sampling import SamplingPlan
 from ..typed import TypedError, check_value, field_hints
@@ -172,11 +172,15 @@ class Algorithm(ABC):
     def policy(self, state) -> SamplingPlan:
         """The current policy nu (non-antithetic): the one whose bound is reported."""
 
-    def certify(self, state, replay: Replay) -> tuple[BoundResult, BoundResult]:
-        """(cost bound, collision bound) of policy(state) on the newest config.L batches of the
-        replay, holding jointly with probability >= 1 - config.delta (delta/2 each); undefined
-        (BoundResult.value None) where the policy leaves the domain."""
-        return certify(self.policy(state), replay.window(self.config.L), self.config.delta, joint=True)
+    def inrun_bound(self, state, replay: Replay, delta: float,
+                    alpha_hints: tuple[float | None, float | None] = (None, None)) -> tuple[BoundResult, BoundResult]:
+        """(cost bound, collision bound) of policy(state) on `replay` (the run passes its window of
+        L batches), the paper's in-run bound (eq. 5), holding jointly with probability >= 1 - delta
+        (delta/2 each); undefined (BoundResult.value None) where the policy leaves the domain. The
+        alpha searches start from alpha_hints (the last iteration's (cost, collision) alphas).
+        delta and the window are the run's (RunConfig), not config.delta and config.L, which are
+        only defaults. Not the held-out certificate (props.certificate)."""
+        return inrun_bound(self.policy(state), replay, delta, alpha_hints=alpha_hints)
 
     # -- the state as plain data (checkpoints) ------------------------------------------------------
 
