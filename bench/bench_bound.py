@@ -10,7 +10,7 @@ For each M (L = 20 batches of a car-like window, n = 4 gains, b = 20) it prints,
 - update: one PROPS update (cold window data, as each new batch makes it), the time of it spent in
   the compiled passes ("kernels": before, only the J+-and-gradient kernel was compiled), and per
   L-BFGS-B evaluation its wall time (the figure the issue measured) and what is outside the kernels;
-- certify: the cost and collision bounds of the new policy, alpha searched without a hint (grid,
+- inrun_bound: the cost and collision bounds of the new policy, alpha searched without a hint (grid,
   then Brent), and hinted: from alphas 10% off the optimum, as the coordinator passes the last
   iteration's ("after": Newton's steps from the hint, 3-5 passes; "before": Brent on a bracket
   around it, 10-15 evaluations).
@@ -158,7 +158,7 @@ def run_m(M: int, L: int, thread_counts: list[int], repeats: int) -> None:
     print(f"\nM = {M}, L = {L}: U = {U} kept samples (cost > 0) of {M * L}, {bound_kernel.n_blocks(U)} block(s) of "
           f"{bound_kernel.BLOCK}; window built in {t_build:.1f} s")
     impls = [("before", 1)] + [("after", t) for t in thread_counts]
-    columns = ("eval", "kernel", "update", "update_k", "certify", "certify_k", "hinted")
+    columns = ("eval", "kernel", "update", "update_k", "inrun", "inrun_k", "hinted")
     times = {k: {c: [] for c in columns} for k in impls}
     inner = max(1, 200_000 // max(U, 1))  # calls per burst for the J+ eval and kernel figures
     with implementation("after", thread_counts[0]):
@@ -182,32 +182,32 @@ def run_m(M: int, L: int, thread_counts: list[int], repeats: int) -> None:
                 bound.clear_window_cache()
                 policy = alg.policy(new)
                 IN_KERNELS[0] = 0.0
-                t_certify, (cost, collision) = timed(lambda: bound.inrun_bound(policy, replay, delta))
-                k_certify = IN_KERNELS[0]
+                t_inrun, (cost, collision) = timed(lambda: bound.inrun_bound(policy, replay, delta))
+                k_inrun = IN_KERNELS[0]
                 bound.clear_window_cache()
                 t_hinted, hinted = timed(lambda: bound.inrun_bound(policy, replay, delta, alpha_hints=hints))
             if rep:
-                for k, v in zip(columns, (t_eval, t_kernel, t_update, k_update, t_certify, k_certify, t_hinted)):
+                for k, v in zip(columns, (t_eval, t_kernel, t_update, k_update, t_inrun, k_inrun, t_hinted)):
                     times[key][k].append(v)
             outputs[key] = (grad, new, info, cost, collision, hinted)
     ms = lambda key, k: 1e3 * statistics.median(times[key][k])  # noqa: E731
     print(f"  {'':16} {'J+ eval':>8} {'kernel':>8} | {'update':>8} {'kernels':>8} {'evals':>5} {'upd/eval':>8} "
-          f"{'outside':>8} | {'certify':>8} {'kernels':>8} {'hinted':>8}")
+          f"{'outside':>8} | {'inrun':>8} {'kernels':>8} {'hinted':>8}")
     for key in impls:
         name, threads = key
         evals = outputs[key][2]["optimizer/evaluations"]
         label = f"{name}" + (f", {threads} thr" if name == "after" else " (1 thr)")
         print(f"  {label:16} {ms(key, 'eval'):8.3f} {ms(key, 'kernel'):8.3f} | {ms(key, 'update'):8.2f} "
               f"{ms(key, 'update_k'):8.2f} {evals:5d} {ms(key, 'update') / evals:8.3f} "
-              f"{(ms(key, 'update') - ms(key, 'update_k')) / evals:8.3f} | {ms(key, 'certify'):8.2f} "
-              f"{ms(key, 'certify_k'):8.2f} {ms(key, 'hinted'):8.2f}")
+              f"{(ms(key, 'update') - ms(key, 'update_k')) / evals:8.3f} | {ms(key, 'inrun'):8.2f} "
+              f"{ms(key, 'inrun_k'):8.2f} {ms(key, 'hinted'):8.2f}")
     print(f"  (ms, median of {repeats}; J+ eval and kernel: mean of bursts of {inner}; kernels: time inside the compiled "
           f"passes; outside: (update - kernels) / evals)")
     base = impls[0]
     for key in impls[1:]:
-        r = {k: ms(base, k) / ms(key, k) for k in ("eval", "kernel", "update", "certify", "hinted")}
+        r = {k: ms(base, k) / ms(key, k) for k in ("eval", "kernel", "update", "inrun", "hinted")}
         print(f"  speed-up {key[0]}, {key[1]} thr: J+ eval x{r['eval']:.2f}, kernel x{r['kernel']:.2f}, "
-              f"update x{r['update']:.2f}, certify x{r['certify']:.2f}, hinted x{r['hinted']:.2f}")
+              f"update x{r['update']:.2f}, inrun_bound x{r['inrun']:.2f}, hinted x{r['hinted']:.2f}")
     # Determinism: "after" must give the same bits whatever the thread count.
     def numbers(o):
         grad, new, _, cost, collision, hinted = o
@@ -218,7 +218,7 @@ def run_m(M: int, L: int, thread_counts: list[int], repeats: int) -> None:
 
     afters = [numbers(outputs[k]) for k in impls[1:]]
     same = all(np.array_equal(afters[0][g], a[g]) for a in afters[1:] for g in (0, 1))
-    print(f"  after, threads {thread_counts}: J+, gradient, update (mu, sigma, alpha, bound) and certificates "
+    print(f"  after, threads {thread_counts}: J+, gradient, update (mu, sigma, alpha, bound) and in-run bounds "
           f"{'bit-identical' if same else 'DIFFER'}")
     before = numbers(outputs[base])
     rel = [np.max(np.abs(afters[0][g] - before[g]) / np.maximum(np.abs(before[g]), 1e-300)) for g in (0, 1)]
@@ -226,7 +226,7 @@ def run_m(M: int, L: int, thread_counts: list[int], repeats: int) -> None:
     print(f"  after vs before, max relative difference: {rel[0]:.1e} in J+, gradient, mu, sigma and bounds "
           f"(J+ and gradient {'bit-identical' if grad_same else 'differ'}), {rel[1]:.1e} in the alphas (the 1-D search "
           f"stops within 1e-7 in log alpha); bound {outputs[base][1].bound:.6f} -> {outputs[impls[1]][1].bound:.6f}, "
-          f"certified cost {outputs[base][3].value:.6f} -> {outputs[impls[1]][3].value:.6f}")
+          f"in-run cost bound {outputs[base][3].value:.6f} -> {outputs[impls[1]][3].value:.6f}")
 
 
 def main() -> None:

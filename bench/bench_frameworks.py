@@ -10,11 +10,12 @@ N iterations, no held-out certification), executed three ways, side by side in o
 (project) coordinator.api.run: the embedded Zenoh router, W local worker processes, leases,
     audits (2% of each worker's samples re-simulated in the coordinator), a checkpoint every
     iteration, progress records. Its pipelining: the next policy is published before the current
-    one is certified, so workers simulate while the coordinator computes the certificate.
+    one is bounded, so workers simulate while the coordinator computes the in-run bound.
 (pool) a multiprocessing "spawn" Pool of W processes, each building the task once (initializer):
     per iteration, the M sample indices in W contiguous chunks, one pool task each (gains by
     props.sampling.draw_gains, contexts by context_seeds, task.simulate); the main process
-    assembles the Batch, pushes it into the Replay, tells the algorithm and certifies, in sequence.
+    assembles the Batch, pushes it into the Replay, tells the algorithm and computes the in-run
+    bound, in sequence.
 (ray) the same loop on W Ray actors (each builds the task once), ray.get of the W chunk results
     per iteration; ray.init and ray.shutdown are inside each run's end-to-end time. Ray is not a
     project dependency: without it this runner is skipped with a note. To run it:
@@ -23,7 +24,7 @@ N iterations, no held-out certification), executed three ways, side by side in o
 
 Per iteration, in steady state: the median over iterations >= 3 of the time between consecutive
 iteration reports (for the project, consecutive progress records' elapsed_s; for pool and ray the
-same point of the loop: after the certificate). End to end: the wall clock around the whole run,
+same point of the loop: after the in-run bound). End to end: the wall clock around the whole run,
 start of the processes included. Memory: PSS of the process and all its descendants (workers,
 router, Ray's daemons) at the last iteration.
 

@@ -81,7 +81,7 @@ def main() -> None:
         t_update, (new, info) = median_time(update, args.repeats)
         cpu_update = CPU_TIMES[id(update)]
         policy = alg.policy(new)
-        t_certify, (cost, collision) = median_time(lambda: inrun_bound(policy, replay, alg.config.delta), args.repeats)
+        t_inrun, (cost, collision) = median_time(lambda: inrun_bound(policy, replay, alg.config.delta), args.repeats)
         t_fixed, _ = median_time(lambda: pac_bound(policy, replay, alg.config.delta, alpha=new.alpha), args.repeats)
         data = BoundData(replay, "cost")
         c = np.log(1 / alg.config.delta)
@@ -92,8 +92,8 @@ def main() -> None:
               f"bound {info['props/bound_start']:.4f} -> {info['bound']:.4f} (alpha {info['alpha']:.3g}; "
               f"window mean cost {mean_cost:.4f}, b = 50)")
         print(f"          bound evaluation: J+ at fixed alpha {t_fixed * 1e3:6.2f} ms | J+ and gradient "
-              f"(prepared data) {t_eval * 1e3:6.3f} ms | certify (cost and collision, alpha searched) "
-              f"{t_certify * 1e3:6.2f} ms -> cost {cost.value:.4f}, collision {collision.value:.4f} at delta/2 each")
+              f"(prepared data) {t_eval * 1e3:6.3f} ms | inrun_bound (cost and collision, alpha searched) "
+              f"{t_inrun * 1e3:6.2f} ms -> cost {cost.value:.4f}, collision {collision.value:.4f} at delta/2 each")
 
 
 if __name__ == "__main__":

@@ -297,7 +297,7 @@ def test_importing_the_adapter_does_not_import_gymnasium():
 
 @pytest.mark.slow
 def test_props_reaches_the_default_bound_threshold_in_21_iterations_at_M_300():
-    """The coordinator's loop without the bus (plan, draw, simulate, push, certify the policy that drew
+    """The coordinator's loop without the bus (plan, draw, simulate, push, bound the policy that drew
     the batch, tell): measured over 8 seeds the bound first falls below 1.0 at the 21st batch, once
     the initial batch (86% failures) leaves the L = 20 window (docs/tasks.md)."""
     task = CartPoleTask()

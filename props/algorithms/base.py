@@ -6,6 +6,9 @@
     state, info = alg.tell(state, replay)         # replay.newest was drawn from plan(state)
     cost, collision = alg.inrun_bound(state, replay.window(L), delta)  # PAC bounds of alg.policy(state)
 
+The diagonal-Gaussian methods (RWR, REPS, PGPE, LSFD, PROPS) subclass DiagonalAlgorithm, which
+holds their shared init, plan and policy; each writes only its update rule (`tell`).
+
 The algorithms never draw samples: workers do, from the plan, with props.sampling.draw_gains, so a
 run is the same whatever the number of workers. States are frozen dataclasses of read-only arrays
 and plain numbers; `tell` returns a new state. A checkpoint stores a state as plain data, never as a
@@ -276,6 +279,25 @@ class DiagState:
     iteration: int
     mu: np.ndarray
     sigma: np.ndarray
+
+
+class DiagonalAlgorithm(Algorithm):
+    """An algorithm whose state is a DiagState (RWR, REPS, PGPE, LSFD, PROPS): its policy is
+    nu = N(mu, diag sigma^2), and the next batch is drawn from nu itself, in antithetic pairs where
+    `antithetic` (PGPE). Subclasses write their update rule (`tell`); a state with more fields than
+    (iteration, mu, sigma) at iteration 0 needs its own `init`."""
+
+    antithetic: ClassVar[bool] = False
+
+    def init(self, mu0, sigma0) -> DiagState:
+        mu, sigma = self._initial(mu0, sigma0)
+        return self.state_class(0, mu, sigma)
+
+    def plan(self, state: DiagState) -> SamplingPlan:
+        return SamplingPlan(state.mu, state.sigma, antithetic=self.antithetic)
+
+    def policy(self, state: DiagState) -> SamplingPlan:
+        return SamplingPlan(state.mu, state.sigma)
 
 
 # ---- states as plain data ---------------------------------------------------------------------------

@@ -21,8 +21,7 @@ import numpy as np
 from scipy.linalg import lstsq
 
 from ..replay import Replay
-from ..sampling import SamplingPlan
-from .base import Algorithm, AlgorithmConfig, DiagState, _require, doc, frozen_array, info_dict
+from .base import AlgorithmConfig, DiagonalAlgorithm, DiagState, _require, doc, frozen_array, info_dict
 
 
 @dataclass(frozen=True)
@@ -58,7 +57,7 @@ class LSFDState(DiagState):
     sigma0: np.ndarray | None = None
 
 
-class LSFD(Algorithm):
+class LSFD(DiagonalAlgorithm):
     name = "lsfd"
     config_class = LSFDConfig
     state_class = LSFDState
@@ -75,12 +74,6 @@ class LSFD(Algorithm):
         if s0 is None or s0.shape != state.mu.shape or np.any(s0 <= 0):
             raise ValueError(f"lsfd state: sigma0 must be > 0 with shape {state.mu.shape} like mu, got "
                              f"{None if s0 is None else s0.shape}")
-
-    def plan(self, state: LSFDState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
-
-    def policy(self, state: LSFDState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
 
     def tell(self, state: LSFDState, replay: Replay) -> tuple[LSFDState, dict]:
         batch = self._newest(state, replay)

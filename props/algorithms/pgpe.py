@@ -27,8 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..replay import Replay
-from ..sampling import SamplingPlan
-from .base import Algorithm, AlgorithmConfig, DiagState, _require, doc, frozen_array, info_dict
+from .base import AlgorithmConfig, DiagonalAlgorithm, DiagState, _require, doc, frozen_array, info_dict
 
 
 @dataclass(frozen=True)
@@ -62,20 +61,11 @@ def symmetric_pairs(xi: np.ndarray, costs: np.ndarray, mu: np.ndarray):
     return e, -costs[0::2], -costs[1::2]
 
 
-class PGPE(Algorithm):
+class PGPE(DiagonalAlgorithm):
     name = "pgpe"
     config_class = PGPEConfig
     state_class = PGPEState
-
-    def init(self, mu0, sigma0) -> PGPEState:
-        mu, sigma = self._initial(mu0, sigma0)
-        return PGPEState(0, mu, sigma)
-
-    def plan(self, state: PGPEState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma, antithetic=True)
-
-    def policy(self, state: PGPEState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
+    antithetic = True  # symmetric sampling: samples 2k, 2k + 1 are mu + e_k, mu - e_k
 
     def tell(self, state: PGPEState, replay: Replay) -> tuple[PGPEState, dict]:
         batch = self._newest(state, replay)

@@ -35,7 +35,7 @@ from scipy.optimize import minimize
 from ..bound import best_log_alpha, seed_alpha, window_data
 from ..replay import Replay
 from ..sampling import SamplingPlan
-from .base import Algorithm, AlgorithmConfig, DiagState, _require, doc, frozen_array, info_dict
+from .base import AlgorithmConfig, DiagonalAlgorithm, DiagState, _require, doc, frozen_array, info_dict
 
 
 @dataclass(frozen=True)
@@ -131,7 +131,7 @@ def minimize_bound(replay: Replay, mu_c, sigma_c, config: PROPSConfig, alpha0: f
     return PROPSStep(mu, sigma, math.exp(la), float(value), int(res.nit), int(res.nfev), bool(res.success), float(f0 * scale))
 
 
-class PROPS(Algorithm):
+class PROPS(DiagonalAlgorithm):
     """PROPS behind ask/tell. tell's info: "bound" (J+ certified for the new policy on this window
     at config.delta: the paper's predicted bound, to compare with the next batch's mean cost),
     "alpha", "props/bound_start" (J+ of the old policy at the previous alpha on this window),
@@ -140,16 +140,6 @@ class PROPS(Algorithm):
     name = "props"
     config_class = PROPSConfig
     state_class = PROPSState
-
-    def init(self, mu0, sigma0) -> PROPSState:
-        mu, sigma = self._initial(mu0, sigma0)
-        return PROPSState(0, mu, sigma)
-
-    def plan(self, state: PROPSState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
-
-    def policy(self, state: PROPSState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
 
     def tell(self, state: PROPSState, replay: Replay, lagged: bool = False) -> tuple[PROPSState, dict]:
         """lagged: the replay ends one batch before the one plan(state) draws (pipeline_depth 1). The

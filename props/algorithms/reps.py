@@ -22,8 +22,7 @@ from scipy.optimize import brentq
 from scipy.special import logsumexp
 
 from ..replay import Replay
-from ..sampling import SamplingPlan
-from .base import Algorithm, AlgorithmConfig, DiagState, _require, doc, frozen_array, info_dict, weighted_mle
+from .base import AlgorithmConfig, DiagonalAlgorithm, DiagState, _require, doc, frozen_array, info_dict, weighted_mle
 
 
 @dataclass(frozen=True)
@@ -78,20 +77,10 @@ class REPSState(DiagState):
     """iteration, mu (n,), sigma (n,)."""
 
 
-class REPS(Algorithm):
+class REPS(DiagonalAlgorithm):
     name = "reps"
     config_class = REPSConfig
     state_class = REPSState
-
-    def init(self, mu0, sigma0) -> REPSState:
-        mu, sigma = self._initial(mu0, sigma0)
-        return REPSState(0, mu, sigma)
-
-    def plan(self, state: REPSState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
-
-    def policy(self, state: REPSState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
 
     def tell(self, state: REPSState, replay: Replay) -> tuple[REPSState, dict]:
         batch = self._newest(state, replay)

@@ -16,8 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..replay import Replay
-from ..sampling import SamplingPlan
-from .base import Algorithm, AlgorithmConfig, DiagState, _require, doc, frozen_array, info_dict, weighted_mle
+from .base import AlgorithmConfig, DiagonalAlgorithm, DiagState, _require, doc, frozen_array, info_dict, weighted_mle
 
 
 @dataclass(frozen=True)
@@ -38,20 +37,10 @@ class RWRState(DiagState):
     """iteration, mu (n,), sigma (n,)."""
 
 
-class RWR(Algorithm):
+class RWR(DiagonalAlgorithm):
     name = "rwr"
     config_class = RWRConfig
     state_class = RWRState
-
-    def init(self, mu0, sigma0) -> RWRState:
-        mu, sigma = self._initial(mu0, sigma0)
-        return RWRState(0, mu, sigma)
-
-    def plan(self, state: RWRState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
-
-    def policy(self, state: RWRState) -> SamplingPlan:
-        return SamplingPlan(state.mu, state.sigma)
 
     def tell(self, state: RWRState, replay: Replay) -> tuple[RWRState, dict]:
         batch = self._newest(state, replay)
