@@ -228,3 +228,16 @@ def ask_all(session: zenoh.Session, key: str, timeout: float) -> list[bytes]:
     the status of every run on the bus (keys.ALL_STATUS)."""
     replies = session.get(key, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
     return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+
+# ---- for observers (the dashboard): whether the bus is there, and an end to what was declared ------
+def has_router(session: zenoh.Session) -> bool:
+    """Whether a client session reaches a router now. A client reconnects by itself to a router
+    that went away (a coordinator's own, when the run ended) and comes back."""
+    return bool(session.info.routers_zid())
+
+
+def undeclare(handles) -> None:
+    """End what was declared (the subscribers `subscribe` returned, and the like) in `handles`, in order."""
+    for handle in handles:
+        handle.undeclare()

@@ -1,14 +1,17 @@
 """`props-coord dashboard`: its data model, and the page in a real browser on real runs.
 
-The browser test starts `props-coord dashboard` with --runs (a run that finished before it) and
---connect (the router of a run that starts after it), opens the page in Debian's headless Chromium
-driven over the DevTools protocol (a pipe: no websocket client, no browser download), and reads
-what the page plotted (window.PROPS_DASHBOARD, the charts' data-points) while iterations arrive;
-then every number of both runs is held to their progress.jsonl. The secure test follows a run
-through router-secure.json5 with the observer's profile.
+The browser tests share one `props-coord dashboard` (the Scene) with --runs (a run that finished
+before it, and one SIGKILLed mid-run) and --connect (the router of a run that starts after it), open
+its pages in Debian's headless Chromium driven over the DevTools protocol (a pipe: no websocket
+client, no browser download), and read what each page drew (window.PROPS_DASHBOARD; each chart's
+data-points, data-legend and data-xticks; the legend uPlot shows): the index, a run's page at
+/runs/<run> while iterations arrive, the overlay at /compare?runs=A,B, the killed run's page; then
+every number of the two finished runs is held to their progress.jsonl. The secure test follows a
+run through router-secure.json5 with the observer's profile.
 
-The screenshot is written to the test's temporary directory; with PROPS_UPDATE_SCREENSHOT=1 also
-to docs/dashboard.png (the README's picture).
+Screenshots are written to the tests' temporary directory (dashboard.png: a live run's page,
+dashboard-index.png, dashboard-compare.png, dashboard-killed.png); with PROPS_UPDATE_SCREENSHOT=1
+the first three also to docs/ (the README's pictures).
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 import uuid
 from pathlib import Path
@@ -34,7 +38,6 @@ from helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-SCREENSHOT = ROOT / "docs" / "dashboard.png"
 
 
 def _have_extra() -> bool:
@@ -142,6 +145,110 @@ def test_run_directory_lines_are_read_as_they_are_appended(tmp_path):
     (run / "final_policy.json").write_text(json.dumps({"stopped_by": {"bound_threshold": False, "max_iterations": True}}))
     feed.scan()
     assert board.overview()["runs"][0]["state_text"] == "finished (max_iterations)"
+
+
+def test_a_run_whose_coordinator_is_gone_has_no_eta_and_no_live_workers(tmp_path):
+    from coordinator.dashboard.feed import DirFeed
+    from coordinator.dashboard.model import SILENT_S, Board
+    from protocol import records
+
+    # On disk, killed after iteration 6 of 20: no final_policy.json, and not on the bus.
+    run = tmp_path / "runs" / "r1"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"config": {"run_id": "r1", "max_iterations": 20, "bound_threshold": 2.0}}))
+    (run / "progress.jsonl").write_text("".join(json.dumps(progress(i, 30.0 - i)) + "\n" for i in range(7)))
+    board = Board()
+    board.set_bus("connected", "connected to tcp/127.0.0.1:7447")
+    DirFeed(board, tmp_path / "runs").scan()
+    gone = board.detail("r1")["summary"]
+    assert (gone["state"], gone["eta"], gone["workers_now"], gone["collected"]) == ("stopped", None, None, None)
+    assert gone["state_text"].startswith("coordinator gone after iteration 6: not on the bus and not finished")
+    assert f"props-coord start --resume {run}" in gone["state_text"]
+    board.set_bus("lost", "the router went away")  # the dashboard cannot tell "gone" from "on a bus it does not reach"
+    unseen = board.detail("r1")["summary"]
+    assert unseen["state_text"].startswith("coordinator not seen after iteration 6: not finished, and the dashboard reaches no bus")
+    assert unseen["eta"] is None
+    board.set_bus("connected", "connected to tcp/127.0.0.1:7447")
+    # On the bus: running while its status answers (with an ETA and its workers), gone once it is silent.
+    status = records.encode_record(records.STATUS, "r2", 3, {"state": "collect", "collected": 5, "workers": ["w1"],
+                                                             "config": {"run_id": "r2", "M": 20, "max_iterations": 20}})
+    for it in range(3):
+        board.add_record(json.dumps(progress(it, 30.0 - it) | {"run": "r2"}).encode(), "props/r2/progress")
+    board.add_status(status)
+    live = board.detail("r2")["summary"]
+    assert live["state"] == "running" and live["eta"]["iterations"] == 17 and live["workers_now"] == ["w1"]
+    board.add_status(status, now=time.monotonic() - SILENT_S - 5)  # its last answer, long ago
+    away = board.detail("r2")["summary"]
+    assert (away["state"], away["eta"], away["workers_now"], away["collected"]) == ("away", None, None, None)
+    assert away["state_text"].startswith("coordinator gone: no status reply for")
+    assert {r["run"]: r["state"] for r in board.overview()["runs"]} == {"r1": "stopped", "r2": "away"}
+
+
+def test_the_index_brief_has_the_best_in_run_bound_and_whether_a_certificate_came():
+    from coordinator.dashboard.model import Board
+
+    board = Board()
+    bounds = [(60.0, 1.2), (30.0, 0.7), (None, None), (25.0, 0.9), (25.0, 0.4), (40.0, 0.8)]
+    for it, (cost, collision) in enumerate(bounds):
+        board.add_record(json.dumps(progress(it, cost, collision)).encode(), "props/r1/progress")
+    brief = board.overview()["runs"][0]
+    assert {k: brief[k] for k in ("run", "task", "algorithm", "M", "b", "iterations", "certified")} == {
+        "run": "r1", "task": "quadratic", "algorithm": "props", "M": 20, "b": 50.0, "iterations": 6, "certified": False}
+    # The lowest defined bound, at its first iteration; undefined ones are skipped, never taken for 0.
+    assert brief["best"] == {"bound_cost": {"value": 25.0, "it": 3}, "bound_collision": {"value": 0.4, "it": 4}}
+    assert brief["latest"]["it"] == 5 and brief["last_time"] == 1005.0
+    again = progress(3, 20.0)
+    again["time"] += 50  # a resume recomputed iteration 3
+    board.add_record(json.dumps(again).encode(), "props/r1/progress")
+    board.add_record(json.dumps({"schema": "props.event/1", "run": "r1", "iteration": 5, "time": 1100.0, "event": "certified",
+                                 "detail": {"certificate": {"delta": 0.05, "targets": []}}}).encode(), "props/r1/events")
+    brief = board.overview()["runs"][0]
+    assert brief["best"]["bound_cost"] == {"value": 20.0, "it": 3} and brief["certified"] is True
+    undefined = Board()
+    undefined.add_record(json.dumps(progress(0, None, None)).encode(), "props/r1/progress")
+    assert undefined.overview()["runs"][0]["best"] == {"bound_cost": None, "bound_collision": None}
+
+
+def test_run_pages_have_stable_urls_and_the_api_answers_for_a_run_from_disk(tmp_path):
+    """The server in this process (no browser): /, /runs/<run> (also for a run not seen yet) and
+    /compare serve the page; an id that cannot be a run's is 404; the run from disk is in the API."""
+    require_extra()
+    from coordinator.dashboard.server import serve
+
+    run = tmp_path / "runs" / "r1"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"config": {"run_id": "r1", "max_iterations": 5}}))
+    (run / "progress.jsonl").write_text("".join(json.dumps(progress(i, 30.0)) + "\n" for i in range(3)))
+    ready, stop = [], threading.Event()
+    thread = threading.Thread(target=serve, args=("127.0.0.1:0", [f"tcp/127.0.0.1:{free_port()}"], None, tmp_path / "runs"),
+                              kwargs={"on_ready": ready.append, "stop": stop}, daemon=True)
+    thread.start()
+    try:
+        url = wait_for("the server", lambda: ready and ready[0], 20)
+
+        def get(path: str) -> tuple[int, str, str]:
+            try:
+                with urllib.request.urlopen(url + path, timeout=5) as r:
+                    return r.status, r.headers["content-type"], r.read().decode()
+            except urllib.error.HTTPError as e:
+                return e.code, e.headers["content-type"], e.read().decode()
+
+        page = get("")
+        assert page[0] == 200 and page[1].startswith("text/html") and "/static/dashboard.js" in page[2]
+        for path in ("runs/r1", "runs/r1/", "runs/not-seen-yet", "compare?runs=r1,r2", "runs"):
+            assert get(path) == page, path
+        for path in ("runs/bad%20id", "runs/a.b", "runs/" + "x" * 65):
+            code, kind, body = get(path)
+            assert code == 404 and "run id" in json.loads(body)["error"], path
+        assert get("api/runs/nope")[0] == 404
+        detail = json.loads(get("api/runs/r1")[2])
+        assert [r["it"] for r in detail["rows"]] == [0, 1, 2] and detail["summary"]["state"] == "stopped"
+        assert detail["bus"]["state"] in ("waiting", "off")  # nobody listens on that port
+        assert detail["summary"]["eta"] is None
+    finally:
+        stop.set()
+        thread.join(15)
+    assert not thread.is_alive()
 
 
 def test_listen_accepts_host_port_and_http_urls():
@@ -252,9 +359,10 @@ class Browser:
             raise RuntimeError(f"{expression[:60]}...: {r['exceptionDetails'].get('exception', {}).get('description', r['exceptionDetails'])}")
         return r["result"].get("value")
 
-    def screenshot(self, session: str, path: Path) -> Path:
-        """The whole page, however long."""
-        height = max(self.height, int(self.evaluate(session, "document.documentElement.scrollHeight")))
+    def screenshot(self, session: str, path: Path, min_height: int | None = None) -> Path:
+        """The whole page, however long (and at least min_height, the window's height unless given)."""
+        self._metrics(session, min_height or self.height)
+        height = max(min_height or self.height, int(self.evaluate(session, "document.documentElement.scrollHeight")))
         self._metrics(session, height)
         time.sleep(0.3)  # the page's charts take the new size (a resize event)
         clip = {"x": 0, "y": 0, "width": self.width, "height": height, "scale": 1}
@@ -367,15 +475,53 @@ def jsonl(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def assert_page_equals_progress(browser: Browser, page: str, run_id: str, records: list[dict]) -> None:
-    """What the page received, plotted and shows for a run is what its progress.jsonl says."""
-    got = browser.evaluate(page, f"""(() => {{
-        const r = PROPS_DASHBOARD.runs[{json.dumps(run_id)}];
-        const tile = f => {{ const v = r.card.querySelector(`.tile[data-field="${{f}}"] .v`); return [v.textContent, v.dataset.value]; }};
-        return {{rows: r.rows, plotted: r.plotted, points: [...r.card.querySelectorAll('.chart')].map(c => +c.dataset.points),
-                 tiles: Object.fromEntries(["iterations", "cost_mean", "bound_cost", "predicted", "collision_rate", "bound_collision",
-                                            "workers", "rollouts_per_s"].map(f => [f, tile(f)]))}};
+INTEGER = re.compile(r"-?\d+")
+
+
+def page_state(browser: Browser, page: str, run_id: str | None = None) -> dict:
+    """What a page drew: per chart its points, legend (the labels uPlot shows) and iteration ticks;
+    `plotted` (the arrays given to the charts); with run_id, that run's rows, summary and tiles."""
+    return browser.evaluate(page, f"""(() => {{
+        const D = PROPS_DASHBOARD, r = D.runs[{json.dumps(run_id)}];
+        const charts = Object.fromEntries([...document.querySelectorAll('.chart')].map(c => [c.dataset.chart, {{
+            points: +c.dataset.points, legend: JSON.parse(c.dataset.legend), xticks: JSON.parse(c.dataset.xticks || "[]"),
+            shown: [...c.querySelectorAll('.u-legend .u-series')].map(e => e.textContent.trim()).filter(t => t !== "iteration"),
+            why: c.querySelector('.why').textContent}}]));
+        const tiles = Object.fromEntries([...document.querySelectorAll('.tile')].map(t => [t.dataset.field,
+            [t.querySelector('.v').textContent, t.querySelector('.v').dataset.value]]));
+        return {{view: D.view, polls: D.polls, errors: D.errors, charts, plotted: D.plotted, tiles,
+                 rows: r ? r.rows : null, summary: r ? r.summary : null}};
     }})()""")
+
+
+def open_page(browser: Browser, url: str, view: str) -> str:
+    """A new tab on `url`, once its script has polled the server."""
+    page = browser.open(url)
+    wait_for(f"the {view} page at {url}", lambda: browser.evaluate(
+        page, f"!!window.PROPS_DASHBOARD && PROPS_DASHBOARD.view === {json.dumps(view)} && PROPS_DASHBOARD.polls > 0"), 20)
+    return page
+
+
+def assert_integer_ticks(charts: dict) -> None:
+    for name, chart in charts.items():
+        if chart["points"]:
+            assert chart["xticks"] and all(INTEGER.fullmatch(t) for t in chart["xticks"]), (name, chart["xticks"])
+
+
+def expected_cost_legend(records: list[dict], thresholds: dict) -> list[str]:
+    """The cost chart's series that have something to draw, in order: nothing for a bound never
+    defined, a vacuous marker only where a bound reached b, a threshold only where there is one."""
+    b = records[-1]["b"]
+    bounds = [r["bound"]["cost"] for r in records if r["bound"]["cost"] is not None]
+    predicted = [r["predicted_bound"] for r in records if r["predicted_bound"] is not None]
+    return [key for key, drawn in (("empirical", True), ("bound", bool(bounds)), ("predicted", bool(predicted)),
+                                   ("bound_vacuous", any(v >= b for v in bounds)), ("predicted_vacuous", any(v >= b for v in predicted)),
+                                   ("threshold", thresholds.get("bound_threshold") is not None)) if drawn]
+
+
+def assert_page_equals_progress(browser: Browser, page: str, run_id: str, records: list[dict]) -> None:
+    """What the run's page received, plotted and shows is what its progress.jsonl says."""
+    got = page_state(browser, page, run_id)
     b = records[-1]["b"]
     n = len(records)
     assert [r["it"] for r in got["rows"]] == [r["iteration"] for r in records] == list(range(n))
@@ -385,14 +531,21 @@ def assert_page_equals_progress(browser: Browser, page: str, run_id: str, record
         assert row["predicted"] == rec["predicted_bound"] and row["mu"] == rec["policy"]["mu"]
         assert row["sigma"] == [abs(v) for v in rec["policy"]["factor"]]  # diagonal policy
         assert (row["workers"], row["rollouts_per_s"]) == (rec["workers"], rec["rollouts_per_s"])
-    assert got["points"] == [n] * 5
+    charts = got["charts"]
+    assert {name: c["points"] for name, c in charts.items()} == dict.fromkeys(["cost", "collision", "throughput", "mu", "sigma"], n)
+    assert_integer_ticks(charts)
     cost, collision = got["plotted"]["cost"], got["plotted"]["collision"]
-    assert cost[0] == list(range(n)) and cost[1] == [r["cost"]["mean"] for r in records]
+    assert cost["x"] == list(range(n)) and cost["series"]["empirical"] == [r["cost"]["mean"] for r in records]
     # Bounds are drawn clipped at the trivial value, with a marker where vacuous; none is undefined here.
-    assert cost[2] == [min(r["bound"]["cost"], b) for r in records]
-    assert cost[4] == [b if r["bound"]["cost"] >= b else None for r in records]
-    assert collision[2] == [min(r["bound"]["collision"], 1.0) for r in records]
-    assert got["plotted"]["mu"][1:] == [[r["policy"]["mu"][i] for r in records] for i in range(len(records[0]["policy"]["mu"]))]
+    assert cost["series"]["bound"] == [min(r["bound"]["cost"], b) for r in records]
+    assert cost["series"]["bound_vacuous"] == [b if r["bound"]["cost"] >= b else None for r in records]
+    assert collision["series"]["bound"] == [min(r["bound"]["collision"], 1.0) for r in records]
+    names = records[0]["policy"]["gain_names"]
+    assert [got["plotted"]["mu"]["series"][g] for g in names] == [[r["policy"]["mu"][i] for r in records] for i in range(len(names))]
+    # The legend has an entry for each series drawn, and for nothing else.
+    assert cost["drawn"] == expected_cost_legend(records, got["summary"]["thresholds"])
+    for name, chart in charts.items():
+        assert chart["shown"] == chart["legend"] == got["plotted"][name]["legend"], name
     last, tiles = records[-1], got["tiles"]
     assert json.loads(tiles["iterations"][1]) == n
     assert json.loads(tiles["cost_mean"][1]) == last["cost"]["mean"]
@@ -405,67 +558,260 @@ def assert_page_equals_progress(browser: Browser, page: str, run_id: str, record
     assert json.loads(tiles["rollouts_per_s"][1]) == last["rollouts_per_s"]
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(180)
-def test_page_plots_a_live_run_as_it_goes_and_a_finished_run_as_its_progress_jsonl(procs, tmp_path):
+class Scene:
+    """The runs the browser tests look at, on one dashboard (`--connect` the live run's router,
+    `--runs` the directory of the other two): `done` finished before anything looked at it, `killed`
+    was SIGKILLed (coordinator and its local worker) after a few iterations, `live` starts after the
+    dashboard and runs once `start_worker()` gives it a worker; its directory is not under --runs, so
+    what the page has of it came over the bus."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp, self.procs, self.browser, self.worker = tmp, Procs(tmp), None, None
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+
+    def _start(self) -> None:
+        tmp = self.tmp
+        tag = uuid.uuid4().hex[:6]
+        self.done_id, self.killed_id, self.live_id = f"dash-done-{tag}", f"dash-killed-{tag}", f"dash-live-{tag}"
+        self.runs = tmp / "runs"
+        self.dirs = {self.done_id: self.runs / self.done_id, self.killed_id: self.runs / self.killed_id,
+                     self.live_id: tmp / "live" / self.live_id}
+        # Slow rollouts (a busy loop in the quadratic task): the page sees a run grow, and a kill lands mid-run.
+        slow = tmp / "slow.toml"
+        slow.write_text("[task_params]\nwork = 30000\n")
+        self.done = self.procs.start("done", coordinator_argv(self.done_id, self.dirs[self.done_id], "--listen", f"tcp/127.0.0.1:{free_port()}",
+                                                              iterations=6, workers=1))
+        killed = self.procs.start("killed", coordinator_argv(self.killed_id, self.dirs[self.killed_id], "--listen", f"tcp/127.0.0.1:{free_port()}",
+                                                             iterations=60, workers=1, config=slow, seed=5))
+        self.live_ep = f"tcp/127.0.0.1:{free_port()}"
+        self.url = start_dashboard(self.procs, "--connect", self.live_ep, "--runs", str(self.runs))
+        self.live = self.procs.start("live", coordinator_argv(self.live_id, self.dirs[self.live_id], "--listen", self.live_ep, iterations=16,
+                                                              workers=0, config=slow, seed=11))
+        self.browser = Browser(tmp / "chromium-profile", width=1400, height=1000)
+        progress_file = self.dirs[self.killed_id] / "progress.jsonl"
+        wait_for("3 iterations of the run to kill", lambda: progress_file.exists() and len(jsonl(progress_file)) >= 3, 90)
+        os.killpg(killed.pid, signal.SIGKILL)  # the coordinator and its local worker: no goodbye on the bus or on disk
+        killed.wait(10)
+
+    def start_worker(self) -> None:
+        """The live run's worker, once the dashboard has the run (its subscribers are in place): every record goes by it."""
+        if self.worker is None:
+            wait_for("the live run on the dashboard", lambda: run_state(self.url, self.live_id) == "running", 40)
+            self.worker = self.procs.start("worker", worker_argv(self.live_id, "--connect", self.live_ep))
+
+    def wait_finished(self) -> None:
+        self.start_worker()
+        assert self.done.wait(60) == 0, self.procs.text("done")
+        assert self.live.wait(120) == 0, self.procs.text("live")
+        for run_id in (self.done_id, self.live_id):
+            wait_for(f"{run_id} finished on the dashboard", lambda r=run_id: run_state(self.url, r) == "finished", 20)
+        wait_for("the live run's certificate", lambda: get_json(f"{self.url}api/runs/{self.live_id}")["summary"]["certificate"], 10)
+
+    def records(self, run_id: str) -> list[dict]:
+        return jsonl(self.dirs[run_id] / "progress.jsonl")
+
+    def screenshot(self, page: str, name: str, docs: bool = True, min_height: int | None = None) -> Path:
+        """Into the test's directory; with PROPS_UPDATE_SCREENSHOT=1 also into docs/ (the README's pictures)."""
+        shot = self.browser.screenshot(page, self.tmp / name, min_height)
+        if docs and os.environ.get("PROPS_UPDATE_SCREENSHOT") == "1":
+            shutil.copyfile(shot, ROOT / "docs" / name)
+        return shot
+
+    def close(self) -> None:
+        if self.browser is not None:
+            self.browser.close()
+        self.procs.close()
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
     require_extra()
     require_chromium()
-    tag = uuid.uuid4().hex[:6]
-    done_id, live_id = f"dash-done-{tag}", f"dash-live-{tag}"
-    runs, live_dir = tmp_path / "runs", tmp_path / "live" / live_id
-    # A: finishes before anything looks at it; only its directory will show it.
-    done = procs.start("done", coordinator_argv(done_id, runs / done_id, "--listen", f"tcp/127.0.0.1:{free_port()}", iterations=6, workers=1))
-    # B: slow rollouts (a busy loop in the quadratic task) so that the page sees it grow; its directory is not under --runs:
-    # what the page shows of it came over the bus.
-    live_ep = f"tcp/127.0.0.1:{free_port()}"
-    slow = tmp_path / "slow.toml"
-    slow.write_text("[task_params]\nwork = 30000\n")
-    url = start_dashboard(procs, "--connect", live_ep, "--runs", str(runs))
-    live = procs.start("live", coordinator_argv(live_id, live_dir, "--listen", live_ep, iterations=16, workers=0, config=slow,
-                                                    seed=11))
-    browser = Browser(tmp_path / "chromium-profile", width=1400, height=1000)
-    try:
-        page = browser.open(url)
-        # The worker starts once the dashboard has the run (its subscribers are in place): every record goes by it.
-        wait_for("the live run on the dashboard", lambda: run_state(url, live_id) == "running", 40)
-        procs.start("worker", worker_argv(live_id, "--connect", live_ep))
+    sc = Scene(tmp_path_factory.mktemp("dashboard"))
+    yield sc
+    sc.close()
 
-        def points(run_id: str) -> int:
-            return browser.evaluate(page, f"""(() => {{ const r = PROPS_DASHBOARD.runs[{json.dumps(run_id)}];
-                return r && r.card.open ? +r.card.querySelector('.chart[data-chart="cost"]').dataset.points : 0; }})()""")
 
-        first = wait_for("the first plotted iterations", lambda: points(live_id) >= 2 and points(live_id), 60)
-        later = wait_for("more plotted iterations", lambda: points(live_id) >= first + 3 and points(live_id), 60)
-        assert later > first
-        seen = browser.evaluate(page, f"PROPS_DASHBOARD.runs[{json.dumps(live_id)}].rows.length")
-        assert seen >= later  # the same page, never reloaded: it grew as iterations came
-        wait_for("a longer series for the picture", lambda: points(live_id) >= 10, 60)
-        shot = browser.screenshot(page, tmp_path / "dashboard.png")
-        if os.environ.get("PROPS_UPDATE_SCREENSHOT") == "1":
-            shutil.copyfile(shot, SCREENSHOT)
+@pytest.mark.slow
+@pytest.mark.timeout(300)  # with the Scene's start: three runs, one killed part way
+def test_the_index_lists_a_finished_run_from_disk_a_killed_one_and_a_live_one_and_selects_runs_to_overlay(scene):
+    browser, url = scene.browser, scene.url
+    page = open_page(browser, url, "index")
+    wanted = {scene.done_id: "finished", scene.killed_id: "stopped", scene.live_id: "running"}
 
-        assert done.wait(60) == 0, procs.text("done")
-        assert live.wait(90) == 0, procs.text("live")
-        for run_id in (done_id, live_id):
-            finished = f"(PROPS_DASHBOARD.runs[{json.dumps(run_id)}] || {{}}).summary?.state === 'finished'"
-            wait_for(f"{run_id} finished on the page", lambda js=finished: browser.evaluate(page, js), 20)
-        wait_for("the live run's certificate on the page", lambda: browser.evaluate(
-            page, f"!!PROPS_DASHBOARD.runs[{json.dumps(live_id)}].summary.certificate"), 10)
+    def index() -> dict:
+        return browser.evaluate(page, """Object.fromEntries([...document.querySelectorAll('#runs-index tbody tr')].map(tr => [tr.dataset.run, {
+            state: tr.dataset.state, hidden: tr.hidden, href: tr.querySelector('td[data-col="run"] a').getAttribute('href'),
+            cells: Object.fromEntries([...tr.querySelectorAll('td')].map(td => [td.dataset.col, [td.textContent, td.dataset.value ?? null]]))}]))""")
+
+    def all_there() -> dict | None:
+        got = index()
+        if all((got.get(r) or {}).get("state") == s for r, s in wanted.items()) and got[scene.done_id]["cells"]["certified"][0] == "yes":
+            return got
+        return None
+
+    rows = wait_for("the three runs on the index", all_there, 60)
+    done_records = scene.records(scene.done_id)
+    for run_id, row in rows.items():
+        if run_id not in wanted:
+            continue
+        cells = row["cells"]
+        assert row["href"] == f"/runs/{run_id}" and not row["hidden"]
+        assert (cells["task"][0], cells["algorithm"][0]) == ("quadratic", "props")
+        assert cells["source"][0] == ("bus" if run_id == scene.live_id else "dir")
+        assert cells["certified"][0] == ("yes" if run_id == scene.done_id else "no")
+    done = rows[scene.done_id]["cells"]
+    best = min((r["bound"]["cost"], r["iteration"]) for r in done_records if r["bound"]["cost"] is not None)
+    assert json.loads(done["best_cost"][1]) == best[0] and done["best_cost"][0].endswith(f"(it {best[1]})")
+    assert done["iterations"][0] == "6 / 6" and rows[scene.done_id]["state"] == "finished"
+    assert rows[scene.killed_id]["cells"]["state"][0] == "gone (not finished)"
+    # Filter by text, then by state; the filter is kept in the page's address.
+    browser.evaluate(page, f"""(() => {{ const f = document.getElementById('filter'); f.value = {json.dumps(scene.killed_id)};
+                                        f.dispatchEvent(new Event('input')); }})()""")
+    assert [r for r, row in index().items() if not row["hidden"]] == [scene.killed_id]
+    assert browser.evaluate(page, "location.search") == f"?q={scene.killed_id}"
+    browser.evaluate(page, """(() => { const f = document.getElementById('filter'); f.value = ''; f.dispatchEvent(new Event('input'));
+                                       const s = document.getElementById('state-filter'); s.value = 'finished'; s.dispatchEvent(new Event('change')); })()""")
+    shown = [r for r, row in index().items() if not row["hidden"]]
+    assert scene.done_id in shown and scene.killed_id not in shown and scene.live_id not in shown
+    browser.evaluate(page, """(() => { const s = document.getElementById('state-filter'); s.value = 'all'; s.dispatchEvent(new Event('change')); })()""")
+    # Two runs selected: the overlay link names both.
+    assert browser.evaluate(page, "document.getElementById('compare-selected').getAttribute('aria-disabled')") == "true"
+    for run_id in (scene.done_id, scene.live_id):
+        browser.evaluate(page, f"document.querySelector('tr[data-run={json.dumps(run_id)}] input.select').click()")
+    href = browser.evaluate(page, "document.getElementById('compare-selected').getAttribute('href')")
+    assert href.startswith("/compare?runs=") and set(href.split("=", 1)[1].split(",")) == {scene.done_id, scene.live_id}
+    # The killed run's directory, read to its end: every iteration it wrote before the kill.
+    killed = len(scene.records(scene.killed_id))
+    wait_for("the killed run read to its end", lambda: index()[scene.killed_id]["cells"]["iterations"][0] == f"{killed} / 60", 10)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_the_run_page_at_its_url_plots_a_live_run_as_it_grows_with_integer_iteration_ticks(scene):
+    browser = scene.browser
+    page = open_page(browser, f"{scene.url}runs/{scene.live_id}", "run")
+    scene.start_worker()
+
+    def points() -> int:
+        return page_state(browser, page)["charts"]["cost"]["points"]
+
+    # Two or three iterations: where a free axis would put a tick at 0.5 or 2.5.
+    first = wait_for("the first plotted iterations", lambda: points() >= 2 and points(), 60)
+    early = page_state(browser, page, scene.live_id)
+    assert_integer_ticks(early["charts"])
+    assert early["view"] == "run" and early["summary"]["run"] == scene.live_id and early["summary"]["state"] == "running"
+    assert early["tiles"]["eta"][0] != "-" and "none" not in early["tiles"]["workers"][0]
+    later = wait_for("more plotted iterations", lambda: points() >= first + 3 and points(), 60)
+    seen = browser.evaluate(page, f"PROPS_DASHBOARD.runs[{json.dumps(scene.live_id)}].rows.length")
+    assert seen >= later > first  # the same page, never reloaded: it grew as iterations came
+    wait_for("a longer series for the picture", lambda: points() >= 10, 60)
+    grown = page_state(browser, page, scene.live_id)
+    assert_integer_ticks(grown["charts"])
+    for chart in grown["charts"].values():
+        assert chart["shown"] == chart["legend"]
+    scene.screenshot(page, "dashboard.png")
+    index = open_page(browser, scene.url, "index")  # the index with a run in progress, for the picture
+    time.sleep(1.5)
+    scene.screenshot(index, "dashboard-index.png", min_height=260)
+    # Log scale and smoothing: the batch means are averaged over the last 3, bounds drawn as published.
+    browser.evaluate(page, """(() => { document.getElementById('opt-log').click(); const s = document.getElementById('opt-smooth');
+                                       s.value = '3'; s.dispatchEvent(new Event('change')); })()""")
+    assert browser.evaluate(page, "location.search") == "?log=1&smooth=3"
+    wait_for("the charts redrawn", lambda: browser.evaluate(page, "PROPS_DASHBOARD.plotted.cost.legend[0]").endswith("mean of last 3)"), 10)
+    smoothed = page_state(browser, page, scene.live_id)
+    rows = {r["it"]: r for r in smoothed["rows"]}
+    cost = smoothed["plotted"]["cost"]
+    for i, it in enumerate(cost["x"]):
+        window = [rows[j]["cost_mean"] for j in range(max(0, it - 2), it + 1)]
+        assert cost["series"]["empirical"][i] == pytest.approx(sum(window) / len(window)) or rows[it]["cost_mean"] <= 0
+        bound = rows[it]["bound_cost"]
+        assert cost["series"]["bound"][i] == (min(bound, smoothed["summary"]["b"]) if bound and bound > 0 else None)
+    assert_integer_ticks(smoothed["charts"])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_the_overlay_draws_two_runs_on_the_same_axes(scene):
+    browser = scene.browser
+    scene.wait_finished()
+    ids = [scene.done_id, scene.live_id]
+    page = open_page(browser, f"{scene.url}compare?runs={','.join(ids)}", "compare")
+    wait_for("both runs overlaid", lambda: browser.evaluate(page, "(PROPS_DASHBOARD.plotted.cost || {legend: []}).legend.length") == 2, 20)
+    time.sleep(1.5)  # one more poll: every record is in
+    got = page_state(browser, page)
+    records = {run_id: scene.records(run_id) for run_id in ids}
+    longest = max(len(r) for r in records.values())
+    for name in ("cost", "bound_cost", "collision", "bound_collision", "throughput"):
+        chart = got["charts"][name]
+        assert chart["legend"] == chart["shown"] == ids and chart["points"] == longest, name
+        assert got["plotted"][name]["x"] == list(range(longest))
+    assert_integer_ticks(got["charts"])
+    for run_id, recs in records.items():
+        pad = [None] * (longest - len(recs))
+        assert got["plotted"]["cost"]["series"][run_id] == [r["cost"]["mean"] for r in recs] + pad
+        assert got["plotted"]["collision"]["series"][run_id] == [r["collision_rate"] for r in recs] + pad
+        b = recs[-1]["b"]
+        # A vacuous bound is a hollow marker at b, not a value of the line.
+        assert got["plotted"]["bound_cost"]["series"][run_id] == [r["bound"]["cost"] if r["bound"]["cost"] < b else None for r in recs] + pad
+        assert got["plotted"]["bound_cost"]["marks"][run_id] == [[r["iteration"], b] for r in recs if r["bound"]["cost"] >= b]
+    legend = browser.evaluate(page, "[...document.querySelectorAll('.runs-legend tr')].map(tr => [tr.dataset.run, tr.querySelector('a').getAttribute('href')])")
+    assert legend == [[run_id, f"/runs/{run_id}"] for run_id in ids]
+    scene.screenshot(page, "dashboard-compare.png", min_height=300)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_a_killed_run_shows_its_coordinator_gone_with_no_eta_and_no_live_worker(scene):
+    browser = scene.browser
+    records = scene.records(scene.killed_id)
+    page = open_page(browser, f"{scene.url}runs/{scene.killed_id}", "run")
+    wait_for("the killed run's page", lambda: page_state(browser, page, scene.killed_id)["charts"]["cost"]["points"] == len(records), 20)
+    got = page_state(browser, page, scene.killed_id)
+    summary = got["summary"]
+    assert summary["state"] == "stopped" and summary["eta"] is None and summary["workers_now"] is None
+    # "gone" while the dashboard reaches the bus, "not seen" once the live run's router (the bus) ended with it.
+    assert re.match(rf"coordinator (gone|not seen) after iteration {len(records) - 1}: not (on the bus and not )?finished", summary["state_text"])
+    assert got["tiles"]["eta"] == ["none: the coordinator is gone (no ETA without it)", "gone"]
+    assert got["tiles"]["workers"][0] == f"none live ({records[-1]['workers']} at iteration {len(records) - 1})"
+    assert got["tiles"]["batch"][0] == "none (coordinator gone)"
+    assert browser.evaluate(page, "document.querySelector('.runhead .badge').textContent") == "gone (not finished)"
+    assert browser.evaluate(page, "document.querySelector('.gone-note').textContent") == summary["state_text"]
+    assert not browser.evaluate(page, "[...document.querySelectorAll('.side h3')].some(h => h.textContent.startsWith('Workers'))")
+    assert_integer_ticks(got["charts"])
+    scene.screenshot(page, "dashboard-killed.png", docs=False)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_every_number_of_the_finished_and_the_live_run_is_their_progress_jsonl(scene):
+    browser, url = scene.browser, scene.url
+    scene.wait_finished()
+    for run_id in (scene.done_id, scene.live_id):
+        page = open_page(browser, f"{url}runs/{run_id}", "run")
+        records = scene.records(run_id)
+        wait_for(f"{run_id} drawn", lambda r=run_id, p=page: page_state(browser, p, r)["charts"]["cost"]["points"] == len(records)
+                 and page_state(browser, p, r)["summary"]["certificate"], 20)
         time.sleep(1.5)  # one more poll: the last record and state are drawn
-        for run_id, run_dir in ((done_id, runs / done_id), (live_id, live_dir)):
-            records = jsonl(run_dir / "progress.jsonl")
-            assert get_json(f"{url}api/runs/{run_id}/progress") == records
-            assert_page_equals_progress(browser, page, run_id, records)
-            summary = browser.evaluate(page, f"PROPS_DASHBOARD.runs[{json.dumps(run_id)}].summary")
-            assert summary["source"] == ("dir" if run_id == done_id else "bus")
-            assert summary["stopped_by"] == {"bound_threshold": False, "max_iterations": True}
-            cert = json.loads((run_dir / "certificate.json").read_text())
-            assert [t["cost_bound"] for t in summary["certificate"]["targets"]] == [t["cost_bound"] for t in cert["targets"]]
-            texts = browser.evaluate(page, f"[...PROPS_DASHBOARD.runs[{json.dumps(run_id)}].card.querySelectorAll('.cert')].map(e => e.textContent)")
-            assert texts == [t["text"] for t in cert["targets"]]
-        assert get_json(url + "api/runs")["unreadable"] == 0
-    finally:
-        browser.close()
+        assert get_json(f"{url}api/runs/{run_id}/progress") == records
+        assert_page_equals_progress(browser, page, run_id, records)
+        summary = page_state(browser, page, run_id)["summary"]
+        assert summary["source"] == ("dir" if run_id == scene.done_id else "bus")
+        assert summary["stopped_by"] == {"bound_threshold": False, "max_iterations": True} and summary["eta"] is None
+        cert = json.loads((scene.dirs[run_id] / "certificate.json").read_text())
+        assert [t["cost_bound"] for t in summary["certificate"]["targets"]] == [t["cost_bound"] for t in cert["targets"]]
+        assert browser.evaluate(page, "[...document.querySelectorAll('.cert')].map(e => e.textContent)") == [t["text"] for t in cert["targets"]]
+        # A link from the run's page back to the index, and one to overlay it with another run.
+        assert browser.evaluate(page, "document.querySelector('#crumbs a').getAttribute('href')") == "/"
+        other = scene.live_id if run_id == scene.done_id else scene.done_id
+        browser.evaluate(page, f"""(() => {{ const s = document.getElementById('compare-with'); s.value = {json.dumps(other)};
+                                            s.dispatchEvent(new Event('change')); }})()""")
+        assert browser.evaluate(page, "document.getElementById('compare-go').getAttribute('href')") == f"/compare?runs={run_id},{other}"
+    assert get_json(url + "api/runs")["unreadable"] == 0
 
 
 # ---- the secure profile --------------------------------------------------------------------------------

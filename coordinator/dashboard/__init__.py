@@ -1,9 +1,11 @@
-"""`props-coord dashboard`: a local web page that shows every run on the bus live, and finished runs
-from their run directories.
+"""`props-coord dashboard`: a local web site of the runs on the bus, live, and in run directories:
+an index of runs (status, task, algorithm, best in-run bound, certificate; filter, select), a page
+per run at /runs/<run>, and two or more runs overlaid at /compare?runs=A,B.
 
-Pieces: model.py (the Board: rows by iteration, status, events, certificate, ETA; plain data),
-feed.py (the bus and run directories fill it), server.py (Starlette on uvicorn: the page and JSON),
-static/ (the page, its script and uPlot, vendored: the page needs no network at run time).
+Pieces: model.py (the Board: rows by iteration, status, events, certificate, ETA, best bound; plain
+data), feed.py (the bus, through protocol/bus.py's verbs, and run directories fill it), server.py
+(Starlette on uvicorn: the pages and JSON), static/ (one page for every view, its script and uPlot,
+vendored: the page needs no network at run time).
 
 Why Starlette + uvicorn + a vendored uPlot, installed by the `dashboard` extra only (workers never
 import this package). Measured for this choice (wheels from PyPI, their own dependencies that this

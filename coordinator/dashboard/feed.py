@@ -53,16 +53,15 @@ class BusFeed:
             subs = [bus.subscribe(session, key, on_record) for key in (keys.ALL_PROGRESS, keys.ALL_EVENTS)]
             try:
                 while not self.stop.is_set():
-                    if session.info.routers_zid():
+                    if bus.has_router(session):
                         self.board.set_bus("connected", f"connected to {where}")
                         for raw in bus.ask_all(session, keys.ALL_STATUS, STATUS_TIMEOUT_S):
                             self.board.add_status(raw)
-                    else:  # the router was a coordinator's own and it ended: zenoh reconnects when one is back
+                    else:  # the router was a coordinator's own and it ended: the session reconnects when one is back
                         self.board.set_bus("lost", f"the router at {where} went away; waiting for it to come back")
                     self.stop.wait(STATUS_EVERY_S)
             finally:
-                for sub in subs:
-                    sub.undeclare()
+                bus.undeclare(subs)
 
 
 class DirFeed:

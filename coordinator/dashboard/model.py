@@ -177,6 +177,8 @@ class RunView:
         self.finished: dict | None = None  # {rule: fired} once the run finished
         self.version = 0  # bumped on every change: the page asks again
         self.epoch = 0  # bumped when an iteration already shown changed: the page reloads it all
+        self.top = -1  # the last iteration received (none is ever removed): the index reads it each second
+        self._best: tuple[int, dict] = (-1, {})  # (version, best bounds): recomputed only after a change
 
     def add_progress(self, rec: dict) -> bool:
         row = row_of(rec)
@@ -189,6 +191,7 @@ class RunView:
         if old is not None or (self.rows and it < max(self.rows)):
             self.epoch += 1  # a replaced or late iteration: the page's incremental copy is stale
         self.records[it], self.rows[it] = rec, row
+        self.top = max(self.top, it)
         self.version += 1
         return True
 
@@ -227,8 +230,11 @@ class RunView:
     def sorted_rows(self) -> list[dict]:
         return [self.rows[i] for i in sorted(self.rows)]
 
-    def state(self, now: float) -> tuple[str, str]:
-        """(state, a sentence): finished, running (with the coordinator's phase), away, stopped."""
+    def state(self, now: float, bus_state: str = "off") -> tuple[str, str]:
+        """(state, a sentence): finished, running (with the coordinator's phase), or, with the
+        coordinator gone, away (it answered on the bus, and no longer does) or stopped (a run
+        directory of a run that did not finish and is not on the bus: killed, or interrupted).
+        Only a running run has an ETA and live workers."""
         if self.finished is not None:
             rules = ", ".join(k for k, v in self.finished.items() if v) or "stopped"
             return "finished", f"finished ({rules})"
@@ -237,9 +243,14 @@ class RunView:
             collected = self.batch_in_flight()
             batch = f", batch {self.status.get('iteration')}: {collected}/{self.config.get('M')} samples" if collected is not None else ""
             return "running", f"running ({phase}{batch})"
+        resume = f"props-coord start --resume {self.run_dir or 'RUN_DIR'} continues it"
         if self.on_bus:
-            return "away", f"no status reply for {now - self.status_at:.0f} s: coordinator gone or unreachable"
-        return "stopped", "not on the bus and not finished: props-coord start --resume RUN_DIR continues it"
+            return "away", f"coordinator gone: no status reply for {now - self.status_at:.0f} s (killed, or unreachable); {resume}"
+        last = f" after iteration {self.top}" if self.top >= 0 else ""
+        if bus_state == "connected":
+            return "stopped", f"coordinator gone{last}: not on the bus and not finished (killed, or interrupted); {resume}"
+        return "stopped", (f"coordinator not seen{last}: not finished, and the dashboard reaches no bus now (killed, interrupted, "
+                           f"or on a bus it cannot see); {resume}")
 
     def batch_in_flight(self) -> int | None:
         """Samples in of the batch being collected, when the last status reply is about a batch after
@@ -254,10 +265,50 @@ class RunView:
         cfg = self.config or {}
         return {k: cfg.get(k) for k in ("bound_threshold", "collision_threshold", "max_iterations")}
 
-    def summary(self, now: float) -> dict:
+    def best(self) -> dict:
+        """The lowest PAC bound on cost and on P(collision) the run has published, each with its
+        iteration (None while every one is undefined): the paper's in-run bound, not a certificate."""
+        if self._best[0] != self.version:
+            found = {}
+            for key in ("bound_cost", "bound_collision"):
+                its = [i for i, r in self.rows.items() if r[key] is not None]
+                if its:
+                    it = min(its, key=lambda i: (self.rows[i][key], i))
+                    found[key] = {"value": self.rows[it][key], "it": it}
+                else:
+                    found[key] = None
+            self._best = (self.version, found)
+        return self._best[1]
+
+    def brief(self, now: float, bus_state: str = "off") -> dict:
+        """What the index shows of a run, in time independent of its length (it is asked for every
+        run each second)."""
+        last = self.records.get(self.top, {})
+        state, text = self.state(now, bus_state)
+        return {
+            "run": self.run,
+            "task": last.get("task") or self.config.get("task"),
+            "algorithm": last.get("algorithm") or self.config.get("algorithm"),
+            "M": last.get("M") or self.config.get("M"),
+            "b": last.get("b"),
+            "state": state,
+            "state_text": text,
+            "source": "+".join(s for s, on in (("bus", self.on_bus), ("dir", self.run_dir is not None)) if on) or "bus",
+            "run_dir": self.run_dir,
+            "iterations": len(self.rows),
+            "max_iterations": self.thresholds()["max_iterations"],
+            "last_time": last.get("time"),
+            "latest": self.rows.get(self.top),
+            "best": self.best(),
+            "certified": self.certificate is not None,
+            "version": self.version,
+            "epoch": self.epoch,
+        }
+
+    def summary(self, now: float, bus_state: str = "off") -> dict:
         rows = self.sorted_rows()
-        last = self.records[max(self.records)] if self.records else {}
-        state, text = self.state(now)
+        last = self.records.get(self.top, {})
+        state, text = self.state(now, bus_state)
         status = self.status or {}
         # The status reply is newer than the last progress record for refusals and workers.
         rejected = status.get("rejected") if state == "running" and isinstance(status.get("rejected"), dict) else last.get("rejected", {})
@@ -290,13 +341,11 @@ class RunView:
             "certificate": self.certificate,
             "thresholds": self.thresholds(),
             "stopped_by": self.finished,
-            "eta": None if state == "finished" else eta(rows, self.thresholds()),
+            "best": self.best(),
+            "eta": eta(rows, self.thresholds()) if state == "running" else None,  # no coordinator, no ETA
             "version": self.version,
             "epoch": self.epoch,
         }
-
-
-BRIEF = ("run", "task", "algorithm", "state", "state_text", "source", "iterations", "last_time", "latest", "version", "epoch")
 
 
 class Board:
@@ -379,7 +428,7 @@ class Board:
         finished runs stays a small answer); detail() has the rest."""
         now = time.monotonic()
         with self.lock:
-            runs = [{k: summary[k] for k in BRIEF} for summary in (v.summary(now) for v in self.runs.values())]
+            runs = [v.brief(now, self.bus["state"]) for v in self.runs.values()]
             order = {"running": 0, "away": 1, "stopped": 2, "finished": 3}
             runs.sort(key=lambda s: (order[s["state"]], -(s["last_time"] or 0)))
             return {"bus": dict(self.bus), "runs_dir": self.runs_dir, "unreadable": self.unreadable,
@@ -395,7 +444,7 @@ class Board:
                 return None
             full = epoch != view.epoch
             rows = [view.rows[i] for i in sorted(view.rows) if full or i >= since]
-            return {"summary": view.summary(now), "rows": rows, "full": full}
+            return {"summary": view.summary(now, self.bus["state"]), "rows": rows, "full": full, "bus": dict(self.bus)}
 
     def progress(self, run: str) -> list[dict] | None:
         """The raw progress records, by iteration: what the run directory's progress.jsonl holds."""

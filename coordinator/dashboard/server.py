@@ -1,9 +1,12 @@
 """The dashboard's web server: a Starlette app on uvicorn that serves the page, its vendored assets
 and the Board as JSON, which the page polls once a second.
 
-  GET /                          the page (static/index.html)
+  GET /                          the index of runs (live on the bus and in --runs DIR): filter, select
+  GET /runs/<run>                one run's page (a stable URL: it waits for a run not seen yet)
+  GET /compare?runs=A,B,...      two or more runs overlaid on the same axes
   GET /static/...                dashboard.js, dashboard.css, uPlot (vendored: no network at run time)
-  GET /api/runs                  every run in brief (state, latest row, version), the bus's state
+  GET /api/runs                  every run in brief (state, task, algorithm, best in-run bound,
+                                 certificate yes/no, latest row, version), the bus's state
   GET /api/runs/<run>?since=I&epoch=E
                                  a run's summary and its rows from iteration I on (all of them when E
                                  is not the run's epoch: an iteration shown before was replaced)
@@ -20,9 +23,11 @@ from urllib.parse import urlsplit
 import uvicorn
 from starlette.applications import Starlette
 from starlette.requests import Request
-from starlette.responses import FileResponse, JSONResponse
+from starlette.responses import FileResponse, JSONResponse, RedirectResponse
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
+
+from protocol import keys
 
 from .feed import BusFeed, DirFeed
 from .model import Board
@@ -67,10 +72,21 @@ def make_app(board: Board) -> Starlette:
         return JSONResponse(found, headers={"Cache-Control": "no-store"})
 
     def page(request: Request) -> FileResponse:
+        # One page for every view: its script reads the path (/, /runs/<run>, /compare).
         return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+    def run_page(request: Request) -> FileResponse | JSONResponse:
+        try:
+            keys.check_id(request.path_params["run"], "run id")
+        except ValueError as e:
+            return JSONResponse({"error": str(e)}, status_code=404)
+        return page(request)
 
     return Starlette(routes=[
         Route("/", page),
+        Route("/runs", lambda request: RedirectResponse("/")),
+        Route("/runs/{run}", run_page),
+        Route("/compare", page),
         Route("/api/runs", overview),
         Route("/api/runs/{run}", run_detail),
         Route("/api/runs/{run}/progress", run_progress),
