@@ -5,7 +5,7 @@
 A coordinator (`props-coord start`, a subprocess) serves a run on loopback (car, M = 300). Then, one
 at a time, a real `props-worker --connect EP --run ID` is launched and timed until the coordinator
 accepts its first result; the run advances while each trial's worker serves. The coordinator is
-the real one with a probe added: Coordinator._on_submit is wrapped to print the moment a worker's
+the real one with a probe added: Serving.on_submit is wrapped to print the moment a worker's
 first result is accepted (CLOCK_MONOTONIC is system wide, so both processes read the same clock).
 No local workers by default (--local-workers): with a fast worker already serving, the joining
 worker's first lease also waits on how the coordinator splits the batch (up to seconds, measured),
@@ -46,19 +46,20 @@ from common import free_port, machine  # noqa: E402  (bench/, the script's own f
 
 HEAVY = ("scipy", "torch", "matplotlib", "typer", "rich", "PIL", "cma")
 
-# The coordinator, unchanged but for a probe on its submit queryable.
+# The coordinator, unchanged but for a probe on its submit handler.
 COORDINATOR = r"""
 import json, sys, time
-from coordinator import run as R
+from coordinator import run as R, serving as S
 seen = set()
-orig = R.Coordinator._on_submit
-def probe(self, query):
-    orig(self, query)
-    new = (set(self.working) | set(getattr(self, "working_before", ()))) - seen
-    for w in new:
-        seen.add(w)
-        print("BENCH " + json.dumps({"accepted": w, "t": time.monotonic()}), flush=True)
-R.Coordinator._on_submit = probe
+orig = S.Serving.on_submit
+def probe(self, request):
+    orig(self, request)
+    w = self.state.workers
+    new = (w.working | w.working_before) - seen
+    for name in new:
+        seen.add(name)
+        print("BENCH " + json.dumps({"accepted": name, "t": time.monotonic()}), flush=True)
+S.Serving.on_submit = probe
 publish = R.Coordinator.publish
 def published(self, *a, **k):
     publish(self, *a, **k)

@@ -76,9 +76,9 @@ class RunDisplay:
 
     def _batch_line(self) -> Text:
         c = self.coordinator
-        cur = getattr(c, "current", None) if c else None
-        if cur is None:
+        if c is None or c.phase == "starting":
             return Text("waiting for workers...", style="dim")
+        cur = c.current
         if c.phase == "finished":
             return Text("run finished", style="green")
         n, m = cur.book.n_filled, cur.book.M

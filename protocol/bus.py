@@ -230,6 +230,56 @@ def ask_all(session: zenoh.Session, key: str, timeout: float) -> list[bytes]:
     return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
 
 
+# ---- the verbs of protocol/endpoints: handlers get plain bytes, never a zenoh object -------------
+class Request:
+    """One query a queryable received: its payload bytes, and one answer (`answer` on the
+    queryable's key, or `refuse` as an error reply). `close` ends it (what the endpoint does after
+    the handler returns, unless the handler `hold`s it to answer later)."""
+
+    def __init__(self, query: zenoh.Query, key: str, encoding: zenoh.Encoding) -> None:
+        self._query, self._key, self._encoding = query, key, encoding
+        payload = query.payload
+        self.payload: bytes | None = payload.to_bytes() if payload is not None else None
+        self.held = False
+
+    def answer(self, payload: bytes) -> None:
+        self._query.reply(self._key, payload, encoding=self._encoding)
+
+    def refuse(self, payload: bytes) -> None:
+        self._query.reply_err(payload, encoding=MSGPACK)
+
+    def hold(self) -> None:
+        self.held = True
+
+    def close(self) -> None:
+        self._query.drop()
+
+
+def serve(session: zenoh.Session, key: str, handler: Callable[[Request], None], encoding: zenoh.Encoding):
+    """A queryable on `key` (complete) handing each query to handler(Request) on a zenoh thread; the
+    request is closed when the handler returns, unless it held it."""
+    def on_query(query: zenoh.Query) -> None:
+        request = Request(query, key, encoding)
+        try:
+            handler(request)
+        finally:
+            if not request.held:
+                request.close()
+    return session.declare_queryable(key, on_query, complete=True)
+
+
+def token(session: zenoh.Session, key: str):
+    """A liveliness token on `key`: present while the returned handle is declared."""
+    return session.liveliness().declare_token(key)
+
+
+def watch_tokens(session: zenoh.Session, key: str, on_change: Callable[[str, bool], None], history: bool = True):
+    """Liveliness of the tokens under `key`: on_change(token key, appeared) for each that appears
+    (with history: also those already there) or goes."""
+    return session.liveliness().declare_subscriber(
+        key, lambda sample: on_change(str(sample.key_expr), appeared(sample)), history=history)
+
+
 # ---- for observers (the dashboard): whether the bus is there, and an end to what was declared ------
 def has_router(session: zenoh.Session) -> bool:
     """Whether a client session reaches a router now. A client reconnects by itself to a router

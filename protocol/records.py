@@ -24,6 +24,7 @@ EVENT_KINDS = (
     "worker_left",
     "lease_expired",
     "input_rejected",
+    "events_summarized",
     "worker_quarantined",
     "window_recomputed",
     "certified",

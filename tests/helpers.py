@@ -62,7 +62,7 @@ def wait_for_lease(run, worker: str, timeout: float = 60):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         c = run.coordinator
-        cur = getattr(c, "current", None) if c else None
+        cur = c.current if c else None
         if cur is not None and any(r.open and r.worker == worker for r in list(cur.book.leases.values())):
             return cur
         time.sleep(0.001)

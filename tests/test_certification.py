@@ -150,7 +150,7 @@ def test_a_coordinator_stopped_during_certification_resumes_to_the_same_certific
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, link_lease_ms=1000), 1)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        cur = getattr(run.coordinator, "current", None) if run.coordinator else None
+        cur = run.coordinator.current if run.coordinator and run.coordinator.published else None
         if cur is not None and cur.policy.job.startswith("certify") and cur.book.n_filled > 0:
             break
         time.sleep(0.002)
@@ -178,7 +178,7 @@ def test_a_worker_killed_during_certification_loses_nothing(tmp_path, endpoint, 
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 2)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        cur = getattr(run.coordinator, "current", None) if run.coordinator else None
+        cur = run.coordinator.current if run.coordinator and run.coordinator.published else None
         if cur is not None and cur.policy.job.startswith("certify") and any(r.open for r in list(cur.book.leases.values())):
             break
         time.sleep(0.002)

@@ -104,7 +104,7 @@ def test_status_and_watch_read_a_live_run(tmp_path, endpoint, run_in_thread):
                     run_dir=str(tmp_path / "run"), listen=(endpoint,), local_workers=0, link_lease_ms=1000,
                     lease=LeasePolicy(min_deadline_s=3.0))
     run = run_in_thread(cfg)
-    while run.coordinator is None or getattr(run.coordinator, "current", None) is None:
+    while run.coordinator is None or not run.coordinator.published:
         time.sleep(0.05)
     status = runner.invoke(app, ["status", "--connect", endpoint, "--json"])
     assert status.exit_code == 0, status.output
@@ -139,7 +139,7 @@ def test_worker_refuses_a_task_spec_it_cannot_run(tmp_path, endpoint, run_in_thr
     cfg = RunConfig(task="quadratic", M=20, L=2, max_iterations=2, run_id="spec-" + os.urandom(3).hex(),
                     run_dir=str(tmp_path / "run"), listen=(endpoint,), local_workers=0)
     run = run_in_thread(cfg)
-    while run.coordinator is None or getattr(run.coordinator, "current", None) is None:
+    while run.coordinator is None or not run.coordinator.published:
         time.sleep(0.05)
     # A coordinator of a newer release: its task spec has a version this worker does not know.
     run.coordinator.current.policy.task["version"] = 99

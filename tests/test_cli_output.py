@@ -100,7 +100,7 @@ def test_watch_prints_one_line_per_iteration_and_leaves_when_the_run_finishes(tm
                     run_dir=str(tmp_path / "run"), listen=(endpoint,), local_workers=0, link_lease_ms=1000,
                     lease=LeasePolicy(min_deadline_s=3.0))
     run = run_in_thread(cfg)
-    while run.coordinator is None or getattr(run.coordinator, "current", None) is None:
+    while run.coordinator is None or not run.coordinator.published:
         time.sleep(0.05)
     out = {}
     t = threading.Thread(target=lambda: out.setdefault("r", runner.invoke(app, ["watch", "--connect", endpoint, "--run", cfg.run_id],

@@ -9,7 +9,7 @@ under the workers' key, and floods the bus while a real worker serves the run. F
 - exactly one reply comes back; a refusal is a query *error* reply whose payload is a Reject with the
   code the input deserves (the oracle: the reference decoder of protocol/, then the semantic checks of
   docs/protocol.md in their documented order);
-- the refusal is counted (coordinator.rejected, the progress `rejected`, the status `rejected`) and
+- the refusal is counted (coordinator.state.rejected, the progress `rejected`, the status `rejected`) and
   published as an `input_rejected` event (on the bus and in events.jsonl);
 - the coordinator's state does not move (lease book, filled samples, counters);
 - the run ends exactly where the undisturbed run with the same seed ends.
@@ -184,7 +184,7 @@ class Live:
     def refuse(self, key: str, raw, code: str, attachment=None) -> Reject:
         """Send `raw` to `key`; assert one error reply carrying Reject(code), counted, state unchanged."""
         c = self.coordinator
-        before_state, before = self.snapshot(), c.rejected[code]
+        before_state, before = self.snapshot(), c.state.rejected[code]
         replies = ask(self.session, key, raw, attachment=attachment)
         assert len(replies) == 1, f"{len(replies)} replies to one query on {key}"
         ok, payload = replies[0]
@@ -193,7 +193,7 @@ class Live:
         reject = decode(payload, Reject)
         assert reject.code == code, (reject.code, code, reject.reason)
         assert reject.run == self.run_id and len(reject.reason.encode()) <= MAX_STR
-        assert c.rejected[code] == before + 1
+        assert c.state.rejected[code] == before + 1
         assert self.snapshot() == before_state
         self.refused[code] += 1
         return reject
@@ -414,7 +414,7 @@ def test_lease_refuses_mutated_and_forged_requests(live, data):
        params=st.sampled_from(["", "?x=1", "?;;", "?" + "a" * 200 + "=b"]))
 def test_policy_and_status_answer_any_query_truthfully(live, payload, attachment, params):
     c = live.coordinator
-    before, state = dict(c.rejected), live.snapshot()
+    before, state = dict(c.state.rejected), live.snapshot()
     got = ask(live.session, live.keys.policy + params, payload, attachment=attachment)
     assert len(got) == 1 and got[0][0]
     policy = decode(got[0][1], Policy)
@@ -423,19 +423,19 @@ def test_policy_and_status_answer_any_query_truthfully(live, payload, attachment
     assert len(got) == 1 and got[0][0]
     rec = decode_record(got[0][1], "props.status/1")
     assert rec["run"] == live.run_id and rec["state"] == "collect" and rec["collected"] == 0
-    assert rec["rejected"] == {k: v for k, v in c.rejected.items()}  # refusals are visible in status
-    assert dict(c.rejected) == before and live.snapshot() == state
+    assert rec["rejected"] == {k: v for k, v in c.state.rejected.items()}  # refusals are visible in status
+    assert dict(c.state.rejected) == before and live.snapshot() == state
 
 
 def test_wildcard_query_reaches_every_queryable_and_each_answers(live):
     for key in (f"props/{live.run_id}/**", "props/**", f"props/{live.run_id}/*"):
-        before = live.coordinator.rejected["malformed"]
+        before = live.coordinator.state.rejected["malformed"]
         got = ask(live.session, key, b"\xc1garbage")
         oks = [decode_record(p) if p[:1] == b"{" else decode(p, Policy) for ok, p in got if ok]
         errs = [decode(p, Reject) for ok, p in got if not ok]
         assert sorted(e.code for e in errs) == ["malformed", "malformed"]  # lease and submit refuse it
         assert len(oks) == 2  # policy and status answer
-        assert live.coordinator.rejected["malformed"] == before + 2
+        assert live.coordinator.state.rejected["malformed"] == before + 2
         live.refused["malformed"] += 2
 
 
@@ -616,8 +616,8 @@ def test_real_worker_under_a_flood_reaches_the_reference_result(live, reference)
     # Every refusal of the whole module was counted, published and written, by code.
     total = before + flood.refused
     c = live.coordinator
-    assert Counter({k: v for k, v in c.rejected.items() if k != "stale" and v}) == total
-    assert c.rejected["stale"] >= flood.stale
+    assert Counter({k: v for k, v in c.state.rejected.items() if k != "stale" and v}) == total
+    assert c.state.rejected["stale"] >= flood.stale
     written = refusals(json.loads(x) for x in (Path(live.cfg.run_dir) / "events.jsonl").read_text().splitlines())
     assert written == total
     deadline = time.monotonic() + 5
@@ -673,7 +673,7 @@ def test_a_garbage_flood_does_not_stall_the_run(tmp_path, endpoint):
         stop_all(worker)
         session.close()
     assert final["stopped_by"]["max_iterations"]
-    refused = run.coordinator.rejected["malformed"]
+    refused = run.coordinator.state.rejected["malformed"]
     assert refused == sent["malformed"] >= 300 and set(sent) == {"malformed"}, (refused, sent)
     events = [json.loads(x) for x in (Path(cfg.run_dir) / "events.jsonl").read_text().splitlines()]
     assert sum(refusals(events).values()) == refused  # every refusal still counted, none lost by the snapshot flushes

@@ -177,7 +177,7 @@ def test_a_lying_worker_is_caught_by_the_audit_quarantined_and_its_samples_recom
     finally:
         stop_all(procs)
     c = run.coordinator
-    assert c.quarantined == {"liar"} and run.records[-1]["quarantined"] == ["liar"]
+    assert c.state.workers.quarantined == {"liar"} and run.records[-1]["quarantined"] == ["liar"]
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
     caught = [e for e in events if e["event"] == "worker_quarantined"]
     assert len(caught) == 1 and caught[0]["detail"]["worker"] == "liar" and caught[0]["detail"]["discarded"] == idx.size
@@ -248,7 +248,7 @@ def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_p
     finally:
         stop_all(procs)
     c = run.coordinator
-    assert c.quarantined == {"liar"}
+    assert c.state.workers.quarantined == {"liar"}
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
     caught = [e for e in events if e["event"] == "worker_quarantined"]
     assert [e["iteration"] for e in caught] == [1], "the one lie of iteration 0 escaped its audit (probability 0.999)"
@@ -306,7 +306,7 @@ def test_a_liar_returning_made_up_costs_fast_cannot_size_the_batch(tmp_path, end
 
     token = session.liveliness().declare_token(keys.alive_worker("liar"))  # a live worker, as far as anyone can tell
     deadline = time.monotonic() + 60
-    while not (run.coordinator is not None and run.coordinator.working) and time.monotonic() < deadline:
+    while not (run.coordinator is not None and run.coordinator.state.workers.working) and time.monotonic() < deadline:
         time.sleep(0.005)  # the honest worker's first result opens the measuring window; the liar joins it
     thread = threading.Thread(target=lie, daemon=True)
     thread.start()
@@ -321,6 +321,40 @@ def test_a_liar_returning_made_up_costs_fast_cannot_size_the_batch(tmp_path, end
     kinds = [e["event"] for e in events]
     sized = next(e["detail"] for e in events if e["event"] == "batch_sized")
     assert sum(sent) > sized["samples_measured"] >= 0, (sum(sent), sized)  # it delivered more than everything counted
-    assert "liar" in run.coordinator.quarantined and "liar" not in sized["workers"] and len(sized["workers"]) == 1
+    assert "liar" in run.coordinator.state.workers.quarantined and "liar" not in sized["workers"] and len(sized["workers"]) == 1
     assert kinds.index("worker_quarantined") < kinds.index("batch_sized")
     assert all(r["M"] == sized["M"] for r in run.records)
+
+
+@pytest.mark.slow
+def test_token_churn_writes_a_bounded_number_of_event_bytes(tmp_path, endpoint, run_in_thread, client):
+    """A client declaring and dropping worker tokens as fast as it can (identities are free): before,
+    14,000 tokens in 62 s wrote 28,001 events, 58 KB/s. Now the joins and leaves beyond a few per
+    second are summarized: events.jsonl grows by a few KB/s, and the summaries account for them."""
+    from coordinator.events import PER_WINDOW, REJECTION_WINDOW_S
+
+    cfg = quick(tmp_path, endpoint, max_iterations=1000)  # no worker: the run waits at iteration 0 meanwhile
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    events = tmp_path / "run" / "events.jsonl"
+    deadline = time.monotonic() + 20
+    while not (events.exists() and events.stat().st_size) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    before, t0, n = events.stat().st_size, time.monotonic(), 0
+    while time.monotonic() - t0 < 6.0:
+        tokens = [session.liveliness().declare_token(keys.alive_worker(f"churn-{n + i}")) for i in range(200)]
+        for t in tokens:
+            t.undeclare()
+        n += len(tokens)
+    time.sleep(2 * REJECTION_WINDOW_S)  # the last window's summary is written
+    elapsed = time.monotonic() - t0
+    lines = [json.loads(line) for line in events.read_text().splitlines()]
+    grown = events.stat().st_size - before
+    run.stop.set()
+    joined = sum(1 for e in lines if e["event"] == "worker_joined")
+    summarized = [e["detail"] for e in lines if e["event"] == "events_summarized"]
+    joined += sum(d["counts"].get("worker_joined", 0) for d in summarized)
+    assert n >= 2000, n  # the churn was real
+    assert summarized and 0.5 * n <= joined <= n, (joined, n)  # the summaries account for what was not written
+    assert sum(1 for e in lines if e["event"] == "worker_joined") <= PER_WINDOW * (elapsed / REJECTION_WINDOW_S + 2)
+    assert grown / elapsed < 5000, (grown, elapsed)  # bytes per second of events.jsonl under the churn

@@ -189,48 +189,46 @@ def test_backups_only_of_stragglers():
     assert backup is not None and backup.backup_of == a.lease and b.lease != a.lease
 
 
-def test_pool_rate_counts_working_workers_and_ignores_made_up_ids(tmp_path):
-    from coordinator.config import RunConfig
-    from coordinator.run import Coordinator
+def test_pool_rate_counts_working_workers_and_ignores_made_up_ids():
+    from coordinator.state import Workers
 
-    c = Coordinator(RunConfig(task="quadratic", run_dir=str(tmp_path / "run"), local_workers=0))
-    c.workers = {"a", "b"} | {f"ghost-{i}" for i in range(2000)}  # tokens anyone can declare
+    c = Workers()
+    c.tokens = {"a", "b"} | {f"ghost-{i}" for i in range(2000)}  # tokens anyone can declare
     c.working = {"a", "b"}  # those that had results accepted
-    assert c._active("a") == {"a", "b"} and c._active("new") == {"a", "b", "new"}
-    assert c._pool_rate("a", 100.0, c._active("a")) == 200.0  # b not measured yet: counted at a's rate
-    assert c._pool_rate("b", 300.0, c._active("b")) == 400.0
+    assert c.active("a") == {"a", "b"} and c.active("new") == {"a", "b", "new"}
+    assert c.pool_rate("a", 100.0, c.active("a")) == 200.0  # b not measured yet: counted at a's rate
+    assert c.pool_rate("b", 300.0, c.active("b")) == 400.0
     # A request under an id with no liveliness token is sized against the working pool, and not remembered.
-    assert c._pool_rate("nobody", 1e6, c._active("nobody")) == (100.0 + 300.0 + 1e6) * 3 / 3
+    assert c.pool_rate("nobody", 1e6, c.active("nobody")) == (100.0 + 300.0 + 1e6) * 3 / 3
     assert "nobody" not in c.rates and set(c.rates) == {"a", "b"}
-    assert c._pool_rate("a", 0.0, c._active("a")) == 400.0  # an unknown rate keeps the last measured one
+    assert c.pool_rate("a", 0.0, c.active("a")) == 400.0  # an unknown rate keeps the last measured one
 
 
-def test_a_worker_waiting_for_work_counts_but_made_up_askers_only_as_many_as_work(tmp_path):
-    from coordinator.config import RunConfig
-    from coordinator.run import Coordinator
+def test_a_worker_waiting_for_work_counts_but_made_up_askers_only_as_many_as_work():
+    from coordinator.state import Workers
 
-    c = Coordinator(RunConfig(task="quadratic", run_dir=str(tmp_path / "run"), local_workers=0))
-    c.workers = {"a", "late"} | {f"ghost-{i}" for i in range(2000)}
+    c = Workers()
+    c.tokens = {"a", "late"} | {f"ghost-{i}" for i in range(2000)}
     c.working = {"a"}
     # "late" joined and asked in the last batch, got nothing (a had taken it all): it counts now, so a
     # leaves it a share (before: _active("a") == {"a"}, a's leases took every batch, "late" starved).
     c.asking_before = {"late": None}
-    assert c._active("a") == {"a", "late"}
+    assert c.active("a") == {"a", "late"}
     # Its rate is the one of its first, compiling lease, or a claim: counted at the mean of the
     # working workers instead (before: a's share was M x 1.2e4 / (1.2e4 + 2), the whole batch).
     c.rates = {"a": 1.2e4, "late": 2.0}
-    assert c._pool_rate("a", 1.2e4, c._active("a")) == 2.4e4
+    assert c.pool_rate("a", 1.2e4, c.active("a")) == 2.4e4
     book = LeaseBook(M=300, n=2, policy=LeasePolicy(max_size=1024))
-    lease = book.grant("a", 1.2e4, len(c._active("a")), 0.0, c._pool_rate("a", 1.2e4, c._active("a")))
+    lease = book.grant("a", 1.2e4, len(c.active("a")), 0.0, c.pool_rate("a", 1.2e4, c.active("a")))
     assert (lease.start, lease.stop) == (0, 150)
     # 2000 ids asking for leases count as at most as many as the workers with results, the first to ask
     # (ids cannot be chosen to come first), and their claimed rates do not enter the pool.
     c.asking = {f"ghost-{i}": None for i in range(2000)}
     c.rates.update({f"ghost-{i}": 1e12 for i in range(2000)})
-    assert c._active("a") == {"a", "late"}
-    assert c._pool_rate("a", 1.2e4, c._active("a")) == 2.4e4
+    assert c.active("a") == {"a", "late"}
+    assert c.pool_rate("a", 1.2e4, c.active("a")) == 2.4e4
     c.working = set()
-    assert c._active("new") == {"new", "late"}  # nobody works yet: the asker and the first waiting
+    assert c.active("new") == {"new", "late"}  # nobody works yet: the asker and the first waiting
 
 
 def test_check_submit_binds_a_lease_to_its_holder_and_key():

@@ -1,0 +1,71 @@
+"""The records a run publishes and writes, as pure functions of what it measured: one progress record
+per iteration (schema props.progress/1, docs/protocol.md) and the final policy (final_policy.json)."""
+from __future__ import annotations
+
+from props.bound import BoundResult
+from props.replay import Batch
+from props.sampling import SamplingPlan
+
+from .config import RunConfig
+from .state import RunState
+
+
+def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundResult, BoundResult],
+                    predicted: float | None, policy: SamplingPlan, state: RunState, audited: int, wall: float,
+                    elapsed: float) -> dict:
+    """The record of the batch just closed: its costs, the in-run bound (eq. 5 on the replay window)
+    of the policy that drew it, the bound the update predicted, and the run's counters."""
+    cost_bound, collision_bound = bounds
+    w = state.workers
+    return {
+        "algorithm": config.algorithm,
+        "task": config.task,
+        "M": config.M,
+        "L": config.L,
+        "delta": config.delta,
+        "b": float(task.cost_bound),
+        "cost": {
+            "mean": float(batch.costs.mean()),
+            "std": float(batch.costs.std()),
+            "min": float(batch.costs.min()),
+            "max": float(batch.costs.max()),
+        },
+        "collision_rate": float(batch.collided.mean()),
+        "bound": {
+            "cost": cost_bound.value,
+            "cost_alpha": cost_bound.alpha,
+            "collision": collision_bound.value,
+            "collision_alpha": collision_bound.alpha,
+            "undefined_reason": cost_bound.reason or collision_bound.reason,
+        },
+        "predicted_bound": predicted,
+        "policy": {"mu": policy.mu.tolist(), "factor": policy.factor.tolist(), "gain_names": list(task.gain_names)},
+        "workers": w.counted(),  # counted by their work (Workers.active)
+        "tokens": len(w.tokens),
+        "audited": audited,  # samples re-simulated by the coordinator so far
+        "quarantined": sorted(w.quarantined),
+        "rollouts_per_s": config.M / wall if wall > 0 else None,
+        "batch_wall_s": wall,
+        "elapsed_s": elapsed,
+        "rejected": dict(state.rejected),
+        "leases": dict(state.lease_counts),
+    }
+
+
+def final_record(run: str, it: int, task, config: RunConfig, policy: SamplingPlan, record: dict, reasons: dict) -> dict:
+    """final_policy.json: the policy the stopping rule left, with its last progress record's numbers."""
+    return {
+        "run": run,
+        "iteration": it,
+        "task": task.spec,
+        "algorithm": config.algorithm,
+        "gain_names": list(task.gain_names),
+        "mu": policy.mu.tolist(),
+        "factor": policy.factor.tolist(),
+        "bound": record["bound"],
+        "delta": config.delta,
+        "b": record["b"],
+        "cost_mean": record["cost"]["mean"],
+        "collision_rate": record["collision_rate"],
+        "stopped_by": reasons,
+    }

@@ -1,0 +1,114 @@
+"""The run directory of one run: created once, checkpointed after every iteration, restored on --resume.
+
+Plain data with a hash per part (coordinator/checkpoint.py, docs/run-directory.md); nothing read
+from it is ever executed, and anything in it that is not exactly what was written is refused
+naming the file.
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from props.replay import Replay
+
+from . import checkpoint as ckpt
+from .config import RunConfig
+
+
+@dataclass(frozen=True)
+class Restored:
+    """What a checkpoint gives back: where the run was, and its counters."""
+
+    iteration: int
+    alg_state: object
+    replay: Replay
+    rejected: Counter
+    lease_counts: Counter
+    predicted: float | None
+    alpha_hints: tuple
+    elapsed_s: float
+
+
+class RunDir:
+    def __init__(self, config: RunConfig, task, alg) -> None:
+        self.config, self.task, self.alg = config, task, alg
+        self.path = Path(config.run_dir)
+        self.parts = ckpt.PartStore()
+
+    def create(self) -> None:
+        """A new run's directory: its config and empty logs; refused where a run already is."""
+        for name in (ckpt.CHECKPOINT, ckpt.OLD_CHECKPOINT):
+            if (self.path / name).exists():
+                older = " (written by an older version, which this one does not load)" if name == ckpt.OLD_CHECKPOINT else ""
+                raise FileExistsError(
+                    f"run directory {self.path} already holds a run{older}; continue it with --resume {self.path} "
+                    "or choose another --run-dir"
+                )
+        with ckpt.writing(self.path, self.path, None):
+            self.path.mkdir(parents=True, exist_ok=True)
+        self.write_config(self.config)
+        for name in (ckpt.PROGRESS, ckpt.EVENTS):
+            with ckpt.writing(self.path, self.path / name, None):
+                (self.path / name).write_bytes(b"")
+
+    def write_config(self, config: RunConfig) -> None:
+        self.config = config
+        ckpt.write_config(self.path, self.parts, {"config": config.to_dict(), "task_spec": self.task.spec})
+
+    def load(self, run: str) -> Restored:
+        """The run as its checkpoint left it; CheckpointError (naming the file) if anything in it is
+        not exactly what was written, and nothing of it is ever executed (docs/run-directory.md)."""
+        cfg, task, alg = self.config, self.task, self.alg
+        try:
+            manifest = ckpt.read_manifest(self.path)
+        except FileNotFoundError:
+            if cfg.batch_seconds and (self.path / ckpt.CONFIG).is_file():
+                raise FileNotFoundError(
+                    f"--resume {self.path}: the run was stopped while it sized its batch (--batch-seconds), before its "
+                    f"first checkpoint: nothing to resume; start it again with props-coord start --run-dir {self.path}"
+                ) from None
+            raise
+        if manifest["finished"]:
+            raise ValueError(f"--resume {self.path}: this run already finished (see {ckpt.FINAL}); start a new run instead")
+        config_path = self.path / ckpt.CONFIG
+        try:
+            saved = ckpt.read_json(config_path)
+        except (OSError, ValueError) as e:
+            raise ckpt.CheckpointError(config_path, f"unreadable ({e})") from None
+        if not isinstance(saved, dict) or saved.get("task_spec") != task.spec:
+            raise ValueError(f"--resume {self.path}: the task spec differs from the one the run started with")
+        loaded = ckpt.read_checkpoint(self.path, run=run, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
+                                      b=float(task.cost_bound))
+        try:
+            state = alg.state_from_data(loaded.state_values, loaded.state_arrays,
+                                        loaded.history() if alg.needs_history else ())
+            if state.iteration != manifest["iteration"]:
+                raise ValueError(f"the state is of iteration {state.iteration}, the manifest's {manifest['iteration']}")
+            if alg.plan(state).n != task.n:
+                raise ValueError(f"the state's policy has n = {alg.plan(state).n}, the task {task.n}")
+        except ckpt.CheckpointError:
+            raise
+        except (TypeError, ValueError) as e:
+            raise ckpt.CheckpointError(self.path / manifest["state"]["arrays"]["file"], str(e)) from None
+        self.parts = loaded.store
+        ckpt.truncate_progress(self.path / ckpt.PROGRESS, manifest["iteration"])
+        rs = loaded.run_state
+        return Restored(manifest["iteration"], state, Replay(cfg.L, tuple(loaded.window)), Counter(rs["rejected"]),
+                        Counter(rs["lease_counts"]), rs["predicted"], rs["alpha_hints"], rs["elapsed_s"])
+
+    def save(self, run: str, iteration: int, alg_state, replay: Replay, run_state: dict, finished: bool = False) -> None:
+        """A checkpoint of `iteration` (its state, and the replay of the iterations just before it and,
+        finished, this one's); run_state: the counters Restored gives back."""
+        values, arrays = self.alg.state_to_data(alg_state)
+        end = iteration + int(finished)
+        window = dict(zip(range(end - len(replay), end), replay.batches))
+        ckpt.save_checkpoint(self.path, self.parts, ckpt.Checkpoint(
+            run=run, algorithm=self.config.algorithm, iteration=iteration, finished=finished,
+            L=replay.L, window=window, keep_history=self.alg.needs_history, state_values=values, state_arrays=arrays,
+            run_state=run_state,
+        ))
+
+    def revise(self, it: int) -> None:
+        """Batch `it` changed (an audit recomputed it): its file gets a new revision at the next save."""
+        self.parts.revise(it)

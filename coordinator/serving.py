@@ -1,0 +1,208 @@
+"""What the coordinator answers: lease requests, submissions, policy and status queries, and the
+workers' tokens coming and going. Decisions are functions of the run's state (coordinator/state.py)
+taken under its lock, and return protocol messages; the handlers at the bottom turn a bus.Request's
+bytes into those decisions and back, so every rule here is testable without a bus.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable
+
+from props.sampling import gains_from_draws
+from protocol import Ack, Lease, LeaseRequest, ProtocolError, Reject, Submit, Wait, decode
+
+from .events import EventLog
+from .leases import check_submit
+from .state import IterationState, Phase, RunState
+
+log = logging.getLogger("props.coordinator")
+MAX_STRIKES = 3  # expired leases after which a worker gets no more in this batch (unless a result of it is accepted)
+MAX_REASON = 512  # characters of a refusal's reason (UTF-8: at most 2 KiB, under the 4 KiB string cap)
+MAX_PARKED = 1024  # lease requests held at once; beyond, "wait" (a flood must not pile up queries)
+
+
+class Serving:
+    """The answers of run `run` (cost bound b) from `state`; refusals are counted there and queued
+    on `events`. `status_body()` gives the rest of a status record (config, task spec)."""
+
+    def __init__(self, state: RunState, run: str, b: float, events: EventLog, status_body: Callable[[], dict]) -> None:
+        self.state, self.run, self.b, self.events, self.status_body = state, run, b, events, status_body
+
+    # ---- decisions (pure but for the state they read and count into) ------------------------------
+    def refusal(self, it: int, code: str, reason: str, count: bool = True) -> Reject:
+        """A Reject, counted and queued as an event. A reason may quote the offending input: it is kept
+        short, or a huge field would make a Reject over the message cap (no reply at all) or over the
+        string cap (no reader could decode it)."""
+        if len(reason) > MAX_REASON:
+            reason = reason[: MAX_REASON - 20] + f"... ({len(reason)} chars)"
+        if count:
+            with self.state.lock:
+                self.state.rejected[code] += 1
+            self.events.queue("input_rejected", {"code": code, "reason": reason})
+        return Reject(run=self.run, it=it, code=code, reason=reason)
+
+    def read(self, payload: bytes | None, *types):
+        """The message, or the Reject that refuses it (malformed, or of another run)."""
+        try:
+            msg = decode(payload, *types)
+        except ProtocolError as e:
+            return self.refusal(0, e.code, str(e))
+        if msg.run != self.run:
+            return self.refusal(msg.it, "wrong_run", f"this coordinator runs {self.run!r}, not {msg.run!r}")
+        return msg
+
+    def lease_reply(self, req: LeaseRequest, now: float) -> Lease | Wait:
+        """The answer to a lease request now (under the lock): a lease, or why to wait."""
+        s, cur = self.state, self.state.current
+        s.workers.asked(req.worker)
+        shown = cur.it if cur.policy is not None else 0  # no batch was published yet: none to name
+        if s.phase == Phase.FINISHED:
+            return Wait(run=self.run, it=shown, retry_s=1.0, reason="run finished", finished=True)
+        if s.phase != Phase.COLLECT:
+            # Short: the push of the next policy normally wakes the worker sooner, but the run may
+            # end instead, and a worker that asks again soon learns it and leaves at once.
+            return Wait(run=self.run, it=shown, retry_s=0.05, reason=f"coordinator is in {s.phase}")
+        if req.worker in s.workers.quarantined:
+            return Wait(run=self.run, it=cur.it, retry_s=60.0, reason="quarantined: an audit found your results wrong")
+        if s.workers.strikes[req.worker] >= MAX_STRIKES:
+            # Its leases keep expiring: no more work for it until one of its results is accepted
+            # (a backup lease it already holds may still bring one).
+            return Wait(run=self.run, it=cur.it, retry_s=1.0, reason=f"{MAX_STRIKES} of your leases expired; no more leases")
+        active = s.workers.active(req.worker)
+        rec = cur.book.grant(req.worker, req.rate, len(active), now, s.workers.pool_rate(req.worker, req.rate, active),
+                             s.workers.ref_rate(req.worker))
+        if rec is None:
+            return Wait(run=self.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
+        return Lease(run=self.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
+                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased, key=rec.key)
+
+    def submission(self, sub: Submit) -> tuple[Ack | Reject, IterationState | None]:
+        """(the answer, the batch this submission completed or None)."""
+        s = self.state
+        with s.lock:
+            cur, phase = s.current, s.phase
+        if cur.policy is None:  # nothing published yet
+            return self.refusal(sub.it, "not_ready", "no batch is being collected yet"), None
+        if sub.it > cur.it:
+            return self.refusal(sub.it, "wrong_iteration", f"iteration {sub.it} is ahead of the current {cur.it}"), None
+        if sub.it < cur.it or phase != Phase.COLLECT:
+            # Late: that batch is complete and the first valid results won. Acknowledge, so the
+            # worker stops retrying, with every sample counted as a duplicate.
+            with s.lock:
+                s.rejected["stale"] += 1
+            return Ack(run=self.run, it=sub.it, lease=sub.lease, accepted=0, duplicates=sub.stop - sub.start), None
+        rec = cur.book.known(sub.lease)
+        expected = None
+
+        def gains():
+            nonlocal expected
+            expected = gains_from_draws(cur.plan, cur.draws.fill(sub.start, sub.stop))
+            return expected
+
+        refused = check_submit(sub, rec, quarantined=s.workers.quarantined, n=cur.plan.n, expected=gains, b=self.b)
+        if refused is not None:
+            return self.refusal(sub.it, *refused), None
+        with s.lock:
+            if s.current is not cur:  # the batch moved on while we checked
+                accepted, dup, complete = 0, sub.stop - sub.start, False
+            else:
+                accepted, dup = cur.book.accept(rec, sub.start, expected, sub.costs, sub.collided)
+                complete = cur.book.complete
+                if accepted:
+                    s.workers.delivered(sub.worker, sub.stop - sub.start, time.monotonic() - rec.issued)
+        return Ack(run=self.run, it=sub.it, lease=sub.lease, accepted=accepted, duplicates=dup), cur if complete else None
+
+    def worker_seen(self, worker: str, appeared: bool) -> None:
+        """A worker's token appeared or went: a worker gone has its leases closed (their indices free)."""
+        s = self.state
+        if appeared:
+            with s.lock:
+                s.workers.joined(worker)
+            self.events.queue("worker_joined", {"worker": worker})
+            return
+        with s.lock:
+            s.workers.left(worker)
+            dropped = s.current.book.drop_worker(worker)
+        self.events.queue("worker_left", {"worker": worker})
+        for rec in dropped:
+            self.events.queue("lease_expired", {"lease": rec.lease, "worker": worker, "start": rec.start,
+                                                "stop": rec.stop, "why": "worker left"})
+
+    # ---- handlers: bytes in, bytes out ----------------------------------------------------------------
+    def on_lease(self, request) -> None:
+        req = self.read(request.payload, LeaseRequest)
+        if isinstance(req, Reject):
+            request.refuse(req.encode())
+            return
+        s = self.state
+        with s.lock:
+            if s.between_batches() and len(s.parked) < MAX_PARKED:
+                # Held, not answered "wait": the next policy is being computed (or is about to be:
+                # the batch is in) and answer_parked() answers with a lease of it at once, a push
+                # and a lease round trip sooner than a worker woken by the push could ask (the
+                # worker waits within its query timeout: an update takes milliseconds).
+                s.parked.append((request, req))
+                request.hold()
+                return
+            reply = self.lease_reply(req, time.monotonic())
+        request.answer(reply.encode())
+
+    def answer_parked(self) -> None:
+        """Answer the lease requests held during the update, as they would be answered now."""
+        s = self.state
+        with s.lock:
+            held, s.parked = s.parked, []
+            replies = [(request, self.lease_reply(req, time.monotonic())) for request, req in held]
+        for request, reply in replies:
+            try:
+                request.answer(reply.encode())
+            except Exception as e:  # the worker gave up meanwhile: its lease expires like any other
+                log.info("a held lease request could not be answered: %s", e)
+            finally:
+                request.close()
+
+    def on_submit(self, request) -> None:
+        sub = self.read(request.payload, Submit)
+        if isinstance(sub, Reject):
+            request.refuse(sub.encode())
+            return
+        reply, completed = self.submission(sub)
+        # The batch is announced complete after the reply: the main thread wakes into the update
+        # and holds the GIL for milliseconds; an ack sent after that reached its worker up to
+        # 7 ms late (measured), and that worker then prepared its next lease late.
+        try:
+            if isinstance(reply, Reject):
+                request.refuse(reply.encode())
+            else:
+                request.answer(reply.encode())
+        finally:
+            if completed is not None:
+                completed.done.set()
+
+    def on_policy(self, request) -> None:
+        cur = self.state.current
+        if cur.policy is None:
+            request.refuse(Reject(run=self.run, it=0, code="not_ready", reason="no policy yet").encode())
+        else:
+            request.answer(cur.policy.encode())
+
+    def on_status(self, request) -> None:
+        request.answer(self.status_record())
+
+    def status_record(self) -> bytes:
+        from protocol import records
+
+        s = self.state
+        cur = s.current
+        with s.lock:
+            body = {
+                "state": str(s.phase),
+                **self.status_body(),
+                "workers": sorted(s.workers.tokens),
+                "collected": cur.book.n_filled,
+                "progress": s.latest,
+                "rejected": dict(s.rejected),
+                "stopped_by": s.finished_reason,
+            }
+        return records.encode_record(records.STATUS, self.run, cur.it, body)

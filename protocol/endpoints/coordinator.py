@@ -1,0 +1,70 @@
+"""The coordinator's side of the bus: its token, its four queryables, the workers' tokens it watches
+and its four publications, behind plain handlers and plain `publish_*` verbs.
+
+    endpoint = CoordinatorEndpoint(session, RunKeys(run), handlers)   # declares everything
+    endpoint.publish_policy(raw)                                       # msgpack bytes
+    endpoint.close()                                                   # undeclares, newest first
+
+Handlers get a bus.Request (payload bytes, answer/refuse/hold) or, for liveliness, (worker id,
+appeared); they run on zenoh threads and must not block.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from .. import bus
+from ..keys import RunKeys
+
+
+@dataclass(frozen=True)
+class CoordinatorHandlers:
+    lease: Callable[[bus.Request], None]
+    submit: Callable[[bus.Request], None]
+    policy: Callable[[bus.Request], None]
+    status: Callable[[bus.Request], None]
+    worker: Callable[[str, bool], None]  # (worker id, its token appeared)
+
+
+class CoordinatorEndpoint:
+    def __init__(self, session, keys: RunKeys, handlers: CoordinatorHandlers) -> None:
+        self.keys = keys
+        self._policy = bus.publisher(session, keys.policy, bus.MSGPACK)
+        self._progress = bus.publisher(session, keys.progress, bus.JSON)
+        self._events = bus.publisher(session, keys.events, bus.JSON)
+        self._certificate = bus.publisher(session, keys.certificate, bus.JSON)
+
+        def on_token(key: str, appeared: bool) -> None:
+            worker = keys.worker_of(key)
+            if worker is not None:
+                handlers.worker(worker, appeared)
+
+        self._handles = [
+            bus.token(session, keys.alive_coordinator),
+            bus.serve(session, keys.lease, handlers.lease, bus.MSGPACK),
+            bus.serve(session, keys.submit, handlers.submit, bus.MSGPACK),
+            bus.serve(session, keys.policy, handlers.policy, bus.MSGPACK),
+            bus.serve(session, keys.status, handlers.status, bus.JSON),
+            bus.watch_tokens(session, keys.alive_workers, on_token, history=True),
+        ]
+
+    def publish_policy(self, raw: bytes) -> None:
+        self._policy.put(raw)
+
+    def publish_progress(self, raw: bytes) -> None:
+        self._progress.put(raw)
+
+    def publish_event(self, raw: bytes) -> None:
+        self._events.put(raw)
+
+    def publish_certificate(self, raw: bytes) -> None:
+        self._certificate.put(raw)
+
+    def close(self) -> None:
+        """Undeclare the token, the queryables and the subscriber, newest first (the session may
+        already be closing: what cannot be undeclared is gone anyway)."""
+        for h in reversed(self._handles):
+            try:
+                h.undeclare()
+            except Exception:
+                pass

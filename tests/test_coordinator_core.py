@@ -1,0 +1,201 @@
+"""The coordinator's rooms without a bus: the state and the decisions serving.py takes on it, the
+audit's verdicts, the batch sizing and the event log's aggregation, each on real parts (the real
+quadratic task, LeaseBook, protocol messages, files), like check_submit and LeaseBook."""
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from coordinator import audit
+from coordinator.events import EventLog
+from coordinator.leases import LeaseBook, LeasePolicy
+from coordinator.serving import MAX_STRIKES, Serving
+from coordinator.sizing import Sizer, delivered
+from coordinator.state import ExpectedDraws, IterationState, Phase, RunState
+from props.sampling import SamplingPlan, context_seeds, draw_gains
+from protocol import Ack, Lease, LeaseRequest, Policy, Reject, Submit, Wait
+from coordinator.config import RunConfig
+from rollout_worker.tasks import make_task
+
+RUN, SEED, M = "core", 11, 12
+
+
+@pytest.fixture
+def task():
+    return make_task(RunConfig(task="quadratic").task_spec())
+
+
+def publish(state: RunState, task, it: int = 0) -> IterationState:
+    """What Coordinator.publish does to the state: a new batch, and the phase to collect."""
+    plan = SamplingPlan(mu=np.full(task.n, 0.5), factor=np.full(task.n, 0.2))
+    policy = Policy(run=RUN, it=it, job="train", task=task.spec, algorithm="props", M=M, seed=SEED, mu=plan.mu,
+                    factor=plan.factor, antithetic=False, b=float(task.cost_bound))
+    book = LeaseBook(M, task.n, LeasePolicy(first_size=4, max_size=4))
+    state.current = IterationState(it, plan, policy, book, time.monotonic(), ExpectedDraws(SEED, it, M, task.n, False))
+    state.workers.new_batch()
+    state.phase = Phase.COLLECT
+    return state.current
+
+
+def results(task, cur: IterationState, lease: Lease, worker: str, lie: bool = False) -> Submit:
+    idx = np.arange(lease.start, lease.stop)
+    xi = draw_gains(cur.plan, SEED, cur.it, idx)
+    sim = task.simulate(xi, context_seeds(SEED, cur.it, idx))
+    costs = sim.costs * (0.5 if lie else 1.0)
+    return Submit(run=RUN, it=cur.it, lease=lease.lease, worker=worker, start=lease.start, stop=lease.stop, xi=xi,
+                  costs=costs, collided=sim.collided, sim_s=0.01, key=lease.key)
+
+
+@pytest.fixture
+def room(tmp_path, task):
+    state = RunState(IterationState.nothing(0, task.n))
+    events = EventLog(RUN, tmp_path / "events.jsonl", lambda: state.current.it)
+    return state, events, Serving(state, RUN, float(task.cost_bound), events, lambda: {"config": {}, "task_spec": task.spec})
+
+
+def test_a_run_that_published_nothing_serves_no_work_and_names_no_batch(room):
+    state, _, serving = room
+    assert state.phase == Phase.STARTING and state.current.book.M == 0 and state.current.policy is None
+    wait = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="w", rate=0.0), time.monotonic())
+    assert isinstance(wait, Wait) and wait.it == 0 and wait.reason == "coordinator is in starting"
+    sub = Submit(run=RUN, it=0, lease=1, worker="w", start=0, stop=1, xi=np.zeros((1, 2)), costs=np.zeros(1),
+                 collided=np.zeros(1, bool), sim_s=0.0)
+    reply, completed = serving.submission(sub)
+    assert isinstance(reply, Reject) and reply.code == "not_ready" and completed is None
+    assert state.rejected == {"not_ready": 1}
+
+
+def test_honest_results_fill_the_batch_once_and_the_last_one_completes_it(room, task):
+    state, _, serving = room
+    cur = publish(state, task)
+    serving.worker_seen("w", True)
+    completed = None
+    while not cur.book.complete:
+        lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="w", rate=100.0), time.monotonic())
+        assert isinstance(lease, Lease)
+        sub = results(task, cur, lease, "w")
+        ack, completed = serving.submission(sub)
+        assert isinstance(ack, Ack) and ack.accepted == lease.stop - lease.start and ack.duplicates == 0
+        again, _ = serving.submission(sub)  # a retry of the same submission counts nothing twice
+        assert isinstance(again, Ack) and again.accepted == 0 and again.duplicates == lease.stop - lease.start
+    assert completed is cur and cur.book.n_filled == M
+    assert state.workers.working == {"w"} and "w" in state.workers.measured
+    # The batch is in and the update runs: a late submission is acknowledged as all duplicates.
+    state.phase = Phase.UPDATE
+    late, _ = serving.submission(sub)
+    assert isinstance(late, Ack) and late.accepted == 0 and state.rejected["stale"] == 1
+    assert state.between_batches()
+
+
+def test_refusals_are_counted_queued_and_written_as_one_aggregated_event(room, task, tmp_path):
+    state, events, serving = room
+    cur = publish(state, task)
+    serving.worker_seen("w", True)
+    lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="w", rate=0.0), time.monotonic())
+    forged = results(task, cur, lease, "w")
+    forged = Submit(**{**forged.__dict__, "xi": forged.xi + 1.0})
+    for _ in range(50):
+        reply, _ = serving.submission(forged)
+        assert isinstance(reply, Reject) and reply.code == "forged_gains"
+    assert serving.read(b"\x00garbage", Submit).code == "malformed"
+    assert state.rejected == {"forged_gains": 50, "malformed": 1} and cur.book.n_filled == 0
+    events.flush(force=True)
+    lines = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    joined = [e for e in lines if e["event"] == "worker_joined"]
+    rejected = [e for e in lines if e["event"] == "input_rejected"]
+    assert len(joined) == 1 and len(rejected) == 1  # 51 refusals, one event
+    assert rejected[0]["detail"]["counts"] == {"forged_gains": 50, "malformed": 1}
+
+
+def test_a_worker_whose_leases_keep_expiring_gets_no_more_and_a_quarantined_one_none(room, task):
+    state, _, serving = room
+    publish(state, task)
+    serving.worker_seen("slow", True)
+    state.workers.strikes["slow"] = MAX_STRIKES
+    wait = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="slow", rate=1.0), time.monotonic())
+    assert isinstance(wait, Wait) and "expired" in wait.reason
+    state.workers.quarantined.add("liar")
+    wait = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="liar", rate=1.0), time.monotonic())
+    assert isinstance(wait, Wait) and wait.reason.startswith("quarantined")
+    state.phase = Phase.FINISHED
+    wait = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="slow", rate=1.0), time.monotonic())
+    assert isinstance(wait, Wait) and wait.finished
+
+
+def test_a_worker_that_leaves_frees_its_leases(room, task):
+    state, events, serving = room
+    cur = publish(state, task)
+    serving.worker_seen("w", True)
+    serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="w", rate=0.0), time.monotonic())
+    assert cur.book.outstanding() > 0
+    serving.worker_seen("w", False)
+    assert "w" not in state.workers.tokens and not any(r.open for r in cur.book.leases.values())
+    kinds = []
+    while not events.outbox.empty():
+        kinds.append(events.outbox.get_nowait()[0])
+    assert kinds == ["worker_joined", "worker_left", "lease_expired"]
+
+
+def test_the_audit_names_the_liar_and_recompute_restores_the_truth(room, task):
+    state, _, serving = room
+    cur = publish(state, task)
+    for w in ("honest", "liar"):
+        serving.worker_seen(w, True)
+    while not cur.book.complete:
+        for w in ("honest", "liar"):
+            lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker=w, rate=0.0), time.monotonic())
+            if isinstance(lease, Lease):
+                serving.submission(results(task, cur, lease, w, lie=(w == "liar")))
+    book = cur.book
+    names = list(book.sources)
+    verdict = audit.audit_batch(task, SEED, 0, "train", book.xi, book.costs, book.collided, book.source.copy(), names,
+                                fraction=1.0)
+    assert verdict.liars == ("liar",) and verdict.audited == M and verdict.mismatches["liar"] == verdict.checked["liar"] > 0
+    source = book.source.copy()
+    costs, collided, r = audit.recompute(task, SEED, 0, "train", book.xi, book.costs, book.collided, source, names, {"liar"})
+    truth = task.simulate(book.xi, context_seeds(SEED, 0, np.arange(M)))
+    np.testing.assert_array_equal(costs, truth.costs)
+    assert r.samples == r.changed == int(np.count_nonzero(book.source == names.index("liar")))
+    assert np.all(source[book.source == names.index("liar")] == -1)  # recomputed: nobody's anymore
+    assert audit.audit_batch(task, SEED, 0, "train", book.xi, book.costs, book.collided, book.source, names, 0.0) is audit.NOTHING
+
+
+def test_the_sizer_measures_from_the_first_result_and_ignores_the_quarantined(room, task):
+    state, _, serving = room
+    cur = publish(state, task)
+    sizer = Sizer(2.0)
+    assert not sizer.observe(10.0, 0, False, lambda: {})  # nothing in yet: the clock has not started
+    assert not sizer.observe(11.0, 4, False, lambda: {"a": 4})
+    assert not sizer.observe(11.5, 8, False, lambda: pytest.fail("read once, at the first result"))
+    assert sizer.observe(13.0, 40, False, lambda: {})  # the window (2 s) has passed
+    sized = sizer.size(13.0, {"a": 404, "liar": 10_000}, {"liar"}, floor=10, even=False)
+    assert sized.rollouts_per_s == pytest.approx(200.0) and sized.M == 400 and sized.workers == ["a"]
+    assert delivered(cur.book) == {}
+
+
+def test_joins_and_leaves_beyond_a_few_per_window_are_summarized_not_written_one_by_one(tmp_path):
+    """14,000 tokens coming and going in 62 s (the churn measured before: 28,001 events, 58 KB/s):
+    a few events of each kind per window, then one summary per window that counts the rest."""
+    from coordinator.events import PER_WINDOW
+
+    now = [1000.0]
+    log = EventLog(RUN, tmp_path / "events.jsonl", lambda: 0, clock=lambda: now[0])
+    for i in range(14_000):
+        log.queue("worker_joined", {"worker": f"ghost-{i}"})
+        log.queue("worker_left", {"worker": f"ghost-{i}"})
+        if i % 11 == 0:  # about 50 ms apart: the main loop's flush
+            now[0] += 62.0 / 14_000 * 11
+            log.flush()
+    log.flush(force=True)
+    lines = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    single = Counter(e["event"] for e in lines if e["event"] in ("worker_joined", "worker_left"))
+    summaries = [e["detail"] for e in lines if e["event"] == "events_summarized"]
+    for kind in ("worker_joined", "worker_left"):
+        assert single[kind] <= PER_WINDOW * 64  # 62 windows of 1 s, and the last partial one
+        assert single[kind] + sum(d["counts"].get(kind, 0) for d in summaries) == 14_000  # nothing unaccounted
+    assert all(len(d["examples"]["worker_joined"]) <= 8 for d in summaries if "worker_joined" in d["examples"])
+    assert (tmp_path / "events.jsonl").stat().st_size / 62 < 4000  # bytes per second
