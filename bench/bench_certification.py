@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import free_port, machine  # noqa: E402
-from coordinator.evaluation import certification  # noqa: E402
+from coordinator import certification  # noqa: E402
 from props.certificate import certify_held_out  # noqa: E402
 from props.sampling import context_seeds, gains_from_draws, standard_draws  # noqa: E402
 from rollout_worker.tasks import make_task  # noqa: E402

@@ -32,7 +32,7 @@ import numpy as np
 from . import checkpoint as ckpt
 from .app import LocalWorkersFailed, start
 from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig, read_saved_config
-from .evaluation.certification import CERTIFICATE
+from .certification import CERTIFICATE
 
 log = logging.getLogger("props.api")
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Callable
 
 from . import audit
-from .evaluation import certification
+from . import certification
 
 
 def claims(batch: Callable, targets: list, final_iteration: int, task, config, quarantined: set[str],

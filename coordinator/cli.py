@@ -258,7 +258,7 @@ def certify(
     (the controller a robot runs), each on K samples drawn after they were fixed, from seed streams no
     training batch uses. Writes certificate.json and certificate_batch.npz and publishes the
     certificate; the same K and gains give the same certificate as the run's own."""
-    from .evaluation import certification
+    from . import certification
 
     options = {"listen": listen or None, "connect": connect or None, "zenoh_config": zenoh_config,
                "worker_zenoh_config": worker_zenoh_config, "local_workers": local_workers, "certify_samples": samples}

@@ -29,8 +29,7 @@ from protocol.messages import MAX_SAMPLES
 from protocol import records
 from rollout_worker.tasks import make_task, published_spec
 
-from . import audit, certify_phase, update
-from .evaluation import certification
+from . import audit, certification, certify_phase, update
 from . import checkpoint as ckpt
 from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig
 from .events import EventLog

@@ -24,7 +24,7 @@ import pytest
 from scipy import integrate, stats
 
 from coordinator.config import RunConfig
-from coordinator.evaluation import certification
+from coordinator import certification
 from props.certificate import certify_held_out
 from props.sampling import SamplingPlan, context_seeds, gains_from_draws, standard_draws
 from protocol.messages import MAX_SAMPLES

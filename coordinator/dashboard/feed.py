@@ -10,7 +10,7 @@ from pathlib import Path
 from protocol import bus, keys
 
 from .. import checkpoint as ckpt
-from ..evaluation.certification import CERTIFICATE
+from ..certification import CERTIFICATE
 from .model import Board
 
 STATUS_EVERY_S = 1.0

@@ -410,7 +410,7 @@ def analyze(eval_dir: Path, figures: bool = True) -> dict:
 
 def held_out_certificates(eval_dir: Path, alg: str, trials: int) -> dict[str, list]:
     """{target: [its claim in trial t, or None]} from the training runs' certificate.json files."""
-    from .certification import CERTIFICATE, TARGETS
+    from ..certification import CERTIFICATE, TARGETS
 
     out: dict[str, list] = {t: [] for t in TARGETS}
     for trial in range(trials):

@@ -23,7 +23,7 @@ from props.certificate import certify_held_out
 from props.sampling import FixedGains, SamplingPlan, context_seeds
 from protocol import records
 
-from .. import checkpoint as ckpt
+from . import checkpoint as ckpt
 
 CERTIFICATE = "certificate.json"
 CERTIFICATE_BATCH = "certificate_batch.npz"
