@@ -109,7 +109,7 @@ def text(target: dict) -> str:
     """One claim as a person reads it, e.g. "held-out, 3000 rollouts: with probability >= 95% the
     controller with gains (0.71, 0.80, 6.9, 8.0) collides in <= 7.9% of random contexts and its
     expected cost is <= 3.1"."""
-    from ..display import bound_text
+    from .display import bound_text
 
     what = (f"the controller with gains ({', '.join(f'{g:.3g}' for g in target['gains'])})" if target["target"] == "controller"
             else "the final policy (gains drawn from it)")
