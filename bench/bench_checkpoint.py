@@ -1,22 +1,31 @@
-"""Checkpoint write time per iteration: the old pickle format beside the new plain-data one.
+"""Checkpoint write time per iteration: the old pickle format beside the plain-data one, with and
+without its redundancy (two generations, a copy of each shared part) and its signature.
 
     python bench/bench_checkpoint.py [--iterations 30] [--dir DIR]
 
-The coordinator checkpoints after every iteration. Both formats are timed in steady state (the
+The coordinator checkpoints after every iteration. Every variant is timed in steady state (the
 replay full: L = 20 batches of M samples of the car's n = 4 gains, a PROPS state), on the same
 disk, side by side in one run, fsyncs included:
 
 - old (format 1, re-implemented here only for comparison): the whole state, replay included, as one
   pickle, written atomically (temp, fsync, rename, directory fsync) every iteration;
-- new (format 2, coordinator/checkpoint.py): the batch that joined the replay, once, the state's
-  arrays and the manifest (each atomically, the manifest last), then the batch that left deleted.
+- one generation (format 2 as it was, PartStore(redundant=False)): the batch that joined the
+  replay, once, the state's arrays and the manifest (each atomically, the manifest last), then the
+  batch that left deleted;
+- two generations (PartStore(), the default): the same, plus a copy of the new batch and the last
+  good manifest kept as checkpoint.prev.json (a hard link), so that one bad file leaves a whole
+  checkpoint;
+- signed: two generations with a state key (HMAC-SHA-256 of the manifest).
 
-Reported per M: median and 90th percentile of the write time per iteration, and the bytes written
-per iteration. The directory (default: a fresh one under the system temp dir) decides the disk.
+Reported per M: median and 90th percentile of the write time per iteration, the bytes written per
+iteration and the bytes the checkpoint holds on disk (config.json aside); then the cost of the signature alone (signing
+and checking one manifest). The directory (default: a fresh one under the system temp dir) decides
+the disk.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pickle
 import shutil
@@ -69,9 +78,12 @@ def old_format(run_dir: Path, M: int, iterations: int, alg, state, pool: list[Ba
     return times, size
 
 
-def new_format(run_dir: Path, M: int, iterations: int, alg, state, pool: list[Batch]) -> tuple[list[float], int]:
-    """Format 2: one batch file per iteration, the state's arrays, the manifest; the old batch deleted."""
-    store = ckpt.PartStore()
+def new_format(run_dir: Path, M: int, iterations: int, alg, state, pool: list[Batch], redundant: bool = False,
+               key: ckpt.StateKey | None = None) -> tuple[list[float], int, int]:
+    """Format 2/3: one batch file per iteration, the state's arrays, the manifest; the old batch deleted.
+    redundant: and a copy of the batch, and the last good manifest kept. key: the manifest signed.
+    Returns the times, the bytes written per iteration, and the bytes of the checkpoint on disk."""
+    store = ckpt.PartStore(redundant=redundant, key=key)
     ckpt.write_config(run_dir, store, {"config": {"M": M, "L": L}, "task_spec": {"name": "car"}})
     values, arrays = alg.state_to_data(state)
 
@@ -82,13 +94,51 @@ def new_format(run_dir: Path, M: int, iterations: int, alg, state, pool: list[Ba
                                run_state=run_state(it))
 
     ckpt.save_checkpoint(run_dir, store, checkpoint(L))  # the replay full: steady state from here
-    times, size = [], 0
-    for it in range(L + 1, L + 1 + iterations):
-        t = time.perf_counter()
-        ckpt.save_checkpoint(run_dir, store, checkpoint(it))
-        times.append(time.perf_counter() - t)
-        size = sum((run_dir / f).stat().st_size for f in (ckpt.batch_file(it - 1), ckpt.state_file(it), ckpt.CHECKPOINT))
-    return times, size
+    ckpt.save_checkpoint(run_dir, store, checkpoint(L + 1))  # and the older generation in place
+    written = []
+    real = ckpt.atomic_write
+
+    def counting(path, data, sync_dir=True):
+        written[-1] += len(data)
+        return real(path, data, sync_dir)
+
+    times = []
+    ckpt.atomic_write = counting
+    try:
+        for it in range(L + 2, L + 2 + iterations):
+            written.append(0)
+            t = time.perf_counter()
+            ckpt.save_checkpoint(run_dir, store, checkpoint(it))
+            times.append(time.perf_counter() - t)
+    finally:
+        ckpt.atomic_write = real
+    on_disk = sum(p.stat().st_size for p in run_dir.rglob("*") if p.is_file() and p.name != ckpt.CONFIG
+                  and p.name != Path(ckpt.CONFIG_COPY).name)
+    return times, int(statistics.median(written)), on_disk
+
+
+def signature_cost(run_dir: Path, key: ckpt.StateKey, repeats: int = 2000) -> tuple[float, float, int]:
+    """Microseconds to sign one manifest (the HMAC of its canonical JSON, as save_checkpoint does) and
+    to check it (as a reader does), and the manifest's size."""
+    raw = (run_dir / ckpt.CHECKPOINT).read_bytes()
+    body = json.loads(raw)
+    unsigned = {**body, "signature": None}
+    t = time.perf_counter()
+    for _ in range(repeats):
+        ckpt._signature(unsigned, key)
+    sign = (time.perf_counter() - t) / repeats
+    t = time.perf_counter()
+    for _ in range(repeats):
+        ckpt._check_signature(run_dir / ckpt.CHECKPOINT, body, key)
+    check = (time.perf_counter() - t) / repeats
+    return 1e6 * sign, 1e6 * check, len(raw)
+
+
+VARIANTS = (  # name, redundant, signed
+    ("one generation (format 2)", False, False),
+    ("two generations + copies", True, False),
+    ("two generations, signed", True, True),
+)
 
 
 def main() -> None:
@@ -103,33 +153,48 @@ def main() -> None:
           f"{args.iterations} iterations each, fsync included")
     alg = make_algorithm("props", {"M": 300, "L": L})
     state = alg.init(np.zeros(N), 1.0)
-    # The unit both formats pay for: one atomic write (temp, fsync, rename, directory fsync) of 4 KB.
+    key = ckpt.create_state_key(root / ckpt.STATE_KEY)
+    # The unit every format pays for: one atomic write (temp, fsync, rename, directory fsync) of 4 KB.
     unit = []
     for _ in range(3 * args.iterations):
         t = time.perf_counter()
         ckpt.atomic_write(root / "unit", b"\0" * 4096)
         unit.append(time.perf_counter() - t)
     print(f"one atomic 4 KB write: median {1e3 * statistics.median(unit):.2f} ms, "
-          f"p90 {1e3 * statistics.quantiles(unit, n=10)[-1]:.2f} ms (old: 1 per iteration; new: 3 and one more directory fsync)")
-    print(f"{'M':>6} | {'format':<29} | {'median ms':>9} | {'p90 ms':>8} | {'bytes written / iteration':>25}")
+          f"p90 {1e3 * statistics.quantiles(unit, n=10)[-1]:.2f} ms (old: 1 per iteration; one generation: 3 and one "
+          f"more directory fsync; two generations: 4, a hard link and the same directory fsyncs)")
+    print(f"{'M':>6} | {'format':<29} | {'median ms':>9} | {'p90 ms':>8} | {'bytes written / iteration':>25} | "
+          f"{'bytes on disk':>13}")
     try:
         for M in args.M:
             pool = batches(M, L + 1, alg, state)
-            # Interleaved rounds, so that a burst of load on the shared machine hits both formats.
-            old_t, new_t, old_b, new_b = [], [], 0, 0
+            # Interleaved rounds, so that a burst of load on the shared machine hits every variant.
+            times = {name: [] for name in ("old: pickle of everything", *(v[0] for v in VARIANTS))}
+            sizes = {}
             for rnd in range(3):
-                d_old, d_new = root / f"old-{M}-{rnd}", root / f"new-{M}-{rnd}"
-                d_old.mkdir()
-                d_new.mkdir()
-                t, old_b = old_format(d_old, M, args.iterations, alg, state, pool)
-                old_t += t
-                t, new_b = new_format(d_new, M, args.iterations, alg, state, pool)
-                new_t += t
-                shutil.rmtree(d_old)
-                shutil.rmtree(d_new)
-            for name, t, size in (("old: pickle of everything", old_t, old_b), ("new: batch + state + manifest", new_t, new_b)):
+                d = root / f"old-{M}-{rnd}"
+                d.mkdir()
+                t, size = old_format(d, M, args.iterations, alg, state, pool)
+                times["old: pickle of everything"] += t
+                sizes["old: pickle of everything"] = (size, size)
+                shutil.rmtree(d)
+                for name, redundant, signed in VARIANTS:
+                    d = root / f"new-{M}-{rnd}-{redundant}-{signed}"
+                    d.mkdir()
+                    t, written, on_disk = new_format(d, M, args.iterations, alg, state, pool, redundant,
+                                                     key if signed else None)
+                    times[name] += t
+                    sizes[name] = (written, on_disk)
+                    if signed and rnd == 0 and M == args.M[0]:
+                        cost = signature_cost(d, key)
+                    shutil.rmtree(d)
+            for name, t in times.items():
                 q = statistics.quantiles(t, n=10)
-                print(f"{M:>6} | {name:<29} | {1e3 * statistics.median(t):>9.2f} | {1e3 * q[-1]:>8.2f} | {size:>25,}")
+                print(f"{M:>6} | {name:<29} | {1e3 * statistics.median(t):>9.2f} | {1e3 * q[-1]:>8.2f} | "
+                      f"{sizes[name][0]:>25,} | {sizes[name][1]:>13,}")
+        sign, check, size = cost
+        print(f"signature: {sign:.1f} us to sign and {check:.1f} us to check one manifest of {size:,} bytes "
+              f"(HMAC-SHA-256 of its canonical JSON, M = {args.M[0]}, L = {L})")
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

@@ -112,6 +112,13 @@ def batch_names(iterations) -> list[str]:
     return [Path(ckpt.batch_file(i)).name for i in iterations]
 
 
+def kept_parts(batches, states) -> list[str]:
+    """checkpoint/ holding the two kept generations: their batches, each with its copy, their states
+    and the copy of config.json."""
+    copies = [Path(ckpt.copy_file(ckpt.batch_file(i))).name for i in batches]
+    return sorted(batch_names(batches) + copies + [Path(ckpt.CONFIG_COPY).name] + [f"state-{i:06d}.npz" for i in states])
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """The uninterrupted runs, one per algorithm: their policies and final policy."""
@@ -159,10 +166,11 @@ def copy_run(interrupted, algorithm: str, tmp_path: Path) -> tuple[RunConfig, Pa
 @pytest.mark.parametrize("algorithm", ["props", "cmaes"])
 def test_run_stopped_mid_run_and_resumed_gives_the_uninterrupted_runs_policies(algorithm, tmp_path, interrupted, reference):
     cfg, run_dir, at = copy_run(interrupted, algorithm, tmp_path)
-    # Incremental: each batch in its own file; PROPS keeps the window's, CMA-ES every one (it rebuilds
-    # pycma's state from them).
-    kept = range(at - L, at) if algorithm == "props" else range(at)
-    assert parts(run_dir) == batch_names(kept) + [f"state-{at:06d}.npz"]
+    # Incremental: each batch in its own file; PROPS keeps the windows of the two kept generations,
+    # CMA-ES every batch (it rebuilds pycma's state from them).
+    assert ckpt.read_manifest(run_dir, name=ckpt.PREVIOUS)["iteration"] == at - 1
+    kept = range(at - 1 - L, at) if algorithm == "props" else range(at)
+    assert parts(run_dir) == kept_parts(kept, [at - 1, at])
     inode = (run_dir / ckpt.batch_file(at - 1)).stat().st_ino
     final = Run(cfg, resume=True).join()
     assert policies(ckpt.read_progress(run_dir)) == reference[algorithm]["policies"]
@@ -170,9 +178,11 @@ def test_run_stopped_mid_run_and_resumed_gives_the_uninterrupted_runs_policies(a
     last = ITERATIONS - 1
     manifest = ckpt.read_manifest(run_dir)
     assert manifest["finished"] and manifest["iteration"] == last
-    kept = range(last + 1 - L, last + 1) if algorithm == "props" else range(last + 1)
-    assert parts(run_dir) == batch_names(kept) + [f"state-{last:06d}.npz"]
-    assert [e["iteration"] for e in manifest["batches"]] == list(kept)
+    older = ckpt.read_manifest(run_dir, name=ckpt.PREVIOUS)
+    assert (older["iteration"], older["finished"]) == (last, False)  # the last iteration's own checkpoint
+    kept = range(last - L, last + 1) if algorithm == "props" else range(last + 1)
+    assert parts(run_dir) == kept_parts(kept, [last])
+    assert [e["iteration"] for e in manifest["batches"]] == (list(kept)[1:] if algorithm == "props" else list(kept))
     if algorithm == "cmaes":  # written once, when it joined the replay: the same file, not a copy
         assert (run_dir / ckpt.batch_file(at - 1)).stat().st_ino == inode
     with pytest.raises(ValueError, match="already finished"):
@@ -316,8 +326,8 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(how, tmp_path, interrup
         manifest.write_text(manifest.read_text().replace(f'"iteration": {at}', f'"iteration": {at - 1}', 1))
         match = "its SHA-256 does not match its contents"
     elif how == "version":
-        rewrite_manifest(run_dir, lambda body: body.update(version=3))
-        match = "checkpoint format version 3; this version of props-coord reads version 2 only"
+        rewrite_manifest(run_dir, lambda body: body.update(version=4))
+        match = "checkpoint format version 4; this version of props-coord reads versions 2 and 3 only"
     elif how == "missing part":
         blame = run_dir / ckpt.state_file(at)
         blame.unlink()
@@ -440,7 +450,11 @@ def small_checkpoint(it: int, batches: dict, alg, state) -> ckpt.Checkpoint:
                            run_state={"rejected": {}, "lease_counts": {}, "predicted": None, "alpha_hints": (None, None), "elapsed_s": 1.0})
 
 
-@pytest.mark.parametrize("free_pages, fails", [(0, "batch"), (1, "state"), (2, "manifest")])
+# The writes of a checkpoint that take a page each: the batch, its copy, the state. The last good
+# manifest is then kept as checkpoint.prev.json by a hard link, freeing the page of the one it
+# replaces, so the new manifest always fits here: a failure of those two is injected in
+# tests/test_checkpoint_recovery.py.
+@pytest.mark.parametrize("free_pages, fails", [(0, "batch"), (1, "batch copy"), (2, "state")])
 def test_a_full_disk_keeps_the_last_good_checkpoint_whichever_write_fails(free_pages, fails, small_disk):
     run_dir = small_disk / "run"
     alg = make_algorithm("props", {"M": 8, "L": 3})
@@ -460,7 +474,7 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_whichever_write_fails(free_p
     filler = fill(small_disk, free_pages)
     with pytest.raises(CheckpointWriteError) as e:
         ckpt.save_checkpoint(run_dir, store, small_checkpoint(3, batches, alg, state))
-    path = {"batch": run_dir / ckpt.batch_file(2), "state": run_dir / ckpt.state_file(3), "manifest": run_dir / ckpt.CHECKPOINT}[fails]
+    path = run_dir / {"batch": ckpt.batch_file(2), "batch copy": ckpt.copy_file(ckpt.batch_file(2)), "state": ckpt.state_file(3)}[fails]
     assert e.value.errno == errno.ENOSPC and e.value.disk_full and e.value.path == path and e.value.last_good == 2
     assert str(e.value) == f"disk full writing {path}: the last good checkpoint is iteration 2; free space and --resume {run_dir}"
     assert (run_dir / ckpt.CHECKPOINT).read_bytes() == before  # no half manifest replaced it
@@ -470,7 +484,8 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_whichever_write_fails(free_p
     filler.unlink()  # space freed: the same checkpoint goes through, and the orphans go
     ckpt.save_checkpoint(run_dir, store, small_checkpoint(3, batches, alg, state))
     assert ckpt.read_manifest(run_dir)["iteration"] == 3
-    assert parts(run_dir) == batch_names([0, 1, 2]) + ["state-000003.npz"]
+    assert parts(run_dir) == kept_parts([0, 1, 2], [2, 3])
+    assert ckpt.read_manifest(run_dir, name=ckpt.PREVIOUS)["iteration"] == 2
 
 
 def test_a_run_that_fills_its_disk_stops_with_the_last_good_checkpoint_and_resumes(small_disk, reference):
