@@ -140,30 +140,92 @@ def pac_upper(costs, b: float, delta: float) -> float:
     return b if result.value is None else min(b, result.value)
 
 
-def _predictable_bets(x: np.ndarray, delta: float) -> np.ndarray:
+def _running_estimates(x: np.ndarray, verified: np.ndarray | None) -> np.ndarray:
+    """sigma2_{t-1}, t = 1..n: Waudby-Smith & Ramdas's regularised running variance before sample t,
+    mu_t = (1/2 + sum_{i<=t} x_i) / (t + 1), sigma2_t = (1/4 + sum_{i<=t} (x_i - mu_i)^2) / (t + 1),
+    sigma2_0 = 1/4. With `verified` (n,) bool, the sums and the count t run over verified samples
+    only (the bets then depend on no value a liar could have written: see betting_upper)."""
+    n = x.shape[0]
+    if verified is None:
+        t = np.arange(1, n + 1, dtype=np.float64)
+        mu = (0.5 + np.cumsum(x)) / (t + 1.0)
+        sigma2 = (0.25 + np.cumsum((x - mu) ** 2)) / (t + 1.0)
+    else:
+        v = np.asarray(verified, dtype=bool)
+        t = np.cumsum(v).astype(np.float64)
+        mu = (0.5 + np.cumsum(np.where(v, x, 0.0))) / (t + 1.0)
+        sigma2 = (0.25 + np.cumsum(np.where(v, (x - mu) ** 2, 0.0))) / (t + 1.0)
+    return np.concatenate(([0.25], sigma2[:-1]))
+
+
+def _predictable_bets(x: np.ndarray, delta: float, verified: np.ndarray | None = None) -> np.ndarray:
     """lambda_t = sqrt(2 log(1/delta) / (n sigma2_{t-1})), t = 1..n: the predictable plug-in bet for a
     fixed n (Waudby-Smith & Ramdas's choice for a confidence interval at a fixed sample size), with
-    their regularised running estimates mu_t = (1/2 + sum_{i<=t} x_i) / (t + 1) and
-    sigma2_t = (1/4 + sum_{i<=t} (x_i - mu_i)^2) / (t + 1), sigma2_0 = 1/4."""
+    their regularised running estimates (_running_estimates)."""
     n = x.shape[0]
-    t = np.arange(1, n + 1, dtype=np.float64)
-    mu = (0.5 + np.cumsum(x)) / (t + 1.0)
-    sigma2 = (0.25 + np.cumsum((x - mu) ** 2)) / (t + 1.0)
-    sigma2_prev = np.concatenate(([0.25], sigma2[:-1]))
-    return np.sqrt(2.0 * math.log(1.0 / delta) / (n * sigma2_prev))
+    return np.sqrt(2.0 * math.log(1.0 / delta) / (n * _running_estimates(x, verified)))
 
 
-def _log_wealth(m: float, x: np.ndarray, lam: np.ndarray, c: float) -> float:
+def _log_wealth(m: float, x: np.ndarray, lam: np.ndarray, c: float, candidates: np.ndarray | None = None,
+                lies: int = 0) -> float:
     """max_{t <= n} log K_t(m), K_t(m) = prod_{i<=t} (1 + lambda_i(m) (m - x_i)): the capital of a
     bettor who wins when the mean is below m. lambda_i(m) = min(lambda_i, c / (1 - m)) keeps every
     factor >= 1 - c > 0. Each factor is nondecreasing in m (also where the truncation binds:
-    d/dm [(m - x)/(1 - m)] = (1 - x)/(1 - m)^2 >= 0), so this is nondecreasing in m."""
+    d/dm [(m - x)/(1 - m)] = (1 - x)/(1 - m)^2 >= 0), so this is nondecreasing in m.
+
+    lies > 0: a lower bound on the same capital of every sequence that differs from x in at most
+    `lies` of the positions `candidates` (indices), each anywhere in [0, 1]. Such a change divides
+    factor i by at most (1 + lambda_i(m)(m - x_i)) / (1 + lambda_i(m)(m - 1)) (the factor is
+    decreasing in x_i and the bets do not depend on x_i), so every K_t(m) loses at most the sum of
+    the `lies` largest of those log ratios over the candidates."""
     lam_m = lam if m >= 1.0 else np.minimum(lam, c / (1.0 - m))
-    log_k = np.cumsum(np.log1p(lam_m * (m - x)))
-    return max(0.0, float(log_k.max()))
+    f = np.log1p(lam_m * (m - x))
+    log_k = np.cumsum(f)
+    best = float(log_k.max())
+    if lies > 0 and candidates is not None and candidates.size:
+        drop = f[candidates] - np.log1p(lam_m[candidates] * (m - 1.0))
+        k = min(int(lies), drop.size)
+        best -= float(np.partition(drop, drop.size - k)[drop.size - k:].sum())
+    return max(0.0, best)
 
 
-def betting_upper(costs, b: float, delta: float, c: float = BET_TRUNCATION) -> float:
+def _invert(f, lo: float, hi0: float) -> float:
+    """The smallest m in [lo, 1] found with f(m) >= 0 by a bracketed root search, f nondecreasing
+    (or, for the lie-robust capital, only checked at the point returned): 1 when none is found."""
+    if f(lo) >= 0.0:
+        return lo
+    hi = min(1.0, hi0)
+    if f(hi) < 0.0:
+        lo, hi = hi, 1.0
+        if f(hi) < 0.0:
+            return 1.0
+    root = min(1.0, brentq(f, lo, hi, xtol=_XTOL) + _XTOL)
+    # The robust capital need not be monotone where the truncation binds: the bound is valid at any
+    # point where the criterion holds (the true capital is monotone), so move up until it does.
+    while f(root) < 0.0 and root < hi:
+        root = min(hi, root + max(_XTOL, (hi - root) / 2.0))
+    return root
+
+
+def _candidates(n: int, lies: int, unverified) -> np.ndarray | None:
+    if not lies:
+        return None
+    if unverified is None:
+        return np.arange(n)
+    u = np.asarray(unverified, dtype=bool)
+    if u.shape != (n,):
+        raise ValueError(f"unverified must have shape ({n},), got {u.shape}")
+    return np.flatnonzero(u)
+
+
+def _check_lies(lies) -> int:
+    if isinstance(lies, bool) or not isinstance(lies, (int, np.integer)) or lies < 0:
+        raise ValueError(f"lies must be an integer >= 0, got {lies!r}")
+    return int(lies)
+
+
+def betting_upper(costs, b: float, delta: float, c: float = BET_TRUNCATION, *, verified=None, unverified=None,
+                  lies: int = 0) -> float:
     """One-sided betting upper bound (Waudby-Smith & Ramdas 2024) on E[J] for J in [0, b].
 
     On x = J / b: U = inf{m >= mean : max_{t<=n} K_t(m) >= 1/delta} (1 if no m < 1 qualifies), K_t
@@ -175,27 +237,79 @@ def betting_upper(costs, b: float, delta: float, c: float = BET_TRUNCATION) -> f
     capital that bets against large means; the running maximum, the paper's running intersection,
     is free under Ville.) Starting the search at the empirical mean can only raise U, so U >= mean
     always. The root is found by brentq on the monotone log capital: about 10 passes over the data.
+
+    Costs that may hold lies (docs/algorithms.md, "Lies that escaped the audit"): verified (n,) bool
+    marks the samples whose cost the coordinator computed itself on an independent coin (the bets
+    are then computed from those alone, so they are predictable whatever a liar wrote); lies is a
+    bound on how many of the positions marked `unverified` (n,) bool (default: all) differ from the
+    truth. The bound then holds for the true costs: it is the smallest m at which the capital of
+    every sequence within `lies` changes of those positions reaches 1/delta (_log_wealth).
     """
     b, delta = _check_b(b), _check_delta(delta)
     if not (0.0 < c < 1.0):
         raise ValueError(f"c (the bet truncation) must be in (0, 1), got {c}")
+    lies = _check_lies(lies)
     costs = _check_costs(costs, b)
     x = costs / b
-    lam = _predictable_bets(x, delta)
+    n = x.shape[0]
+    if verified is not None and np.asarray(verified).shape != (n,):
+        raise ValueError(f"verified must have shape ({n},), got {np.asarray(verified).shape}")
+    cand = _candidates(n, lies, unverified)
+    lam = _predictable_bets(x, delta, verified)
     target = math.log(1.0 / delta)
-    f = lambda m: _log_wealth(m, x, lam, c) - target  # noqa: E731
-    lo = min(1.0, float(x.mean()))
+    f = lambda m: _log_wealth(m, x, lam, c, cand, lies) - target  # noqa: E731
     floor = float(costs.mean())  # b * mean(x) may differ from it in the last bit
-    if f(lo) >= 0.0:
-        return min(b, max(floor, b * lo))
-    # Hoeffding's bound is nearly always above the root and keeps brentq's bracket short.
-    hi = min(1.0, lo + math.sqrt(target / (2.0 * x.shape[0])))
-    if f(hi) < 0.0:
-        lo, hi = hi, 1.0
-        if f(hi) < 0.0:
-            return b
-    root = brentq(f, lo, hi, xtol=_XTOL)
-    return min(b, max(floor, b * (root + _XTOL)))
+    lo = min(1.0, float(x.mean()))
+    # Hoeffding's bound (moved by the lies) is nearly always above the root: a short bracket.
+    hi = lo + math.sqrt(target / (2.0 * n)) + lies / n
+    u = _invert(f, lo, hi)
+    if u >= 1.0:
+        return b
+    return min(b, max(floor, b * u))
+
+
+def hoeffding_upper_with_lies(costs, b: float, delta: float, *, unverified=None, lies: int = 0) -> float:
+    """Hoeffding on the worst sequence within `lies` changes of the `unverified` positions: the
+    `lies` lowest of them raised to b (the bound is increasing in every cost)."""
+    b, delta = _check_b(b), _check_delta(delta)
+    lies = _check_lies(lies)
+    x = _check_costs(costs, b).copy()
+    cand = _candidates(x.shape[0], lies, unverified)
+    if cand is not None and cand.size:
+        k = min(lies, cand.size)
+        x[cand[np.argsort(x[cand], kind="stable")[:k]]] = b
+    return hoeffding_upper(x, b, delta)
+
+
+def lies_upper(detected: int, p: float, delta: float) -> int:
+    """Upper confidence bound on the lies an audit missed, from the `detected` lies its coins found.
+
+    Every submitted sample is audited (re-simulated by the coordinator) on its own coin of
+    probability p, drawn from the OS's entropy after the sample's value is fixed; so, in the order
+    the coins are drawn, whether each successive lie is caught is an i.i.d. Bernoulli(p) sequence,
+    whatever an adaptive attacker does (it decides to lie before the coin exists). With D lies caught
+    so far, the lies missed are at most G_{D+1}, the failures before the (D+1)-th success of that
+    sequence, a negative binomial NB(D + 1, p). So P(exists a time with missed > f(D)) <=
+    sum_d P(G_{d+1} > f(d)) <= delta when f(d) is the NB(d + 1, p) quantile at 1 - delta w_d,
+    w_d = 6 / (pi^2 (d + 1)^2): valid at every time at once (a sequential certification stops
+    whenever it likes). Returns f(detected); 0 when p = 1 (every sample is checked)."""
+    from scipy.stats import nbinom
+
+    delta = _check_delta(delta)
+    if isinstance(detected, bool) or not isinstance(detected, (int, np.integer)) or detected < 0:
+        raise ValueError(f"detected must be an integer >= 0, got {detected!r}")
+    if not (0.0 < p <= 1.0):
+        raise ValueError(f"p (the audit probability) must be in (0, 1], got {p}")
+    if p >= 1.0:
+        return 0
+    d = int(detected)
+    level = delta * 6.0 / (math.pi**2 * (d + 1) ** 2)
+    u = int(nbinom.ppf(1.0 - level, d + 1, p))
+    while nbinom.sf(u, d + 1, p) > level:  # ppf's rounding: P(G > u) <= level must hold
+        u += 1
+    while u > 0 and nbinom.sf(u - 1, d + 1, p) <= level:
+        u -= 1
+    return u
 
 
 _COST_BOUNDS = {"betting": betting_upper, "bernstein": bernstein_upper, "hoeffding": hoeffding_upper, "pac": pac_upper}
