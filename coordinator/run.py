@@ -391,32 +391,55 @@ class Coordinator:
 
     def certification_targets(self, final: dict) -> list:
         """What `start` certifies: the final Gaussian policy, and its mean gains (the controller a
-        robot runs); none with certify_samples = 0."""
+        robot runs), under --certify-until when set; none with certify_samples = 0."""
         if self.config.certify_samples == 0:
             return []
-        return certification.targets(final, gains=None)
+        until = getattr(self.config, "certify_until", None)  # RunConfig's --certify-until, where it has one
+        return certification.targets(final, gains=None, until=certification.parse_until(until) if isinstance(until, str) else until)
 
-    # certify: each target's K held-out samples through the same leases, acks and backups as a batch
+    # certify: the next claim of the run's ledger, its blocks through the same leases, acks and backups as a batch
     def certify(self, stop: threading.Event, final: dict, targets: list) -> bool:
-        """Certificates of `targets` ([(name, plan or FixedGains)]), written to the run directory and
-        published; final["certificate"] is set. False when stopped meanwhile."""
+        """Certificates of `targets` (certification.Targets, or [(name, plan or FixedGains)]) as the next
+        claim of the run's ledger: written to certificates/ (and certificate.json, the latest) and
+        published; final["certificate"] is set (final_policy.json keeps the run's own). False when
+        stopped meanwhile. Every sample is audited on its own coin after its block is in
+        (certify_phase), not by the per-worker audit of training batches."""
         if not targets:
             return True
+        targets = targets if isinstance(targets, certification.Targets) else certification.Targets(targets)
 
         def batch(it, plan, job, M):
             self.publish(it, plan, job=job, M=M)
-            return self.state.current.book if self.collect(stop) else None
+            cur = self.state.current
+            while not cur.done.wait(0.05):
+                self.events.flush()
+                if stop.is_set():
+                    return None
+                self.expire(cur)
+            self.events.flush()
+            return None if stop.is_set() else cur.book
 
-        claims = certify_phase.claims(batch, targets, final["iteration"], self.task, self.config,
-                                      self.state.workers.quarantined, self.events.emit)
-        if claims is None:
+        def quarantine(worker, mismatches):
+            with self.state.lock:
+                self.state.workers.quarantined.add(worker)
+                dropped = self.state.current.book.drop_worker(worker)
+            self.events.emit("worker_quarantined", worker=worker, audited=None, mismatches=mismatches, discarded=0,
+                             leases_dropped=len(dropped))
+            log.warning("worker %s quarantined: a certification sample it sent differs from its re-simulation", worker)
+
+        cert = certify_phase.certify(batch, targets, final["iteration"], self.task, self.published_spec, self.config,
+                                     self.run_dir, self.keys.run, quarantine, self.events.emit)
+        if cert is None:
             return False
-        cert = certification.save(self.run_dir, self.keys.run, claims, self.config.delta)
+        self.audited += sum(t["audit"]["audited"] + t["audit"]["recomputed"] for t in cert["targets"])
         self.endpoint.publish_certificate(records.to_json(cert))
         self.events.emit("certified", it=final["iteration"], certificate=cert)
         # Without the publication time: final_policy.json is a pure function of the run's settings.
+        # It keeps the run's own claim; a later one is in certificates/ and certificate.json.
+        own = "certificate" not in final or self.certify_only is None
         final["certificate"] = {k: v for k, v in cert.items() if k != "time"}
-        ckpt.write_json(self.run_dir / ckpt.FINAL, records._clean(final))
+        if own:
+            ckpt.write_json(self.run_dir / ckpt.FINAL, records._clean(final))
         return True
 
     def finish(self, final: dict) -> dict:

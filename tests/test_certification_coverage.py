@@ -24,7 +24,7 @@ import pytest
 from scipy import integrate, stats
 
 from coordinator.config import RunConfig
-from coordinator import certification
+from coordinator import certification, ledger
 from props.certificate import certify_held_out
 from props.sampling import SamplingPlan, context_seeds, gains_from_draws, standard_draws
 from protocol.messages import MAX_SAMPLES
@@ -201,10 +201,14 @@ def test_the_certified_samples_are_held_out_distinct_and_the_tasks_own(certified
         np.testing.assert_allclose(costs[pick], model_costs, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(collided, quadratic_costs(gains, np.zeros(K), PARAMS)[1])
         assert np.all(costs[collided] == b) and np.all((costs >= 0) & (costs <= b))
-        # The published claim is the coordinator's function of all K, at delta/2 each.
-        whole = certify_held_out(costs, collided, b, DELTA, joint=True)
-        assert claim["cost_bound"] == whole.cost_bound and claim["collision_bound"] == whole.collision_bound
-        assert claim["delta_each"] == DELTA / 2 and claim["collisions"] == whole.collisions
+        # The published claim is the coordinator's function of all K at its share of claim 1's delta
+        # (coordinator/ledger.py), widened for the lies its audit may have missed.
+        share = certification.shares(ledger.delta_of(1, DELTA), 2, claim["audit"]["probability"])
+        s = certification.Samples(*(certified["arrays"][f"{name}_{f}"] for f in certification.Samples.FIELDS))
+        whole = certification.bounds(s, b, share, claim["audit"]["probability"], claim["audit"]["detected"])
+        assert claim["cost_bound"] == whole["cost_bound"] and claim["collision_bound"] == whole["collision_bound"]
+        assert claim["delta"] == share["target"] and claim["collisions"] == whole["collisions"] == int(collided.sum())
+        assert claim["audit"]["detected"] == 0 and claim["audit"]["audited"] == int(s.audited.sum()) > 0.2 * K
     assert np.intersect1d(*seen).size == 0
 
 

@@ -1,0 +1,304 @@
+"""Offline verification of held-out certificates: `props-coord verify CERTIFICATE_OR_DIR [--resimulate N]`.
+
+An auditor with this project and the task plugin installed, and nothing else (no bus, no
+coordinator), checks that a certificate says what its samples say:
+
+  - the samples file is the one the certificate names (SHA-256), of this run and this claim;
+  - every sample's context seed and gains are those of the stated certification block
+    (props.sampling's "certify" streams of the stated seed root), each index once, and no seed is
+    one of the run's training seeds (iterations 0 .. final + 1, M each);
+  - the claim's deltas follow from the run's budget, the ledger's rule and the claim's number, and
+    the joint level it prints from the claims it lists;
+  - every bound, recomputed from the samples with this module's own calls (Clopper-Pearson through
+    scipy's binomtest; the betting bounds and the lie bound from props), equals the stated one;
+  - N random samples, re-simulated here with the task the certificate names (its version: a worker of
+    another version refuses it), give the stated costs and collisions;
+  - in a run directory, the ledger is intact, every claim it lists is verified, its file's hash is
+    the ledger's, and no two claims share a block.
+
+main() prints one line per failure (and one "ok" line per certificate that holds) and returns 0 only
+when everything holds. The number of lies the audit detected is the coordinator's statement: the
+samples file holds the corrected costs, not what the liars sent.
+"""
+from __future__ import annotations
+
+import json
+import math
+import secrets
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import binomtest
+
+from props.certificate import betting_upper, lies_upper
+from props.confseq import cost_cs_upper, rate_cs_upper
+from props.sampling import context_seeds, gains_from_draws, standard_draws
+
+from . import checkpoint as ckpt
+from . import certification, ledger
+from .audit import AUDIT_TOLERANCE
+
+EXIT_OK, EXIT_FAILED = 0, 1
+REL = 1e-9  # a recomputed bound equals the stated one to this relative tolerance (floating point only)
+
+
+@dataclass
+class Report:
+    """What verifying found: failures (one line each) and what was checked."""
+
+    failures: list[str] = field(default_factory=list)
+    checked: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+
+def _close(a, b) -> bool:
+    return a is not None and b is not None and math.isclose(float(a), float(b), rel_tol=REL, abs_tol=1e-12)
+
+
+def _run_dir_of(path: Path) -> Path:
+    return path.parent.parent if path.parent.name == ledger.DIRECTORY else path.parent
+
+
+def _cp_upper(k: int, n: int, delta: float) -> float:
+    """Clopper-Pearson one-sided upper bound by scipy's binomtest (not props.certificate's)."""
+    if k >= n:
+        return 1.0
+    return float(binomtest(k, n, 0.5, alternative="less").proportion_ci(confidence_level=1 - delta, method="exact").high)
+
+
+def verify_certificate(path: Path | str, resimulate: int = 0, rng: np.random.Generator | None = None,
+                       entry: ledger.Entry | None = None) -> Report:
+    """Every check of one certificate file (certificates/NNNN.json or certificate.json)."""
+    path = Path(path)
+    rep = Report()
+    fail = lambda why: rep.failures.append(f"{path}: {why}")  # noqa: E731
+    try:
+        cert = json.loads(path.read_bytes())
+    except (OSError, ValueError) as e:
+        fail(f"not readable as JSON ({e})")
+        return rep
+    try:
+        _verify(cert, path, resimulate, rng or np.random.default_rng(secrets.randbits(128)), entry, fail, rep)
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        fail(f"malformed certificate ({type(e).__name__}: {e})")
+    return rep
+
+
+def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Report) -> None:
+    for key in ("schema", "run", "iteration", "claim", "delta", "seeds", "samples", "targets", "task"):
+        if key not in cert:
+            fail(f"has no {key!r}: not a self-describing certificate (written before the ledger?)")
+            return
+    run, number, seeds = cert["run"], int(cert["claim"]), cert["seeds"]
+    run_dir = _run_dir_of(path)
+    # The samples file: the one named, of this run and this claim.
+    spath = run_dir / cert["samples"]["file"]
+    try:
+        data = spath.read_bytes()
+    except OSError as e:
+        fail(f"samples file {spath} unreadable ({e})")
+        return
+    if ckpt.sha256(data) != cert["samples"]["sha256"]:
+        fail(f"samples file {spath.name}: SHA-256 {ckpt.sha256(data)[:16]}... is not the certificate's "
+             f"{cert['samples']['sha256'][:16]}... (edited, or another file)")
+    try:
+        arrays = ckpt.read_npz(spath, data)
+    except ckpt.CheckpointError as e:
+        fail(str(e))
+        return
+    if bytes(arrays.get("run", np.zeros(0, np.uint8)).tobytes()).decode(errors="replace") != run:
+        fail(f"samples file {spath.name} is of run {bytes(arrays.get('run', b'').tobytes()).decode(errors='replace')!r}, "
+             f"not {run!r}")
+    if int(arrays.get("claim", [-1])[0]) != number:
+        fail(f"samples file {spath.name} is of claim {int(arrays.get('claim', [-1])[0])}, not {number}")
+    # The levels: the budget, the rule and the number.
+    if cert.get("rule") != ledger.RULE:
+        fail(f"rule {cert.get('rule')!r} is not {ledger.RULE!r}")
+    delta = float(cert["delta"])
+    delta_j = ledger.delta_of(number, delta)
+    if not _close(cert["delta_claim"], delta_j):
+        fail(f"delta_claim {cert['delta_claim']} is not delta_{number} = {delta_j:.6g} of delta = {delta}")
+    so_far = cert["ledger"]["claims_so_far"]
+    if number not in so_far or not _close(cert["ledger"]["joint_level_so_far"], 1 - ledger.spent(so_far, delta)):
+        fail(f"joint level so far {cert['ledger']['joint_level_so_far']} does not follow from claims {so_far}")
+    stated_blocks = sorted(int(i) for i in cert["ledger"]["blocks"])
+    if entry is not None and stated_blocks != sorted(int(seeds["first_iteration"]) + blk for blk in entry.used):
+        fail(f"blocks {stated_blocks} are not the ledger's blocks of claim {number} (block numbers {list(entry.used)})")
+    # The task, as named.
+    from rollout_worker.tasks import TaskSpecError, make_task
+
+    task = None
+    try:
+        task = make_task(cert["task"])
+    except TaskSpecError as e:
+        fail(f"task: {e}")
+    b = float(cert["b"])
+    if task is not None and float(task.cost_bound) != b:
+        fail(f"b = {b} is not the task's declared cost bound {task.cost_bound}")
+    # Training seeds: the run's train streams, iterations 0 .. final + 1 (the look-ahead), M each.
+    train = seeds["training"]
+    first = int(seeds["first_iteration"])
+    if train["iterations"] != [0, int(cert["iteration"]) + 1] or first != int(cert["iteration"]) + certification.FIRST_OFFSET:
+        fail(f"iteration {cert['iteration']}: training iterations {train['iterations']} or first certification block "
+             f"{first} do not follow from it")
+    training = np.concatenate([context_seeds(int(seeds["root"]), i, np.arange(int(train["M"])), "train")
+                               for i in range(0, int(cert["iteration"]) + 2)])
+    T = len(cert["targets"])
+    blocks_seen: set[int] = set()
+    total_resim = 0
+    for t in cert["targets"]:
+        name = t["target"]
+        try:
+            s = certification.Samples(*(arrays[f"{name}_{f}"] for f in certification.Samples.FIELDS))
+        except KeyError as e:
+            fail(f"{name}: the samples file lacks {e.args[0]}")
+            continue
+        K = s.K
+        if not (s.gains.ndim == 2 and all(getattr(s, f).shape == (K,) for f in certification.Samples.FIELDS if f != "gains")
+                and s.gains.shape[0] == K):
+            fail(f"{name}: arrays are not one row per sample")
+            continue
+        if K != int(t["K"]):
+            fail(f"{name}: K = {t['K']} stated, {K} samples in the file")
+        # Seeds and gains: the stated certification blocks, complete, each index once.
+        its = [int(i) for i in dict.fromkeys(s.iteration.tolist())]
+        if [blk["iteration"] for blk in t["blocks"]] != its:
+            fail(f"{name}: blocks {[blk['iteration'] for blk in t['blocks']]} stated, {its} in the samples")
+        plan = certification.plan_of(t)
+        for it in its:
+            if it < first:
+                fail(f"{name}: block {it} precedes the run's first certification block {first}")
+            if it in blocks_seen:
+                fail(f"{name}: block {it} is used twice in this claim")
+            blocks_seen.add(it)
+            rows = s.iteration == it
+            idx = s.index[rows]
+            if not np.array_equal(idx, np.arange(idx.size)):
+                fail(f"{name}: block {it}'s indices are not 0 .. {idx.size - 1} in order")
+                continue
+            if not np.array_equal(s.seeds[rows], context_seeds(int(seeds["root"]), it, idx, "certify")):
+                fail(f"{name}: the context seeds of block {it} are not its certification seeds")
+            expected = gains_from_draws(plan, standard_draws(int(seeds["root"]), it, idx, plan.n, plan.antithetic, "certify"))
+            if expected.shape != s.gains[rows].shape or not np.allclose(s.gains[rows], expected, rtol=1e-12, atol=1e-12):
+                fail(f"{name}: the gains of block {it} are not the certified {'gains' if 'gains' in t else 'policy'}'s draws")
+        reused = np.intersect1d(s.seeds, training).size
+        if reused:
+            fail(f"{name}: {reused} context seed(s) are the run's training seeds")
+        if np.unique(s.seeds).size != K:
+            fail(f"{name}: {K - np.unique(s.seeds).size} context seed(s) repeated")
+        # Deltas.
+        p = float(t["audit"]["probability"])
+        share = certification.shares(delta_j, T, p)
+        if not _close(t["delta"], share["target"]) or any(not _close(t["deltas"][k], share[k]) for k in ("cost", "collision", "lies")):
+            fail(f"{name}: deltas {t['delta']}, {t['deltas']} are not delta_{number} / {T} split by the rule ({share})")
+        # Bounds, recomputed.
+        if not np.all(np.isfinite(s.costs)) or np.any((s.costs < 0) | (s.costs > b)):
+            fail(f"{name}: costs outside [0, b]")
+            continue
+        k = int(np.count_nonzero(s.collided))
+        if int(t["collisions"]) != k or not _close(t["collision_rate"], k / K) or not _close(t["cost_mean"], min(b, s.costs.mean())):
+            fail(f"{name}: collisions {t['collisions']}, rate {t['collision_rate']} or mean {t['cost_mean']} are not the samples' "
+                 f"({k}, {k / K}, {s.costs.mean()})")
+        detected = int(t["audit"]["detected"])
+        lies = lies_upper(detected, p, share["lies"]) if share["lies"] > 0 else 0
+        if int(t["audit"]["lies_bound"]) != lies:
+            fail(f"{name}: lie bound {t['audit']['lies_bound']} stated, {lies} recomputed")
+        if int(t["audit"]["audited"]) != int(np.count_nonzero(s.audited)):
+            fail(f"{name}: {t['audit']['audited']} audited stated, {int(np.count_nonzero(s.audited))} in the samples")
+        unverified = ~(s.audited | s.recomputed)
+        hidden = min(lies, int(np.count_nonzero(unverified & ~s.collided)))
+        robust = {"verified": s.audited, "unverified": unverified, "lies": lies}
+        seq = t.get("sequential")
+        if seq is None:
+            if t["cost_method"] != "betting" or t["collision_method"] != "clopper-pearson":
+                fail(f"{name}: methods {t['cost_method']}, {t['collision_method']} are not the fixed-K ones")
+            cost = max(min(b, s.costs.mean()), betting_upper(s.costs, b, share["cost"], **robust))
+            coll = max(k / K, _cp_upper(min(K, k + hidden), K, share["collision"]))
+        else:
+            horizon, first_look = int(seq["K_max"]), int(seq["block"])
+            cost = max(min(b, s.costs.mean()), cost_cs_upper(s.costs, b, share["cost"], horizon, first_look, **robust))
+            coll = max(k / K, rate_cs_upper(s.collided, share["collision"], horizon, first_look, **robust))
+            until = certification.Until(**seq["until"])
+            if seq["proven"] != until.proven(coll, cost):
+                fail(f"{name}: proven {seq['proven']} stated, {until.proven(coll, cost)} recomputed")
+        if not _close(t["cost_bound"], cost):
+            fail(f"{name}: cost bound {t['cost_bound']} stated, {cost} recomputed from the samples")
+        if not _close(t["collision_bound"], coll):
+            fail(f"{name}: collision bound {t['collision_bound']} stated, {coll} recomputed from the samples")
+        if t.get("text") != certification.text(t, number):
+            fail(f"{name}: its text does not say what its numbers say")
+        # Re-simulation here.
+        n_sim = min(int(resimulate), K)
+        if task is not None and n_sim > 0:
+            pick = np.sort(rng.choice(K, size=n_sim, replace=False))
+            truth = task.simulate(s.gains[pick], s.seeds[pick])
+            bad = (np.abs(truth.costs - s.costs[pick]) > AUDIT_TOLERANCE * b) | (truth.collided != s.collided[pick])
+            if bad.any():
+                j = int(pick[np.flatnonzero(bad)[0]])
+                fail(f"{name}: {int(bad.sum())} of {n_sim} re-simulated samples differ (sample {j} of block "
+                     f"{int(s.iteration[j])}: cost {s.costs[j]} stated, {truth.costs[np.flatnonzero(bad)[0]]} simulated)")
+            total_resim += n_sim
+    if sorted(blocks_seen) != stated_blocks:
+        fail(f"the samples' blocks {sorted(blocks_seen)} are not the blocks the claim states {stated_blocks}")
+    if not rep.failures:
+        rep.checked.append(f"ok: {path} (claim {number}, run {run}): {T} target(s), every bound recomputed, "
+                           f"{total_resim} samples re-simulated with {cert['task']['name']} version {cert['task']['version']}, "
+                           f"seeds of certification blocks {sorted(blocks_seen)}, none a training seed")
+
+
+def verify(path: Path | str, resimulate: int = 0, rng: np.random.Generator | None = None) -> Report:
+    """A certificate file, a run directory (its ledger and every claim in it) or its certificates/."""
+    path = Path(path)
+    rep = Report()
+    if path.is_file():
+        return verify_certificate(path, resimulate, rng)
+    if not path.is_dir():
+        rep.failures.append(f"{path}: no such certificate or directory")
+        return rep
+    run_dir = path.parent if path.name == ledger.DIRECTORY else path
+    try:
+        led = ledger.read(run_dir)
+    except ledger.LedgerError as e:
+        rep.failures.append(str(e))
+        return rep
+    if led is None:
+        if (run_dir / certification.CERTIFICATE).is_file():
+            return verify_certificate(run_dir / certification.CERTIFICATE, resimulate, rng)
+        rep.failures.append(f"{run_dir}: no ledger ({ledger.LEDGER}) and no {certification.CERTIFICATE}: nothing to verify")
+        return rep
+    if not led.claimed:
+        rep.failures.append(f"{run_dir / ledger.LEDGER}: no claim made yet")
+    for e in led.claimed:
+        f = run_dir / e.file
+        try:
+            digest = ckpt.sha256(f.read_bytes())
+        except OSError as err:
+            rep.failures.append(f"{f}: claim {e.number} of the ledger unreadable ({err})")
+            continue
+        if digest != e.sha256:
+            rep.failures.append(f"{f}: SHA-256 is not the ledger's for claim {e.number} (edited after it was made)")
+        sub = verify_certificate(f, resimulate, rng, entry=e)
+        rep.failures += sub.failures
+        rep.checked += sub.checked
+    latest = certification.latest(run_dir)
+    copy = run_dir / certification.CERTIFICATE
+    if latest is not None and copy.is_file() and latest != copy:
+        if json.loads(copy.read_bytes()) != json.loads(latest.read_bytes()):
+            rep.failures.append(f"{copy}: is not a copy of the latest claim {latest.name}")
+    return rep
+
+
+def main(path: Path | str, resimulate: int = 100, out=None) -> int:
+    """`props-coord verify`: print what held and one line per failure; 0 only when everything holds."""
+    out = out or sys.stdout
+    rep = verify(path, resimulate)
+    for line in rep.checked:
+        print(line, file=out)
+    for line in rep.failures:
+        print(f"FAILED {line}", file=out)
+    return EXIT_OK if rep.ok else EXIT_FAILED
