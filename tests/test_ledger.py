@@ -77,14 +77,14 @@ def _reserve_many(run_dir: str, tag: str, n: int, out) -> None:
     out.put(got)
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_two_processes_reserving_at_once_get_distinct_numbers_and_disjoint_blocks(tmp_path):
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     procs = [ctx.Process(target=_reserve_many, args=(str(tmp_path), tag, 15, q)) for tag in "ab"]
     for p in procs:
         p.start()
-    got = q.get(timeout=60) + q.get(timeout=60)
+    got = q.get(timeout=200) + q.get(timeout=200)  # spawned interpreters import numpy, scipy: slow on a loaded host
     for p in procs:
         p.join(30)
     numbers = sorted(n for n, _ in got)
