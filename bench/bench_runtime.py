@@ -207,6 +207,8 @@ def submitter_process(endpoint: str, run_id: str, name: str, threads: int, ready
 
     keys = RunKeys(run_id)
     sessions = [bus.open_session(bus.make_config("client", connect=[endpoint])) for _ in range(threads)]
+    # Work goes only to ids on the bus: each thread's id declares its liveliness token.
+    tokens = [bus.token(s, keys.alive_worker(f"{name}-{t}")) for t, s in enumerate(sessions)]  # noqa: F841
     policy = None
     while policy is None:
         got = bus.request(sessions[0], keys.policy, b"", 5.0)
@@ -264,6 +266,7 @@ def lease_probe(endpoint: str, run_id: str, seconds: float) -> list[float]:
     keys = RunKeys(run_id)
     out = []
     with bus.open_session(bus.make_config("client", connect=[endpoint])) as s:
+        token = bus.token(s, keys.alive_worker("probe"))  # noqa: F841
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             t = time.perf_counter()
@@ -289,6 +292,7 @@ def part_b(args) -> dict:
     (tmp / "run.toml").write_text("\n".join([
         'task = "quadratic"', 'algorithm = "props"', f"M = {M}", "L = 1", "seed = 1", "max_iterations = 1",
         "bound_threshold = 1e-9", f'run_id = "{run_id}"', f'listen = ["{endpoint}"]', "local_workers = 0",
+        "audit_fraction = 0.0",  # the serving path's capacity: no re-simulation, no probation budget
         "[lease]", "min_deadline_s = 600.0", "max_size = 1024",
     ]) + "\n")
     coord = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "start", "--config", str(tmp / "run.toml"), "--run-dir",

@@ -29,28 +29,37 @@ class Verdict:
     liars: tuple[str, ...]
     checked: dict[str, int]
     mismatches: dict[str, int]
+    right: dict[str, int]  # per worker that is no liar: its audited samples, all found right
 
 
-NOTHING = Verdict(0, (), {}, {})
+NOTHING = Verdict(0, (), {}, {}, {})
 
 
-def picks(source: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
-    """Sorted indices to re-simulate: max(1, ceil(fraction x n_w)) random samples of each worker w."""
+def picks(source: np.ndarray, fraction: float, rng: np.random.Generator, every: set[int] = frozenset()) -> np.ndarray:
+    """Sorted indices to re-simulate: max(1, ceil(fraction x n_w)) random samples of each worker w,
+    and every sample of the workers in `every` (indices into the batch's names: ids on probation)."""
     chosen = []
     for w in np.unique(source[source >= 0]):
         mine = np.flatnonzero(source == w)
+        if int(w) in every:
+            chosen.append(mine)
+            continue
         chosen.append(rng.choice(mine, size=min(mine.size, max(1, math.ceil(fraction * mine.size))), replace=False))
     return np.sort(np.concatenate(chosen)) if chosen else np.empty(0, dtype=np.int64)
 
 
 def audit_batch(task, seed: int, it: int, purpose: str, xi: np.ndarray, costs: np.ndarray, collided: np.ndarray,
-                source: np.ndarray, names: list[str], fraction: float) -> Verdict:
+                source: np.ndarray, names: list[str], fraction: float, probation: set[str] = frozenset()) -> Verdict:
     """Re-simulate picks() of a complete batch (xi (M, n), costs (M,), collided (M,), source (M,): the
-    index into `names` of who delivered each sample). A worker whose result differs beyond
-    AUDIT_TOLERANCE x b, or in its collision flag, is a liar."""
-    if fraction <= 0:
+    index into `names` of who delivered each sample): every sample of the ids on `probation`, a
+    `fraction` of the others'. A worker whose result differs beyond AUDIT_TOLERANCE x b, or in its
+    collision flag, is a liar."""
+    every = {i for i, w in enumerate(names) if w in probation}
+    if fraction <= 0 and not every:
         return NOTHING
-    idx = picks(source, fraction, np.random.default_rng(secrets.randbits(128)))
+    idx = picks(source, fraction, np.random.default_rng(secrets.randbits(128)), every)
+    if fraction <= 0:
+        idx = idx[np.isin(source[idx], list(every))]
     if idx.size == 0:
         return NOTHING
     truth = task.simulate(xi[idx], context_seeds(seed, it, idx, purpose))
@@ -58,8 +67,10 @@ def audit_batch(task, seed: int, it: int, purpose: str, xi: np.ndarray, costs: n
     wrong = (np.abs(truth.costs - costs[idx]) > AUDIT_TOLERANCE * b) | (truth.collided != collided[idx])
     liars = tuple(sorted({names[source[j]] for j in idx[wrong]}))
     by = {liar: source[idx] == names.index(liar) for liar in liars}
+    checked = np.bincount(source[idx], minlength=len(names))
     return Verdict(int(idx.size), liars, {w: int(np.count_nonzero(m)) for w, m in by.items()},
-                   {w: int(np.count_nonzero(wrong & m)) for w, m in by.items()})
+                   {w: int(np.count_nonzero(wrong & m)) for w, m in by.items()},
+                   {w: int(k) for w, k in zip(names, checked) if k and w not in liars})
 
 
 @dataclass(frozen=True)
@@ -107,3 +118,24 @@ def recompute_window(task, seed: int, replay: Replay, iteration: int, sources: d
             window[it] = Batch(plan=batch.plan, xi=batch.xi, costs=costs, collided=collided, b=batch.b)
             done.append(r)
     return (Replay(replay.L, tuple(window.values())) if done else replay), done
+
+
+class TaskContractError(ValueError):
+    """The run's own task broke its contract (docs/tasks.md): the coordinator's re-simulation of a
+    refused sample gave a cost outside [0, b], or a collision that does not cost b. No worker can
+    fix that, so the run stops, naming the task, the sample and the contract."""
+
+
+def contract_breach(task, seed: int, it: int, j: int, xi: np.ndarray, purpose: str) -> str | None:
+    """Why the task itself breaks its contract on sample j of iteration it (gains xi (n,)), or None
+    when the coordinator's own simulation keeps it (then the worker that sent it lied)."""
+    got = task.simulate(xi[None, :], context_seeds(seed, it, np.array([j]), purpose))
+    cost, collided, b = float(got.costs[0]), bool(got.collided[0]), float(task.cost_bound)
+    if np.isfinite(cost) and 0.0 <= cost <= b and (not collided or cost == b):
+        return None
+    what = f"cost {cost!r} outside [0, b = {b}]" if not (np.isfinite(cost) and 0.0 <= cost <= b) else \
+        f"a collision that costs {cost!r}, not b = {b}"
+    version = task.spec.get("version")
+    return (f"task {task.name!r} (version {version}) breaks its contract on sample {j} of iteration {it}: its own "
+            f"simulation here gives {what}; the contract (docs/tasks.md) is costs in [0, b], saturated at b, and a "
+            f"collision costs exactly b: fix the task's simulate or its cost_bound")

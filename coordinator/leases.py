@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import secrets
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -173,13 +174,16 @@ class LeaseBook:
         return min(self.policy.max_deadline_s, max(self.policy.min_deadline_s, self.policy.deadline_factor * expected))
 
     def grant(self, worker: str, rate: float, workers: int, now: float, pool_rate: float = 0.0,
-              ref_rate: float = 0.0) -> LeaseRecord | None:
+              ref_rate: float = 0.0, cap: int | None = None, backups: bool = True) -> LeaseRecord | None:
         """A new lease for `worker`, a backup of the oldest outstanding one, or None (nothing to do).
 
         rate: the worker's samples/s (0: unknown, a small first lease); workers: how many do work;
         pool_rate: their summed rate, this one's included (0: unknown, even shares); ref_rate: a
         typical peer's rate as the coordinator measured it (0: none yet), which bounds how long a
-        lease may take whatever rate is claimed (PEER_SLACK)."""
+        lease may take whatever rate is claimed (PEER_SLACK); cap: at most this many samples in a
+        new lease (0: a backup or nothing; None: no cap), the budget of unproven workers; backups:
+        whether it may be given a backup copy (not to unproven ids: a lease has one backup, and
+        new ids backing up each other's hoarded leases kept honest workers from finishing them)."""
         if sum(1 for r in self.leases.values() if r.open and r.worker == worker and r.backup_of is None) >= self.MAX_OPEN:
             return None
         if ref_rate > 0:
@@ -187,20 +191,22 @@ class LeaseBook:
         else:
             rate_for_time = rate
         free = ~self.filled & (self.cover == 0)
-        if free.any():
-            k = self._size(rate, workers, pool_rate)
+        if free.any() and (cap is None or cap > 0):
+            k = self._size(rate, workers, pool_rate) if cap is None else min(cap, self._size(rate, workers, pool_rate))
             pref = self.affinity.get(worker)
             size = pref[1] - pref[0] if pref is not None else 0
             if (pref is not None and free[pref[0] : pref[1]].all() and size <= self.policy.max_size
-                    and k / self.AFFINITY_SLACK <= size <= k * self.AFFINITY_SLACK):
+                    and k / self.AFFINITY_SLACK <= size <= k * self.AFFINITY_SLACK and (cap is None or size <= cap)):
                 self.counts["affine"] += 1
                 return self._issue(worker, pref[0], pref[1], rate_for_time, now)
             if pref is not None:  # not taken now: this worker's range is nobody's any more
                 self._owner[self._owner == self._ids[worker]] = -1
             # Other workers' affine ranges are left for when nothing else is free.
             open_ = free & (self._owner < 0)
-            start, stop = _first_run(open_ if open_.any() else free, k, self.policy.max_size)
+            start, stop = _first_run(open_ if open_.any() else free, k, self.policy.max_size if cap is None else k)
             return self._issue(worker, start, stop, rate_for_time, now)
+        if not backups:
+            return None
         # Backups only of stragglers: a copy of a lease that is on time just burns a core that the next
         # batch could use (measured: most early backups lost the race and were thrown away).
         for rec in sorted(self.leases.values(), key=lambda r: r.issued):
@@ -311,6 +317,10 @@ class LeaseBook:
 
     def outstanding(self) -> int:
         return sum(1 for r in self.leases.values() if r.open)
+
+    def held_by(self, workers: Callable[[str], bool]) -> int:
+        """Samples under open (non-backup) leases of the workers for which workers(id) holds."""
+        return sum(r.stop - r.start for r in self.leases.values() if r.open and r.backup_of is None and workers(r.worker))
 
 
 def batch_size(seconds: float, rate: float, *, floor: int, cap: int, even: bool = False) -> int:

@@ -93,7 +93,8 @@ class Coordinator:
             self.state.rejected, self.state.lease_counts = rejected, lease_counts
         self.events = EventLog(self.keys.run, self.run_dir / ckpt.EVENTS, lambda: self.state.current.it)
         self.serving = Serving(self.state, self.keys.run, float(self.task.cost_bound), self.events,
-                               lambda: {"config": self.config.to_dict(), "task_spec": self.task.spec})
+                               lambda: {"config": self.config.to_dict(), "task_spec": self.task.spec},
+                               probation=self.config.audit_fraction > 0)
         if certify_only is None and not resume and not self.needs_sizing:
             self.checkpoint()  # so that a run killed during its first batch resumes too (sized runs: once M is known)
 
@@ -213,7 +214,7 @@ class Coordinator:
         --resume keeps) and checkpoint. False when stopped meanwhile (nothing checkpointed: the run
         starts again)."""
         cur, sizer, lock = self.state.current, Sizer(self.config.batch_seconds), self.state.lock
-        now = sizing.measure(sizer, cur, lock, stop, lambda: (self.events.flush(), self.expire(cur)))
+        now = sizing.measure(sizer, cur, lock, stop, lambda: (self.events.flush(), self.expire(cur), self.check_contract()))
         if now is None:
             return False
         # Audited before they count: a liar caught is quarantined, its samples discarded and
@@ -283,10 +284,21 @@ class Coordinator:
                 if stop.is_set():
                     return False
                 self.expire(cur)
+                self.check_contract()
             if not self.audit(cur):
                 break
         self.events.flush()
         return True
+
+    def check_contract(self) -> None:
+        """Samples refused as outside the cost contract, simulated here: if the task itself breaks it,
+        no worker can deliver the batch, and the run stops (TaskContractError) instead of waiting."""
+        with self.state.lock:
+            suspects, self.state.suspects = self.state.suspects, []
+        for it, j, xi, purpose in suspects:
+            why = audit.contract_breach(self.task, self.config.seed, it, j, xi, purpose)
+            if why is not None:
+                raise audit.TaskContractError(why)
 
     def expire(self, cur: IterationState) -> None:
         """Leases past their deadline closed: their indices are free again, their holders struck."""
@@ -303,13 +315,15 @@ class Coordinator:
         was caught (the batch is open again)."""
         book, s = cur.book, self.state
         fraction = self.config.certify_audit_fraction if cur.job != "train" else self.config.audit_fraction
-        if fraction <= 0:
-            return False
         with s.lock:
             source, names = book.source.copy(), list(book.sources)
+            # With audits on, ids on probation have every sample checked (audit_fraction 0: trusted workers).
+            probation = {w for w in names if not s.workers.proven(w)} if fraction > 0 else set()
         verdict = audit.audit_batch(self.task, self.config.seed, cur.it, cur.policy.purpose, book.xi, book.costs,
-                                    book.collided, source, names, fraction)
+                                    book.collided, source, names, fraction, probation)
         self.audited += verdict.audited
+        with s.lock:
+            s.workers.verified.update(verdict.right)
         for liar in verdict.liars:
             with s.lock:
                 s.workers.quarantined.add(liar)

@@ -9,6 +9,8 @@ import logging
 import time
 from typing import Callable
 
+import numpy as np
+
 from props.sampling import gains_from_draws
 from protocol import Ack, Lease, LeaseRequest, ProtocolError, Reject, Submit, Wait, decode
 
@@ -20,14 +22,18 @@ log = logging.getLogger("props.coordinator")
 MAX_STRIKES = 3  # expired leases after which a worker gets no more in this batch (unless a result of it is accepted)
 MAX_REASON = 512  # characters of a refusal's reason (UTF-8: at most 2 KiB, under the 4 KiB string cap)
 MAX_PARKED = 1024  # lease requests held at once; beyond, "wait" (a flood must not pile up queries)
+CONTRACT_CODES = ("cost_out_of_bound", "collision_below_b")  # refusals the task itself may be the cause of
+MAX_SUSPECTS = 8  # such samples waiting for the main thread to re-simulate them
 
 
 class Serving:
     """The answers of run `run` (cost bound b) from `state`; refusals are counted there and queued
     on `events`. `status_body()` gives the rest of a status record (config, task spec)."""
 
-    def __init__(self, state: RunState, run: str, b: float, events: EventLog, status_body: Callable[[], dict]) -> None:
+    def __init__(self, state: RunState, run: str, b: float, events: EventLog, status_body: Callable[[], dict],
+                 probation: bool = True) -> None:
         self.state, self.run, self.b, self.events, self.status_body = state, run, b, events, status_body
+        self.probation = probation  # new ids share a lease budget until proven (audits on; off: trusted workers)
 
     # ---- decisions (pure but for the state they read and count into) ------------------------------
     def refusal(self, it: int, code: str, reason: str, count: bool = True) -> Reject:
@@ -65,15 +71,23 @@ class Serving:
             return Wait(run=self.run, it=shown, retry_s=0.05, reason=f"coordinator is in {s.phase}")
         if req.worker in s.workers.quarantined:
             return Wait(run=self.run, it=cur.it, retry_s=60.0, reason="quarantined: an audit found your results wrong")
+        if req.worker not in s.workers.tokens:
+            # Work goes only to ids on the bus: one whose token the coordinator has not seen (yet: it
+            # may be on its way) gets none, so leases cannot be taken under made-up ids.
+            return Wait(run=self.run, it=cur.it, retry_s=0.1,
+                        reason="no liveliness token of this worker id on the bus (declare props/<run>/alive/worker/<id>)")
         if s.workers.strikes[req.worker] >= MAX_STRIKES:
             # Its leases keep expiring: no more work for it until one of its results is accepted
             # (a backup lease it already holds may still bring one).
             return Wait(run=self.run, it=cur.it, retry_s=1.0, reason=f"{MAX_STRIKES} of your leases expired; no more leases")
         active = s.workers.active(req.worker)
+        on_probation = self.probation and not s.workers.proven(req.worker)
+        cap = s.workers.unproven_budget(cur.book, cur.book.policy.first_size) if on_probation else None
         rec = cur.book.grant(req.worker, req.rate, len(active), now, s.workers.pool_rate(req.worker, req.rate, active),
-                             s.workers.ref_rate(req.worker))
+                             s.workers.ref_rate(req.worker), cap=cap, backups=not on_probation)
         if rec is None:
-            return Wait(run=self.run, it=cur.it, retry_s=0.1, reason="batch fully leased")
+            why = "batch fully leased" if cap != 0 else "the lease budget of new (unproven) worker ids is in use"
+            return Wait(run=self.run, it=cur.it, retry_s=0.1, reason=why)
         return Lease(run=self.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
                      deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased, key=rec.key)
 
@@ -102,6 +116,11 @@ class Serving:
 
         refused = check_submit(sub, rec, quarantined=s.workers.quarantined, n=cur.plan.n, expected=gains, b=self.b)
         if refused is not None:
+            if refused[0] in CONTRACT_CODES and len(s.suspects) < MAX_SUSPECTS:
+                bad = (sub.costs < 0) | (sub.costs > self.b) | (sub.collided & (sub.costs != self.b))
+                k = int(np.argmax(bad))
+                with s.lock:
+                    s.suspects.append((cur.it, sub.start + k, expected[k].copy(), cur.policy.purpose))
             return self.refusal(sub.it, *refused), None
         with s.lock:
             if s.current is not cur:  # the batch moved on while we checked

@@ -92,6 +92,14 @@ class Workers:
     working_before: set[str] = field(default_factory=set)  # ... and in the one before
     asking: dict[str, None] = field(default_factory=dict)  # live workers that asked for a lease in this batch, in order
     asking_before: dict[str, None] = field(default_factory=dict)  # ... and in the one before
+    # Samples of each id that an audit re-simulated and found right: an id is on probation (every
+    # sample it delivers is audited, and all ids on probation share one lease budget) until it has
+    # PROBATION of them. Identities are free; verified work is not. In memory: a resumed run
+    # puts every id on probation again.
+    verified: Counter = field(default_factory=Counter)
+
+    PROBATION = 16  # audited-right samples that make an id proven
+    UNPROVEN_SHARE = 0.25  # of a batch, the most that ids on probation may hold under lease at once
 
     def new_batch(self) -> None:
         """A batch is published: this batch's tables become the last one's."""
@@ -164,6 +172,15 @@ class Workers:
                 [r for w, r in self.measured.items() if w in self.tokens]
         return float(np.median(peers)) if peers else 0.0
 
+    def proven(self, worker: str) -> bool:
+        return self.verified[worker] >= self.PROBATION
+
+    def unproven_budget(self, book: LeaseBook, first_size: int) -> int:
+        """Samples a new lease to an id on probation may take now: what is left of the shared budget
+        (UNPROVEN_SHARE of the batch, at least one first lease) after the open leases of all such ids."""
+        budget = max(first_size, math.ceil(self.UNPROVEN_SHARE * book.M))
+        return max(0, budget - book.held_by(lambda w: not self.proven(w)))
+
     def counted(self) -> int:
         """Workers counted by their work (this batch or the last): what progress publishes."""
         return len(self.working | self.working_before)
@@ -179,6 +196,9 @@ class RunState:
     rejected: Counter = field(default_factory=Counter)  # refusals by reason code (progress, status)
     lease_counts: Counter = field(default_factory=Counter)  # the LeaseBooks' counts, summed over batches
     parked: list = field(default_factory=list)  # (request, LeaseRequest) held during an update
+    # Samples refused as outside the cost contract (it, index, gains, purpose): the main thread
+    # re-simulates them, for the fault may be the task's own (audit.contract_breach). Bounded.
+    suspects: list = field(default_factory=list)
     latest: dict | None = None  # the last progress record as published
     finished_reason: dict | None = None  # the stopping rule's reasons, once it fired
     lock: threading.Lock = field(default_factory=threading.Lock)

@@ -199,3 +199,43 @@ def test_joins_and_leaves_beyond_a_few_per_window_are_summarized_not_written_one
         assert single[kind] + sum(d["counts"].get(kind, 0) for d in summaries) == 14_000  # nothing unaccounted
     assert all(len(d["examples"]["worker_joined"]) <= 8 for d in summaries if "worker_joined" in d["examples"])
     assert (tmp_path / "events.jsonl").stat().st_size / 62 < 4000  # bytes per second
+
+
+def test_work_goes_only_to_ids_on_the_bus_and_new_ids_share_one_budget(room, task):
+    """Identities are free: an id with no liveliness token gets no lease, and all ids on probation
+    together hold at most a quarter of the batch (a flood of new ids cannot take it) until each has
+    had PROBATION samples audited right."""
+    state, _, serving = room
+    cur = publish(state, task)
+    now = time.monotonic()
+    wait = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="ghost", rate=1e6), now)
+    assert isinstance(wait, Wait) and "liveliness token" in wait.reason and cur.book.outstanding() == 0
+    for w in ("new-1", "new-2", "old"):
+        serving.worker_seen(w, True)
+    budget = state.workers.unproven_budget(cur.book, cur.book.policy.first_size)
+    assert budget == 4  # max(first_size, M / 4) with M = 12
+    first = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="new-1", rate=1e6), now)
+    assert isinstance(first, Lease) and first.stop - first.start == 4
+    wait = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="new-2", rate=1e6), now)
+    assert isinstance(wait, Wait) and "unproven" in wait.reason  # the budget is held by new-1
+    state.workers.verified["old"] = state.workers.PROBATION
+    assert isinstance(serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="old", rate=1e6), now), Lease)
+
+
+def test_every_sample_of_an_id_on_probation_is_audited_and_counts_toward_its_proof(room, task):
+    state, _, serving = room
+    cur = publish(state, task)
+    for w in ("new", "old"):
+        serving.worker_seen(w, True)
+    state.workers.verified["old"] = state.workers.PROBATION
+    while not cur.book.complete:
+        for w in ("new", "old"):
+            lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker=w, rate=0.0), time.monotonic())
+            if isinstance(lease, Lease):
+                serving.submission(results(task, cur, lease, w))
+    book = cur.book
+    names, source = list(book.sources), book.source.copy()
+    mine = {w: int(np.count_nonzero(source == names.index(w))) for w in names}
+    verdict = audit.audit_batch(task, SEED, 0, "train", book.xi, book.costs, book.collided, source, names,
+                                fraction=1e-9, probation={"new"})
+    assert verdict.liars == () and verdict.right == {"new": mine["new"], "old": 1}  # all of new's, one of old's

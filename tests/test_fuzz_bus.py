@@ -114,6 +114,10 @@ class Live:
         # Two genuine leases, held by the hostile side and never honestly submitted: forgeries need them.
         self.leases: dict[int, Lease] = {}
         self.holders: dict[int, str] = {}  # a lease is accepted from its holder only
+        # Work goes only to ids with a liveliness token on the bus: the hostile side declares theirs.
+        self.tokens = [self.session.liveliness().declare_token(self.keys.alive_worker(w)) for w in ("hostile-a", "hostile-b")]
+        while not {"hostile-a", "hostile-b"} <= self.coordinator.workers and time.monotonic() < deadline:
+            time.sleep(0.01)
         for who in ("hostile-a", "hostile-b"):
             got = ask(self.session, self.keys.lease, LeaseRequest(run=self.run_id, it=0, worker=who, rate=0.0).encode())
             lease = decode(got[0][1], Lease)
@@ -472,6 +476,7 @@ class Flood:
         self.thread = threading.Thread(target=self._loop, daemon=True)
         self.lease: Lease | None = None
         self.plan: SamplingPlan | None = None
+        self.tokens: dict = {}
 
     def _current(self):
         got = ask(self.live.session, self.live.keys.policy, None, timeout=2.0)
@@ -479,6 +484,9 @@ class Flood:
             return None
         policy = decode(got[0][1], Policy)
         if self.lease is None or self.lease.it != policy.it:
+            if f"flood-{policy.it}" not in self.tokens:  # a new id per iteration, on the bus like any worker
+                self.tokens[f"flood-{policy.it}"] = self.live.session.liveliness().declare_token(
+                    self.live.keys.alive_worker(f"flood-{policy.it}"))
             got = ask(self.live.session, self.live.keys.lease,
                       LeaseRequest(run=self.live.run_id, it=policy.it, worker=f"flood-{policy.it}", rate=0.0).encode(), timeout=2.0)
             msg = decode(got[0][1], Lease, Wait)
@@ -695,6 +703,7 @@ def test_a_lease_request_claiming_a_tiny_rate_gets_a_finite_deadline(tmp_path, e
     session = bus.open_session(bus.make_config("client", connect=[endpoint]))
     try:
         keys, got = RunKeys(cfg.run_id), None
+        token = session.liveliness().declare_token(keys.alive_worker("slowpoke"))  # noqa: F841
         deadline = time.monotonic() + 30
         while got is None and time.monotonic() < deadline:
             replies = ask(session, keys.lease, LeaseRequest(run=cfg.run_id, it=0, worker="slowpoke", rate=1e-310).encode(), timeout=1.0)

@@ -26,6 +26,7 @@ def test_a_lease_thief_and_a_collision_below_b_are_refused(tmp_path, endpoint, r
                     lease=LeasePolicy(first_size=8, max_size=8, min_deadline_s=3.0), link_lease_ms=1000)
     run = run_in_thread(cfg)
     session, keys = client(), RunKeys(cfg.run_id)
+    token = session.liveliness().declare_token(keys.alive_worker("honest"))  # noqa: F841 (work goes only to ids on the bus)
 
     def ask(key, payload):
         got = bus.request(session, key, payload, 10.0)
@@ -86,6 +87,7 @@ def test_a_hoarder_claiming_a_tiny_rate_cannot_stall_an_iteration(tmp_path, endp
     cfg = quick(tmp_path, endpoint)
     run = run_in_thread(cfg)
     session, keys = client(), RunKeys(cfg.run_id)
+    token = session.liveliness().declare_token(keys.alive_worker("hoarder"))  # noqa: F841
     stop = threading.Event()
     held = []
 
@@ -157,6 +159,7 @@ def test_a_lying_worker_is_caught_by_the_audit_quarantined_and_its_samples_recom
     cfg = quick(tmp_path, endpoint, task_params={"target": 0.0}, certify_samples=200, max_iterations=3)
     run = run_in_thread(cfg)
     session, keys = client(), RunKeys(cfg.run_id)
+    token = session.liveliness().declare_token(keys.alive_worker("liar"))  # noqa: F841
     lease = None
     deadline = time.monotonic() + 30
     while not isinstance(lease, Lease) and time.monotonic() < deadline:
@@ -193,20 +196,22 @@ def test_a_lying_worker_is_caught_by_the_audit_quarantined_and_its_samples_recom
 
 
 def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_path, endpoint, run_in_thread, client):
-    """A worker that slips one lie into iteration 0 (1000 samples, one audited: it escapes with
-    probability 0.999) and is caught in iteration 1: its samples of iteration 0, still in the replay
-    window, are simulated again before the next update and certificate, and the checkpoint keeps the
-    recomputed batch (a new revision of its file)."""
+    """A worker that passes its probation honestly (iteration 0: every sample of a new id is audited),
+    slips one lie into iteration 1 (1000 samples, one audited: it escapes with probability 0.999) and
+    is caught in iteration 2: its samples of iterations 0 and 1, still in the replay window, are
+    simulated again before the next update and certificate, and the checkpoint keeps the recomputed
+    batches (a new revision of their files)."""
     from coordinator import checkpoint as ckpt
     from helpers import stop_all
     from rollout_worker.worker import WorkerConfig, start_processes
 
     # Collisions are rare here (|xi| > 5 for xi ~ N(0, I)): a collided sample cannot lie (it must cost b).
-    cfg = quick(tmp_path, endpoint, M=2000, L=3, max_iterations=3, audit_fraction=1e-6, certify_samples=0,
+    cfg = quick(tmp_path, endpoint, M=2000, L=3, max_iterations=4, audit_fraction=1e-6, certify_samples=0,
                 task_params={"target": 0.0, "collision_radius": 5.0},
                 lease=LeasePolicy(first_size=1000, max_size=1000, min_deadline_s=30.0))
     run = run_in_thread(cfg)
     session, keys = client(), RunKeys(cfg.run_id)
+    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
 
     def take(worker: str, it: int) -> tuple[Lease, Policy]:
         deadline = time.monotonic() + 30
@@ -236,11 +241,18 @@ def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_p
     def all_lie(costs, collided):
         return np.where(collided, costs, 0.5 * costs)
 
-    lease, policy = take("liar", 0)
-    send("liar", lease, policy, one_lie)
-    lease, policy = take("honest", 0)
-    send("honest", lease, policy, lambda c, _: c)
+    # Iteration 0: both new, on probation: all new ids together hold at most max(first lease, a
+    # quarter of the batch) under lease, and every sample they deliver is audited. They deliver
+    # honestly and are proven.
+    for worker in ("liar", "honest"):
+        lease, policy = take(worker, 0)
+        send(worker, lease, policy, lambda c, _: c)
     lease, policy = take("liar", 1)
+    assert lease.stop - lease.start == 1000  # proven: no budget any more
+    send("liar", lease, policy, one_lie)
+    lease, policy = take("honest", 1)
+    send("honest", lease, policy, lambda c, _: c)
+    lease, policy = take("liar", 2)
     send("liar", lease, policy, all_lie)  # now every sample lies: the audit cannot miss it
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
     try:
@@ -251,21 +263,22 @@ def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_p
     assert c.state.workers.quarantined == {"liar"}
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
     caught = [e for e in events if e["event"] == "worker_quarantined"]
-    assert [e["iteration"] for e in caught] == [1], "the one lie of iteration 0 escaped its audit (probability 0.999)"
-    (redo,) = [e for e in events if e["event"] == "window_recomputed"]
-    assert redo["iteration"] == 0 and redo["detail"] == {"workers": ["liar"], "samples": 1000, "changed": 1}
+    assert [e["iteration"] for e in caught] == [2], "the one lie of iteration 1 escaped its audit (probability 0.999)"
+    redo = [(e["iteration"], e["detail"]) for e in events if e["event"] == "window_recomputed"]
+    assert redo == [(0, {"workers": ["liar"], "samples": 1000, "changed": 0}),
+                    (1, {"workers": ["liar"], "samples": 1000, "changed": 1})], redo
     # Every cost the run kept, in the window and in the checkpoint, equals its re-simulation.
     task = make_task(policy.task)
     loaded = ckpt.read_checkpoint(tmp_path / "run", run=cfg.run_id, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
                                   b=float(task.cost_bound))
     manifest = json.loads((tmp_path / "run" / ckpt.CHECKPOINT).read_text())
-    assert [e["file"] for e in manifest["batches"]][0] == ckpt.batch_file(0, 1)
+    assert [e["file"] for e in manifest["batches"]][0] == ckpt.batch_file(1, 1)  # the window is iterations 1-3 now
     for batches in (c.replay.batches, tuple(loaded.window)):
         assert len(batches) == 3
-        for it, batch in enumerate(batches):
+        for it, batch in enumerate(batches, start=1):
             again = task.simulate(batch.xi, context_seeds(cfg.seed, it, np.arange(cfg.M)))
             np.testing.assert_array_equal(again.costs, batch.costs)
-    assert result["iteration"] == 2
+    assert result["iteration"] == 3
 
 
 @pytest.mark.slow
@@ -279,6 +292,7 @@ def test_a_liar_returning_made_up_costs_fast_cannot_size_the_batch(tmp_path, end
     cfg = quick(tmp_path, endpoint, task="car", M=20, batch_seconds=0.05, max_iterations=2, lease=LeasePolicy(max_size=1024))
     run = run_in_thread(cfg)
     session, keys = client(), RunKeys(cfg.run_id)
+    token = session.liveliness().declare_token(keys.alive_worker("liar"))  # noqa: F841
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
     sent, stop = [], threading.Event()
 
@@ -358,3 +372,58 @@ def test_token_churn_writes_a_bounded_number_of_event_bytes(tmp_path, endpoint, 
     assert summarized and 0.5 * n <= joined <= n, (joined, n)  # the summaries account for what was not written
     assert sum(1 for e in lines if e["event"] == "worker_joined") <= PER_WINDOW * (elapsed / REJECTION_WINDOW_S + 2)
     assert grown / elapsed < 5000, (grown, elapsed)  # bytes per second of events.jsonl under the churn
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_half(tmp_path, endpoint, run_in_thread, client):
+    """Identities are free: before, a hoarder taking a new id per lease request (3742 ids) held a run
+    to 2 iterations in 190 s (one per ~6 s honest). Now all new ids together hold at most a quarter
+    of a batch, and the honest worker backs up what they hoard: the iteration rate under the attack,
+    measured in this same run, stays above half the rate before it."""
+    import statistics
+
+    from helpers import stop_all
+    from rollout_worker.worker import WorkerConfig, start_processes
+
+    cfg = quick(tmp_path, endpoint, M=64, L=2, max_iterations=10_000, task_params={"work": 500},
+                lease=LeasePolicy(first_size=4, max_size=64))
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+    stop, tokens, held = threading.Event(), [], []
+
+    def hoard():
+        n = 0
+        while not stop.is_set():
+            n += 1
+            who = f"sybil-{n}"
+            tokens.append(session.liveliness().declare_token(keys.alive_worker(who)))
+            got = bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=0, worker=who, rate=1e6).encode(), 2.0)
+            msg = decode(got[1]) if got and got[0] else None
+            if isinstance(msg, Lease):
+                held.append(msg)  # and never submitted
+            time.sleep(0.002)
+
+    def walls(after: int, count: int, timeout: float = 120) -> list[float]:
+        deadline = time.monotonic() + timeout
+        while len(run.records) < after + count and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(run.records) >= after + count, f"{len(run.records)} iterations, not {after + count}"
+        return [r["batch_wall_s"] for r in run.records[after: after + count]]
+
+    thread = threading.Thread(target=hoard, daemon=True)
+    try:
+        honest = statistics.median(walls(3, 6))  # after the first batches (probation, compiles)
+        start = len(run.records)
+        thread.start()
+        attacked = statistics.median(walls(start + 1, 6))
+    finally:
+        stop.set()
+        thread.join(5)
+        run.stop.set()
+        stop_all(procs)
+        for t in tokens:
+            t.undeclare()
+    assert len({lease.it for lease in held}) >= 3  # the attack got leases in several batches: it was real
+    assert honest / attacked > 0.5, (honest, attacked, len(tokens))

@@ -224,6 +224,7 @@ def test_a_lease_request_after_the_batch_is_in_is_held_and_answered_with_the_nex
                     certify_samples=0, audit_fraction=0.0)
     run = run_in_thread(cfg)
     session, keys = client(), RunKeys(cfg.run_id)
+    token = session.liveliness().declare_token(keys.alive_worker("raw"))  # noqa: F841 (work goes only to ids on the bus)
 
     def ask(key, payload):
         got = bus.request(session, key, payload, 10.0)
