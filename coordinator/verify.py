@@ -50,6 +50,7 @@ class Report:
 
     failures: list[str] = field(default_factory=list)
     checked: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -232,16 +233,31 @@ def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Repo
             fail(f"{name}: collision bound {t['collision_bound']} stated, {coll} recomputed from the samples")
         if t.get("text") != certification.text(t, number):
             fail(f"{name}: its text does not say what its numbers say")
-        # Re-simulation here.
+        # Re-simulation here. A sample the coordinator computed itself (audited or recomputed) must
+        # be the truth; among the others up to lies_bound may be lies no coin caught, which the bounds
+        # allow for: only more than that (a hypergeometric test at level 1e-3) is a failure.
         n_sim = min(int(resimulate), K)
         if task is not None and n_sim > 0:
             pick = np.sort(rng.choice(K, size=n_sim, replace=False))
             truth = task.simulate(s.gains[pick], s.seeds[pick])
             bad = (np.abs(truth.costs - s.costs[pick]) > AUDIT_TOLERANCE * b) | (truth.collided != s.collided[pick])
-            if bad.any():
-                j = int(pick[np.flatnonzero(bad)[0]])
-                fail(f"{name}: {int(bad.sum())} of {n_sim} re-simulated samples differ (sample {j} of block "
-                     f"{int(s.iteration[j])}: cost {s.costs[j]} stated, {truth.costs[np.flatnonzero(bad)[0]]} simulated)")
+            mine = (s.audited | s.recomputed)[pick]
+            if (bad & mine).any():
+                j = int(pick[np.flatnonzero(bad & mine)[0]])
+                fail(f"{name}: {int((bad & mine).sum())} of {int(mine.sum())} re-simulated samples the coordinator "
+                     f"computed itself differ (sample {j} of block {int(s.iteration[j])}: cost {s.costs[j]} stated, "
+                     f"{truth.costs[np.flatnonzero(pick == j)[0]]} simulated)")
+            m, n_u, N_u = int((bad & ~mine).sum()), int((~mine).sum()), int(np.count_nonzero(unverified))
+            if m:
+                from scipy.stats import hypergeom
+
+                p_more = float(hypergeom.sf(m - 1, N_u, min(lies, N_u), n_u))
+                if p_more < 1e-3:
+                    fail(f"{name}: {m} of {n_u} re-simulated unaudited samples differ: more than its lie bound "
+                         f"({lies} of {N_u}) allows (p = {p_more:.2g})")
+                else:
+                    rep.notes.append(f"{name}: {m} of {n_u} re-simulated unaudited samples differ: lies no coin caught, "
+                                     f"within its lie bound ({lies} of {N_u}), which its bounds allow for")
             total_resim += n_sim
     if sorted(blocks_seen) != stated_blocks:
         fail(f"the samples' blocks {sorted(blocks_seen)} are not the blocks the claim states {stated_blocks}")
@@ -285,6 +301,7 @@ def verify(path: Path | str, resimulate: int = 0, rng: np.random.Generator | Non
         sub = verify_certificate(f, resimulate, rng, entry=e)
         rep.failures += sub.failures
         rep.checked += sub.checked
+        rep.notes += sub.notes
     latest = certification.latest(run_dir)
     copy = run_dir / certification.CERTIFICATE
     if latest is not None and copy.is_file() and latest != copy:
@@ -299,6 +316,8 @@ def main(path: Path | str, resimulate: int = 100, out=None) -> int:
     rep = verify(path, resimulate)
     for line in rep.checked:
         print(line, file=out)
+    for line in rep.notes:
+        print(f"note: {line}", file=out)
     for line in rep.failures:
         print(f"FAILED {line}", file=out)
     return EXIT_OK if rep.ok else EXIT_FAILED
