@@ -79,6 +79,11 @@ class Coordinator:
             self.iteration = int(certify_only[0]["iteration"])
         elif resume:
             r = self.dir.load(self.keys.run)
+            for line in r.skipped:
+                log.warning("--resume %s: %s", self.run_dir, line)
+            if r.skipped:
+                log.warning("--resume %s: resuming from %s (iteration %d), the newest whole checkpoint", self.run_dir,
+                            r.generation, r.iteration)
             self.iteration, self.alg_state, self.replay = r.iteration, r.alg_state, r.replay
             rejected, lease_counts = r.rejected, r.lease_counts
             self.history_predicted, self.alpha_hints, self.elapsed_before = r.predicted, r.alpha_hints, r.elapsed_s

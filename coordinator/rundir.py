@@ -28,6 +28,8 @@ class Restored:
     predicted: float | None
     alpha_hints: tuple
     elapsed_s: float
+    generation: str = ckpt.CHECKPOINT  # the manifest resumed from (checkpoint.prev.json after a fallback)
+    skipped: tuple[str, ...] = ()  # what a damaged newest checkpoint made the resume skip, and why
 
 
 class RunDir:
@@ -47,6 +49,9 @@ class RunDir:
                 )
         with ckpt.writing(self.path, self.path, None):
             self.path.mkdir(parents=True, exist_ok=True)
+        # The manifest is signed (HMAC-SHA-256) with the run's state key, made here (mode 0600) unless
+        # one is there: a checkpoint rewritten and re-hashed without it is refused (docs/run-directory.md).
+        self.parts.key = ckpt.state_key(self.path, create=True)
         self.write_config(self.config)
         for name in (ckpt.PROGRESS, ckpt.EVENTS):
             with ckpt.writing(self.path, self.path / name, None):
@@ -57,45 +62,45 @@ class RunDir:
         ckpt.write_config(self.path, self.parts, {"config": config.to_dict(), "task_spec": self.task.spec})
 
     def load(self, run: str) -> Restored:
-        """The run as its checkpoint left it; CheckpointError (naming the file) if anything in it is
-        not exactly what was written, and nothing of it is ever executed (docs/run-directory.md)."""
+        """The run as its newest whole checkpoint left it: a damaged newest generation (a truncated
+        manifest, a part that fails its hash) is skipped for the one before, and `skipped` says what
+        and why (the run is deterministic: resuming an iteration earlier gives the same result).
+        CheckpointError (naming the file) when no generation is whole; nothing read is ever executed."""
         cfg, task, alg = self.config, self.task, self.alg
-        try:
-            manifest = ckpt.read_manifest(self.path)
-        except FileNotFoundError:
-            if cfg.batch_seconds and (self.path / ckpt.CONFIG).is_file():
-                raise FileNotFoundError(
-                    f"--resume {self.path}: the run was stopped while it sized its batch (--batch-seconds), before its "
-                    f"first checkpoint: nothing to resume; start it again with props-coord start --run-dir {self.path}"
-                ) from None
-            raise
-        if manifest["finished"]:
-            raise ValueError(f"--resume {self.path}: this run already finished (see {ckpt.FINAL}); start a new run instead")
-        config_path = self.path / ckpt.CONFIG
-        try:
-            saved = ckpt.read_json(config_path)
-        except (OSError, ValueError) as e:
-            raise ckpt.CheckpointError(config_path, f"unreadable ({e})") from None
-        if not isinstance(saved, dict) or saved.get("task_spec") != task.spec:
-            raise ValueError(f"--resume {self.path}: the task spec differs from the one the run started with")
-        loaded = ckpt.read_checkpoint(self.path, run=run, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
-                                      b=float(task.cost_bound))
-        try:
+        if not ckpt.has_checkpoint(self.path) and cfg.batch_seconds and (self.path / ckpt.CONFIG).is_file():
+            raise FileNotFoundError(
+                f"--resume {self.path}: the run was stopped while it sized its batch (--batch-seconds), before its "
+                f"first checkpoint: nothing to resume; start it again with props-coord start --run-dir {self.path}")
+
+        def rebuild(loaded):
             state = alg.state_from_data(loaded.state_values, loaded.state_arrays,
                                         loaded.history() if alg.needs_history else ())
-            if state.iteration != manifest["iteration"]:
-                raise ValueError(f"the state is of iteration {state.iteration}, the manifest's {manifest['iteration']}")
+            if state.iteration != loaded.manifest["iteration"]:
+                raise ValueError(f"the state is of iteration {state.iteration}, the manifest's {loaded.manifest['iteration']}")
             if alg.plan(state).n != task.n:
                 raise ValueError(f"the state's policy has n = {alg.plan(state).n}, the task {task.n}")
-        except ckpt.CheckpointError:
-            raise
-        except (TypeError, ValueError) as e:
-            raise ckpt.CheckpointError(self.path / manifest["state"]["arrays"]["file"], str(e)) from None
+            return state
+
+        loaded = ckpt.read_checkpoint(self.path, run=run, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
+                                      b=float(task.cost_bound), fallback=True, check=rebuild)
+        manifest = loaded.manifest
+        if manifest["finished"]:
+            raise ValueError(f"--resume {self.path}: this run already finished (see {ckpt.FINAL}); start a new run instead")
+        saved = loaded.config
+        if saved is None:
+            config_path = self.path / ckpt.CONFIG
+            try:
+                saved = ckpt.read_json(config_path)
+            except (OSError, ValueError) as e:
+                raise ckpt.CheckpointError(config_path, f"unreadable ({e})") from None
+        if not isinstance(saved, dict) or saved.get("task_spec") != task.spec:
+            raise ValueError(f"--resume {self.path}: the task spec differs from the one the run started with")
         self.parts = loaded.store
         ckpt.truncate_progress(self.path / ckpt.PROGRESS, manifest["iteration"])
         rs = loaded.run_state
-        return Restored(manifest["iteration"], state, Replay(cfg.L, tuple(loaded.window)), Counter(rs["rejected"]),
-                        Counter(rs["lease_counts"]), rs["predicted"], rs["alpha_hints"], rs["elapsed_s"])
+        return Restored(manifest["iteration"], loaded.checked, Replay(cfg.L, tuple(loaded.window)), Counter(rs["rejected"]),
+                        Counter(rs["lease_counts"]), rs["predicted"], rs["alpha_hints"], rs["elapsed_s"],
+                        loaded.path.name, tuple(str(x) for x in loaded.skipped))
 
     def save(self, run: str, iteration: int, alg_state, replay: Replay, run_state: dict, finished: bool = False) -> None:
         """A checkpoint of `iteration` (its state, and the replay of the iterations just before it and,
