@@ -152,7 +152,8 @@ class Coordinator:
         self.t0 = time.monotonic()
         s = self.serving
         self.endpoint = CoordinatorEndpoint(session, self.keys, CoordinatorHandlers(
-            lease=s.on_lease, submit=s.on_submit, policy=s.on_policy, status=s.on_status, worker=s.worker_seen))
+            lease=s.on_lease, submit=s.on_submit, policy=s.on_policy, status=s.on_status, stop=s.on_stop,
+            worker=s.worker_seen))
         self.events.publish = self.endpoint.publish_event
         # One BLAS thread for the whole run: L-BFGS-B's small products gain nothing from threads, an
         # OpenBLAS thread spinning beside the local workers made updates 5-8x slower on 2 cores, and
@@ -206,6 +207,8 @@ class Coordinator:
             reasons = check_termination(self.iteration + 1, record["bound"]["cost"], TerminationConfig(
                 bound_threshold=c.bound_threshold, collision_threshold=c.collision_threshold,
                 max_iterations=c.max_iterations), record["bound"]["collision"])
+            if self.state.stop_requested is not None:  # props-coord stop: at this iteration boundary
+                reasons["stop_requested"] = True
             if any(reasons.values()) or ahead is None:
                 return self.conclude(done, record, reasons)
             self.alg_state, info = ahead

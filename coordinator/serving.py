@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from props.sampling import gains_from_draws
-from protocol import Ack, Lease, LeaseRequest, ProtocolError, Reject, Submit, Wait, decode
+from protocol import Ack, Lease, LeaseRequest, ProtocolError, Reject, StopRequest, Submit, Wait, decode
 
 from .events import EventLog
 from .leases import check_submit
@@ -209,6 +209,25 @@ class Serving:
     def on_status(self, request) -> None:
         request.answer(self.status_record())
 
+    def on_stop(self, request) -> None:
+        """A StopRequest: the run ends cleanly at its next iteration boundary (the final policy is
+        written and certified as at any stopping rule); the answer is the status record, which says
+        so. A run that has finished refuses it."""
+        req = self.read(request.payload, StopRequest)
+        if isinstance(req, Reject):
+            request.refuse(req.encode())
+            return
+        s = self.state
+        with s.lock:
+            finished = s.phase == Phase.FINISHED
+            if not finished and s.stop_requested is None:
+                s.stop_requested = {"by": req.by, "reason": req.reason}
+                self.events.queue("stop_requested", dict(s.stop_requested))
+        if finished:
+            request.refuse(self.refusal(s.current.it, "finished", "the run has already finished", count=False).encode())
+            return
+        request.answer(self.status_record())
+
     def status_record(self) -> bytes:
         from protocol import records
 
@@ -223,5 +242,6 @@ class Serving:
                 "progress": s.latest,
                 "rejected": dict(s.rejected),
                 "stopped_by": s.finished_reason,
+                "stop_requested": s.stop_requested,
             }
         return records.encode_record(records.STATUS, self.run, cur.it, body)

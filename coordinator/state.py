@@ -199,6 +199,7 @@ class RunState:
     # Samples refused as outside the cost contract (it, index, gains, purpose): the main thread
     # re-simulates them, for the fault may be the task's own (audit.contract_breach). Bounded.
     suspects: list = field(default_factory=list)
+    stop_requested: dict | None = None  # {by, reason} of a StopRequest: the run ends at the next iteration boundary
     latest: dict | None = None  # the last progress record as published
     finished_reason: dict | None = None  # the stopping rule's reasons, once it fired
     lock: threading.Lock = field(default_factory=threading.Lock)

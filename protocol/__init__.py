@@ -4,7 +4,7 @@ The only package that names keys or formats bytes. Specified for other languages
 """
 from .codec import MAX_MESSAGE_BYTES, SCHEMA_VERSION, ProtocolError
 from .keys import RunKeys, check_id
-from .messages import Ack, Lease, LeaseRequest, Message, Policy, Reject, Submit, Wait, decode
+from .messages import Ack, Lease, LeaseRequest, Message, Policy, Reject, StopRequest, Submit, Wait, decode
 
 __all__ = [
     "MAX_MESSAGE_BYTES",
@@ -18,6 +18,7 @@ __all__ = [
     "Message",
     "Policy",
     "Reject",
+    "StopRequest",
     "Submit",
     "Wait",
     "decode",

@@ -27,6 +27,7 @@ class RunKeys:
         self.events = f"{base}/events"
         self.status = f"{base}/status"
         self.certificate = f"{base}/certificate"
+        self.stop = f"{base}/stop"  # queryable: ask the run to stop at its next iteration boundary
         self.alive_coordinator = f"{base}/alive/coordinator"
         self.alive_workers = f"{base}/alive/worker/*"
 

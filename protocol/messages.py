@@ -268,7 +268,21 @@ class Reject(Message):
     reason: str
 
 
-MESSAGES = {m.TYPE: m for m in (Policy, LeaseRequest, Lease, Wait, Submit, Ack, Reject)}
+@_message
+class StopRequest(Message):
+    """Ask a run to stop cleanly at its next iteration boundary (props-coord stop, the dashboard's
+    stop button); on the secure profile only the operator identity may send it (deploy/)."""
+
+    TYPE: ClassVar[str] = "stop"
+    by: Id  # who asks, for the log and the event
+    reason: str
+
+    def validate(self) -> None:
+        if len(self.reason) > 512:
+            raise ProtocolError("bad_field", f"stop.reason: at most 512 characters, got {len(self.reason)}")
+
+
+MESSAGES = {m.TYPE: m for m in (Policy, LeaseRequest, Lease, Wait, Submit, Ack, Reject, StopRequest)}
 
 
 def decode(raw, *types: type[Message]) -> Message:

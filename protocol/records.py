@@ -25,6 +25,7 @@ EVENT_KINDS = (
     "lease_expired",
     "input_rejected",
     "events_summarized",
+    "stop_requested",
     "worker_quarantined",
     "window_recomputed",
     "certified",

@@ -1,4 +1,4 @@
-"""The coordinator's side of the bus: its token, its four queryables, the workers' tokens it watches
+"""The coordinator's side of the bus: its token, its five queryables, the workers' tokens it watches
 and its four publications, behind plain handlers and plain `publish_*` verbs.
 
     endpoint = CoordinatorEndpoint(session, RunKeys(run), handlers)   # declares everything
@@ -23,6 +23,7 @@ class CoordinatorHandlers:
     submit: Callable[[bus.Request], None]
     policy: Callable[[bus.Request], None]
     status: Callable[[bus.Request], None]
+    stop: Callable[[bus.Request], None]
     worker: Callable[[str, bool], None]  # (worker id, its token appeared)
 
 
@@ -45,6 +46,7 @@ class CoordinatorEndpoint:
             bus.serve(session, keys.submit, handlers.submit, bus.MSGPACK),
             bus.serve(session, keys.policy, handlers.policy, bus.MSGPACK),
             bus.serve(session, keys.status, handlers.status, bus.JSON),
+            bus.serve(session, keys.stop, handlers.stop, bus.JSON),
             bus.watch_tokens(session, keys.alive_workers, on_token, history=True),
         ]
 
