@@ -1212,7 +1212,8 @@ def _log_report(run_dir: Path, name: str) -> FileReport:
         except ValueError:
             torn.append(i + 1)
     span = [i for i in its if isinstance(i, int)]
-    detail = f"{len(lines) - len(torn)} records" + (f", iterations {min(span)}-{max(span)}" if span and name == PROGRESS else "")
+    count = len(lines) - len(torn)
+    detail = f"{count} record{'s' if count != 1 else ''}" + (f", iterations {min(span)}-{max(span)}" if span and name == PROGRESS else "")
     if torn == [len(lines)]:  # only the last: a kill while appending, dropped on resume
         return FileReport(name, "ok", detail + ", its last line torn (a kill while writing; dropped on resume)")
     if torn:
