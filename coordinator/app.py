@@ -8,11 +8,12 @@ import time
 from typing import TYPE_CHECKING, Callable
 
 from protocol import bus
-from rollout_worker.worker import WorkerConfig, start_processes
 
-from .config import ConfigError, RunConfig
+from .config import ConfigError, RunConfig, check_endpoints
 
 if TYPE_CHECKING:
+    from rollout_worker.worker import WorkerConfig
+
     from .run import Coordinator
 
 log = logging.getLogger("props.coordinator")
@@ -28,6 +29,9 @@ def local_endpoint(endpoint: str) -> str:
 
 
 def session_config(config: RunConfig):
+    """The zenoh config of the coordinator's session; a malformed endpoint is a ConfigError naming its option."""
+    check_endpoints("--connect", config.connect)
+    check_endpoints("--listen", config.listen)
     if config.connect:
         return bus.make_config(
             "client", connect=list(config.connect), config_file=config.zenoh_config or None, link_lease_ms=config.link_lease_ms
@@ -37,19 +41,57 @@ def session_config(config: RunConfig):
     )
 
 
+# zenoh's errors end with the place in its Rust sources that raised them: " at /root/.cargo/.../tcp.rs:61."
+_RUST_SOURCE = re.compile(r"\s*\bat \S+\.rs:\d+\.?")
+
+
+def without_rust_sources(text: str) -> str:
+    return _RUST_SOURCE.sub("", text)
+
+
+def open_session(conf, *, stop=None, on_wait=None, give_up_s=None):
+    """bus.open_session, its ConnectionError said as a person can act on it: a port in use names
+    the two ways on (another port, or join the router that holds it); no Rust source paths."""
+    try:
+        return bus.open_session(conf, stop=stop, on_wait=on_wait or log.warning, give_up_s=give_up_s)
+    except ConnectionError as e:
+        raise ConnectionError(bus_error_text(str(e))) from None
+
+
+def bus_error_text(text: str) -> str:
+    text = without_rust_sources(text)
+    m = re.search(r"bound to (?P<ep>(?P<proto>\w+)/(?P<host>\[[^\]\s]+\]|[^\s:\[\]]+):\d+)", text)
+    if m and "Address already in use" in text:
+        return (f"{m['ep']} is already in use by another process: choose another port with --listen "
+                f"{m['proto']}/{m['host']}:PORT, or --connect {m['ep']} to join the Zenoh router already there")
+    if m and "Cannot assign requested address" in text:
+        return (f"{m['ep']} is not an address of this host: listen on one of its own, e.g. --listen "
+                f"{m['proto']}/127.0.0.1:7447 (this host only) or --listen {m['proto']}/0.0.0.0:7447 (every interface)")
+    return text
+
+
 def local_worker_config(config: RunConfig, conf) -> WorkerConfig:
     """Local workers join the routers the coordinator joined, or the one it embeds."""
-    targets = list(config.connect) or [local_endpoint(e) for e in bus.endpoints(conf, "listen")]
-    if any(not t.startswith("tcp/") for t in targets) and not config.worker_zenoh_config:
+    from rollout_worker.worker import WorkerConfig
+
+    return WorkerConfig(
+        connect=local_worker_targets(config.connect, bus.endpoints(conf, "listen"), config.worker_zenoh_config),
+        run=config.run_id, worker_id=f"local-{config.run_id}",
+        zenoh_config=config.worker_zenoh_config, exit_when_done=True, link_lease_ms=config.link_lease_ms,
+        warm_up=config.task,
+    )
+
+
+def local_worker_targets(connect, listen, worker_zenoh_config: str) -> tuple[str, ...]:
+    """Where workers on this machine join: the routers a coordinator joined (connect), else the one
+    it embeds (its listen endpoints). Anything but plain TCP needs the workers' own profile."""
+    targets = list(connect) or [local_endpoint(e) for e in listen]
+    if any(not t.startswith("tcp/") for t in targets) and not worker_zenoh_config:
         raise ConfigError(
             f"local workers would connect to {targets}, which needs credentials: give them a worker profile with "
             "--worker-zenoh-config deploy/zenoh/worker-secure.json5, or run with --local-workers 0"
         )
-    return WorkerConfig(
-        connect=tuple(targets), run=config.run_id, worker_id=f"local-{config.run_id}",
-        zenoh_config=config.worker_zenoh_config, exit_when_done=True, link_lease_ms=config.link_lease_ms,
-        warm_up=config.task,
-    )
+    return tuple(targets)
 
 
 def start(
@@ -77,11 +119,13 @@ def start(
     wcfg = local_worker_config(cfg, conf) if cfg.local_workers > 0 else None  # refuse before writing anything
     # Local workers start first: their interpreters, imports and kernels load while the coordinator
     # opens the router and builds its task (they retry until it listens).
+    from rollout_worker.worker import start_processes
+
     workers = start_processes(wcfg, cfg.local_workers, logging.WARNING) if wcfg is not None else []
     session, finished = None, False
     try:
         # Before the run directory is written: a port in use, or no router, leaves nothing behind.
-        session = bus.open_session(conf, stop=stop, on_wait=on_wait or log.warning)
+        session = open_session(conf, stop=stop, on_wait=on_wait)
         if session is None:
             return {"interrupted": True, "iteration": None, "run_dir": cfg.run_dir, "nothing_written": True}
         # Imported after the spawn: its imports (scipy.optimize, numba: 0.5 s) then overlap the

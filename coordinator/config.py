@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import secrets
 import tomllib
 from dataclasses import dataclass, field
@@ -20,8 +21,10 @@ from props.typed import TypedError, from_dict
 from protocol.keys import check_id
 from protocol.messages import MAX_SAMPLES
 
-from .checkpoint import CONFIG
 from .leases import LeasePolicy
+
+# Nothing here imports a task's module, the algorithms or the checkpoint module (numba, scipy) until a
+# setting needs it: a refused option is answered in a fraction of a second (tests/test_cli.py).
 
 # max_iterations is the backstop when a task's default bound threshold is out of reach, or it has none
 # (each task declares its own: Task.default_bound_threshold; README "Choices").
@@ -84,15 +87,25 @@ class RunConfig:
     link_lease_ms: int = _doc(3000, "Zenoh link lease in ms: how soon a silent worker's token is dropped.")
 
     def __post_init__(self) -> None:
-        def bad(name, why):
-            raise ConfigError(f"setting '{name}': {why}")
+        self._check_ranges()
+        self._check_task()
+        self._check_task_params()
+        self._check_algorithm_config()
 
+    def _check_task(self) -> None:
+        """After the ranges: loading a task's class imports its module (numba kernels for the vehicles)."""
         from rollout_worker.tasks import TaskSpecError, task_class
 
         try:
             task_class(self.task)
         except TaskSpecError as e:
-            bad("task", f"{e} (props-worker --list-tasks; a plugin's task needs its package installed here)")
+            raise ConfigError(f"setting 'task': {e} (props-worker --list-tasks; a plugin's task needs its package installed here)") from None
+
+    def _check_ranges(self) -> None:
+        """The settings checked without importing anything: a bad number is refused at once."""
+        def bad(name, why):
+            raise ConfigError(f"setting '{name}': {why}")
+
         if not 2 <= self.M <= MAX_SAMPLES:
             bad("M", f"must be an integer in [2, {MAX_SAMPLES}] (the protocol's MAX_SAMPLES), got {self.M!r}")
         if not (self.batch_seconds == 0 or (math.isfinite(self.batch_seconds) and 0.05 <= self.batch_seconds <= 3600)):
@@ -135,13 +148,18 @@ class RunConfig:
                 check_id(self.run_id, "run id")
             except ValueError as e:
                 bad("run_id", str(e))
-        self._check_task_params()
-        self._check_algorithm_config()
 
     def _check_task_params(self) -> None:
         """Refuse a bad [task_params] now, not once workers and the bus are up (it took ~18 s)."""
-        from rollout_worker.tasks import TaskSpecError, make_task
+        from rollout_worker.tasks import TaskSpecError, default_task, make_task
 
+        # The task's own wording speaks for a worker refusing a published spec ("this worker
+        # knows"); here it is the user's setting, refused with the task's parameter names.
+        known = default_task(self.task).spec["params"]
+        unknown = sorted(set(self.task_params) - set(known), key=str)
+        if unknown:
+            raise ConfigError(f"setting 'task_params': unknown parameter(s) {unknown} of task {self.task!r}; "
+                              f"its parameters are {sorted(known)} (docs/vehicles.md, docs/tasks.md)")
         try:
             make_task(self.task_spec())
         except TaskSpecError as e:
@@ -282,6 +300,27 @@ class RunConfig:
         return cls.from_dict({**saved.to_dict(), **changes, "run_dir": str(resume_dir)}, where="--resume"), notes
 
 
+# <protocol>/<address>[?<metadata>][#<config>], as zenoh spells an endpoint (docs/protocol.md).
+_ENDPOINT = re.compile(r"(?P<proto>[A-Za-z][A-Za-z0-9+_-]*)/(?P<address>[^?#\s]+)(\?[^#\s]*)?(#\S*)?")
+# The protocols whose address is host:port (a name, an IPv4 address or a bracketed IPv6 one).
+_HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")
+_EXAMPLE = {"--listen": "tcp/127.0.0.1:7447 (tcp/0.0.0.0:7447 for other hosts)", "--connect": "tcp/10.0.0.5:7447"}
+
+
+def check_endpoints(option: str, endpoints) -> None:
+    """Refuse an endpoint zenoh would not parse, naming the option and the form to write, before
+    anything opens (zenoh's own error is a Rust trace, and for --listen it came as a traceback)."""
+    for ep in endpoints:
+        m = _ENDPOINT.fullmatch(ep) if isinstance(ep, str) else None
+        host, _, port = m["address"].rpartition(":") if m else ("", "", "")
+        if m and m["proto"] in _HOST_PORT and not (host and port.isdigit() and int(port) <= 65535):
+            raise ConfigError(f"{option} {ep}: a {m['proto']} endpoint needs a host and a port in [0, 65535], "
+                              f"e.g. {_EXAMPLE.get(option, _EXAMPLE['--connect'])}")
+        if not m:
+            raise ConfigError(f"{option} {ep!r} is not a Zenoh endpoint: write <protocol>/<host>:<port>, "
+                              f"e.g. {_EXAMPLE.get(option, _EXAMPLE['--connect'])}")
+
+
 def load_toml(path: str | Path, option: str = "--config") -> dict:
     """A TOML file as a dict, or ConfigError naming the option and the file. For --config: the
     RunConfig names at top level and tables [task_params], [algorithm_config], [lease] (README)."""
@@ -296,9 +335,11 @@ def load_toml(path: str | Path, option: str = "--config") -> dict:
 
 def read_saved_config(run_dir: str | Path) -> dict:
     """The settings a run directory was started with (its config.json), or ConfigError saying what is missing."""
-    path = Path(run_dir) / CONFIG
     if not Path(run_dir).is_dir():
         raise ConfigError(f"--resume {run_dir}: no such directory")
+    from .checkpoint import CONFIG
+
+    path = Path(run_dir) / CONFIG
     if not path.is_file():
         raise ConfigError(f"--resume {run_dir}: no config.json there; is it a run directory of props-coord start?")
     try:

@@ -10,7 +10,9 @@ import typer
 
 from .worker import EXIT_SPEC_REFUSED, STOP_GRACE_S, WorkerConfig, run_then_exit, start_processes
 
-app = typer.Typer(add_completion=False, help=__doc__)
+# The same layout as props-coord's (coordinator/cli/common.py): plain help, metavars a person reads
+# (EP, ID, N, FILE), no rich boxes and no <bool> for a flag.
+app = typer.Typer(add_completion=False, rich_markup_mode=None, help=__doc__)
 
 
 def task_table() -> str:
@@ -43,13 +45,13 @@ def _warm_cache(value: bool) -> None:
 
 @app.command()
 def serve(
-    connect: Annotated[Optional[list[str]], typer.Option("--connect", "-c", help="Router endpoint(s) to join, e.g. tcp/10.0.0.5:7447 (repeatable); default: the --zenoh-config file's, else tcp/127.0.0.1:7447.")] = None,
-    run: Annotated[str, typer.Option("--run", help="Run id to serve, waiting for its coordinator whatever happens (it may be resumed); default: the runs found on the bus, one after another (a run that finished, or whose coordinator is gone, is left for the next).")] = "",
-    procs: Annotated[int, typer.Option("--procs", "-p", min=1, help="Simulation processes on this machine (spawned; one core each).")] = 1,
-    worker_id: Annotated[str, typer.Option("--id", help="Worker id prefix (unique on the bus); default host-pid-random.")] = "",
-    zenoh_config: Annotated[Optional[str], typer.Option("--zenoh-config", help="Zenoh config file (TLS, credentials; see deploy/).")] = None,
+    connect: Annotated[Optional[list[str]], typer.Option("--connect", "-c", metavar="EP", help="Router endpoint(s) to join, e.g. tcp/10.0.0.5:7447 (repeatable); default: the --zenoh-config file's, else tcp/127.0.0.1:7447.")] = None,
+    run: Annotated[str, typer.Option("--run", metavar="ID", help="Run id to serve, waiting for its coordinator whatever happens (it may be resumed); default: the runs found on the bus, one after another (a run that finished, or whose coordinator is gone, is left for the next).")] = "",
+    procs: Annotated[int, typer.Option("--procs", "-p", min=1, metavar="N", help="Simulation processes on this machine (each a fresh interpreter; one core each).")] = 1,
+    worker_id: Annotated[str, typer.Option("--id", metavar="ID", help="Worker id prefix (unique on the bus); default host-pid-random.")] = "",
+    zenoh_config: Annotated[Optional[str], typer.Option("--zenoh-config", metavar="FILE", help="Zenoh config file of this worker's sessions: TLS, credentials (profiles in deploy/zenoh/, e.g. worker-secure.json5).")] = None,
     exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes (or its coordinator is gone) instead of waiting for it to come back; for an evaluation's many runs use props-coord follow.")] = False,
-    verbose: Annotated[bool, typer.Option("--verbose", "-v")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False,
     list_tasks: Annotated[bool, typer.Option("--list-tasks", is_eager=True, callback=_list_tasks, help="List the tasks this worker can run (the props.tasks entry points of the installed packages) and exit.")] = False,
     warm_cache: Annotated[bool, typer.Option("--warm-cache", is_eager=True, callback=_warm_cache, help="Compile every task's kernels into numba's cache and exit (1 if a task failed to simulate; tasks this host cannot load are skipped). Run once per host after installing or upgrading, as the workers' user and with their NUMBA_CACHE_DIR: a worker then reaches its first result in about a second instead of compiling first (5-10 s).")] = False,
 ) -> None:

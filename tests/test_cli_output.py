@@ -118,3 +118,14 @@ def test_watch_prints_one_line_per_iteration_and_leaves_when_the_run_finishes(tm
     assert [x.split(":")[0] for x in lines[:3]] == [f"{cfg.run_id} it {i}" for i in range(3)]
     assert [x.split(":")[0] for x in lines[3:5]] == [f"{cfg.run_id} certificate (policy)", f"{cfg.run_id} certificate (controller)"]
     assert lines[5].startswith(f"{cfg.run_id} finished after iteration 2")
+
+
+def test_props_coord_and_props_worker_print_help_in_the_same_plain_layout():
+    from rollout_worker.cli import app as worker_app
+
+    for command, args in ((app, ["start", "--help"]), (app, ["status", "--help"]), (worker_app, ["--help"])):
+        out = runner.invoke(command, args, env={"COLUMNS": "100"}).output
+        assert out.startswith("Usage: ") and "\nOptions:\n" in out, out[:300]
+        assert "--connect EP" in out and "--zenoh-config FILE" in out
+        for boxed in ("╭", "│", "<bool>", "<str>", "<int", "<list"):
+            assert boxed not in out, (args, boxed)

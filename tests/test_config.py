@@ -96,3 +96,29 @@ def test_resolved_draws_the_run_id_once_and_keeps_it():
 def test_the_saved_config_round_trips(tmp_path):
     cfg = RunConfig(task="quadratic", M=40, listen=("tcp/127.0.0.1:1",), lease=LeasePolicy(first_size=2), task_params={"noise": 0.2})
     assert RunConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("option, endpoint, needle", [
+    ("--listen", "garbage", "'garbage' is not a Zenoh endpoint: write <protocol>/<host>:<port>"),
+    ("--listen", "tcp/127.0.0.1", "a tcp endpoint needs a host and a port"),
+    ("--connect", "tcp/10.0.0.5:99999", "port in [0, 65535]"),
+])
+def test_a_malformed_endpoint_is_refused_naming_the_option_and_the_form(option, endpoint, needle):
+    from coordinator.config import check_endpoints
+
+    with pytest.raises(ConfigError) as e:
+        check_endpoints(option, [endpoint])
+    assert str(e.value).startswith(option) and needle in str(e.value)
+    for good in ("tcp/127.0.0.1:7447", "tls/[::1]:7447", "tcp/router.example:7447?iface=eth0", "unixsock-stream//tmp/z.sock"):
+        check_endpoints(option, [good])
+
+
+def test_ranges_are_refused_before_the_task_is_loaded():
+    import subprocess
+    import sys
+
+    probe = ("import sys\nfrom coordinator.config import ConfigError, RunConfig\n"
+             "try:\n    RunConfig(task='car', M=0)\nexcept ConfigError as e:\n    print(e)\n"
+             "print(sorted(m for m in sys.modules if m.startswith(('numba', 'scipy', 'rollout_worker.tasks.car'))))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60).stdout.splitlines()
+    assert out == ["setting 'M': must be an integer in [2, 100000] (the protocol's MAX_SAMPLES), got 0", "[]"], out

@@ -3,6 +3,9 @@ scipy recomputed here from the saved per-sample costs, and its resumability."""
 from __future__ import annotations
 
 import json
+import os
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +17,7 @@ from coordinator import checkpoint as ckpt
 from coordinator.evaluation import evaluate as ev
 from coordinator.evaluation.campaign import BusConfig, run_state
 from coordinator.cli import app
+from coordinator.config import ConfigError
 from coordinator.evaluation.stats import holm
 from props.algorithms import make_algorithm
 from props.sampling import draw_gains
@@ -207,3 +211,69 @@ def test_evaluate_and_follow_commands_are_wired():
     assert "--test-contexts" in runner.invoke(app, ["evaluate", "--help"]).output
     r = runner.invoke(app, ["evaluate", "--task", "car", "--algorithms", "props,nope", "--eval-dir", "/nonexistent/x"])
     assert r.exit_code == 2 and "nope" in r.output
+
+
+def worker_processes() -> dict[int, dict]:
+    """{pid: the WorkerConfig fields it was started with} of this process's worker processes: a
+    worker process gets its config as its command line (rollout_worker.process), read from /proc."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            argv = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == os.getpid() and b"rollout_worker.process" in argv:
+            out[int(d.name)] = json.loads(argv[argv.index(b"rollout_worker.process") + 1])["config"]
+    return out
+
+
+def test_evaluate_gives_its_local_workers_the_worker_profile(tmp_path, endpoint):
+    """--worker-zenoh-config reaches the evaluation's local workers (it was dropped, and they got the
+    coordinator's profile), which are started as every worker process is: observed on the worker
+    processes themselves while a real evaluation runs, and the evaluation completes through them."""
+    profile = str(Path(__file__).resolve().parents[1] / "deploy" / "zenoh" / "worker.json5")
+    seen: dict[int, dict] = {}
+    done = threading.Event()
+
+    def watch():
+        while not done.is_set():
+            seen.update(worker_processes())
+            time.sleep(0.02)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        r = CliRunner().invoke(app, ["evaluate", "--task", "quadratic", "--algorithms", "props", "--trials", "1",
+                                     "--max-iterations", "2", "-M", "20", "-L", "2", "--test-contexts", "20",
+                                     "--eval-dir", str(tmp_path / "ev"), "--listen", endpoint, "--local-workers", "2",
+                                     "--worker-zenoh-config", profile])
+    finally:
+        done.set()
+        watcher.join(5)
+    assert r.exit_code == 0, r.output
+    assert len(seen) == 2, seen
+    assert all(c["zenoh_config"] == profile and c["prefix"] and c["run"] == "" and c["connect"] == [endpoint] for c in seen.values()), seen
+    # A secure endpoint without the workers' own profile is refused, as for a run's local workers.
+    with pytest.raises(ConfigError, match="--worker-zenoh-config"):
+        BusConfig(listen=("tls/127.0.0.1:7447",)).worker_config("ev1", ["tls/127.0.0.1:7447"])
+
+
+def test_eval_config_from_sources_takes_defaults_then_options_and_keeps_a_saved_evaluation(tmp_path):
+    hp = tmp_path / "hp.toml"
+    hp.write_text("[rwr]\nh = 5.0\n")
+    ec = ev.EvalConfig.from_sources({"task": "quadratic", "algorithms": "props, rwr", "iterations": 7, "M": None},
+                                    hyperparameters_file=hp)
+    assert (ec.task, ec.algorithms, ec.max_iterations, ec.iterations, ec.M) == ("quadratic", ("props", "rwr"), 7, 7, 300)
+    assert ec.hyperparameters == {"rwr": {"h": 5.0}} and ec.hyperparameters_source == str(hp)
+    fresh = ev.EvalConfig.from_sources({"task": "quadratic"})  # the shipped tuned values
+    assert fresh.hyperparameters_source == ev.DEFAULT_SOURCE and fresh.max_iterations == 100
+    # Continued: the saved settings stand (the name they had before the rename included); another value is refused.
+    saved = {**ec.to_dict(), "iterations": ec.max_iterations}
+    del saved["max_iterations"]
+    assert ev.EvalConfig.from_sources({"trials": None}, saved=saved, where=tmp_path) == ec
+    assert ev.EvalConfig.from_sources({"max_iterations": 7}, hyperparameters_file=hp, saved=saved, where=tmp_path) == ec
+    with pytest.raises(ev.EvalError, match="max_iterations=7"):
+        ev.EvalConfig.from_sources({"max_iterations": 8}, saved=saved, where=tmp_path)
+    with pytest.raises(ev.EvalError, match="unknown evaluation setting"):
+        ev.EvalConfig.from_sources({"iterationz": 8})

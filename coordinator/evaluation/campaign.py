@@ -9,8 +9,9 @@ Each run is an ordinary coordinator run (coordinator.run.Coordinator) on the cam
 guarantee of a run: determinism, leases, checkpoints, progress on the bus. Workers follow the
 campaign: a follower serves whichever coordinator whose run id starts with the prefix is alive,
 leaves when that run says it finished (or its coordinator token disappears), then looks for the
-next. Local followers are spawned once for the whole campaign (spawn start method, like every
-worker); on other hosts run `props-coord follow --connect ROUTER --prefix PREFIX`.
+next. Local followers are started once for the whole campaign, as every worker process is
+(rollout_worker.worker.start_processes: a fresh interpreter each); on other hosts run
+`props-coord follow --connect ROUTER --prefix PREFIX`.
 
 Resumable, one run at a time: a run directory with final_policy.json and final_batch.npz is done
 and not recomputed; one with an unfinished checkpoint is resumed from it; one whose checkpoint
@@ -21,16 +22,17 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import multiprocessing as mp
+import os
 import shutil
 import threading
 from pathlib import Path
 from typing import Callable
 
 from protocol import bus, keys
-from rollout_worker.worker import Worker, WorkerConfig, default_worker_id, exit_process, stop_on_signals, watch_parent
+from rollout_worker.worker import WorkerConfig, WorkerProcess, start_processes
 
 from .. import checkpoint as ckpt
+from ..app import local_worker_targets, open_session, session_config
 from ..config import RunConfig
 from ..run import Coordinator
 
@@ -58,37 +60,20 @@ def run_state(run_dir: Path) -> str:
 # ---- followers (worker side) -------------------------------------------------------------------
 
 
-def follow(config: WorkerConfig, prefix: str, stop: threading.Event, poll_s: float = 0.1, *, own_process: bool = False) -> int:
-    """Serve the campaign's runs one after another until `stop`; returns an exit code. An unpinned
-    worker of the prefix on one session (a zenoh router keeps memory of every client session it has
-    seen carry traffic, about 16 MB per run of M = 300 in our measurements): it leaves each run when
-    it finishes or its coordinator is gone, and skips one whose task spec it cannot run."""
-    worker_config = dataclasses.replace(config, run="", prefix=prefix, exit_when_done=False, discover_s=poll_s)
-    return Worker(worker_config, stop, own_process=own_process).run()
+def follower_config(config: WorkerConfig, prefix: str, poll_s: float = 0.1) -> WorkerConfig:
+    """A worker of the campaign: unpinned, it serves the runs whose id starts with `prefix` one after
+    another on one session (a zenoh router keeps memory of every client session it has seen carry
+    traffic, about 16 MB per run of M = 300 in our measurements), leaving each when it finishes or
+    its coordinator is gone, and skipping one whose task spec it cannot run."""
+    return dataclasses.replace(config, run="", prefix=prefix, exit_when_done=False, discover_s=poll_s)
 
 
-def _follower_main(config: WorkerConfig, prefix: str, log_level: int) -> None:
-    logging.basicConfig(level=log_level, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
-    stop = threading.Event()
-    stop_on_signals(stop)
-    # A follower whose campaign was killed outright (SIGKILL) must not poll the bus forever.
-    watch_parent(stop)
-    exit_process(follow(config, prefix, stop, own_process=True))
+def start_followers(config: WorkerConfig, prefix: str, procs: int, log_level: int = logging.WARNING) -> list[WorkerProcess]:
+    """`procs` follower processes, started as every worker process is (start_processes)."""
+    return start_processes(follower_config(config, prefix), procs, log_level)
 
 
-def start_followers(config: WorkerConfig, prefix: str, procs: int, log_level: int = logging.WARNING) -> list[mp.Process]:
-    ctx = mp.get_context("spawn")
-    base = config.worker_id or default_worker_id()
-    out = []
-    for p in range(procs):
-        cfg = dataclasses.replace(config, worker_id=f"{base}-p{p}")
-        proc = ctx.Process(target=_follower_main, args=(cfg, prefix, log_level), name=f"props-follower-{p}", daemon=False)
-        proc.start()
-        out.append(proc)
-    return out
-
-
-def stop_followers(procs: list[mp.Process], timeout: float = 10.0) -> None:
+def stop_followers(procs: list[WorkerProcess], timeout: float = 10.0) -> None:
     for p in procs:
         if p.is_alive():
             p.terminate()  # SIGTERM: the follower finishes its submission attempt and leaves
@@ -104,19 +89,41 @@ def stop_followers(procs: list[mp.Process], timeout: float = 10.0) -> None:
 
 @dataclasses.dataclass(frozen=True)
 class BusConfig:
-    """Where the campaign's runs happen (the bus settings of RunConfig)."""
+    """Where the campaign's runs happen (the bus settings of RunConfig, same names and meaning)."""
 
     listen: tuple[str, ...] = (bus.DEFAULT_LISTEN,)
     connect: tuple[str, ...] = ()
     zenoh_config: str = ""
+    worker_zenoh_config: str = ""  # the local workers' profile (their certificate, with a secure profile)
     local_workers: int = 2
     link_lease_ms: int = 3000
+
+    @classmethod
+    def from_options(cls, options: dict) -> "BusConfig":
+        """From the command line's bus settings (None or empty: not given); local_workers -1 or
+        None is one per core, as for a run."""
+        given = {k: v for k, v in options.items() if v is not None and v != [] and v != ()}
+        unknown = sorted(set(given) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown bus setting(s) {unknown}")
+        for name in ("listen", "connect"):
+            if name in given:
+                given[name] = tuple(given[name])
+        if given.get("local_workers", -1) < 0:
+            given["local_workers"] = os.cpu_count() or 1
+        return cls(**given)
 
     def apply(self, config: RunConfig) -> RunConfig:
         """A run's config placed on this bus (local workers are the campaign's, not the run's)."""
         return dataclasses.replace(
             config, listen=self.listen, connect=self.connect, zenoh_config=self.zenoh_config, local_workers=0, link_lease_ms=self.link_lease_ms
         )
+
+    def worker_config(self, prefix: str, listening: list[str]) -> WorkerConfig:
+        """The config of the campaign's local workers: the routers it joins, else the one it
+        embeds (listening on `listening`), with the workers' own profile."""
+        return WorkerConfig(connect=local_worker_targets(self.connect, listening, self.worker_zenoh_config),
+                            worker_id=f"local-{prefix}", zenoh_config=self.worker_zenoh_config, link_lease_ms=self.link_lease_ms)
 
 
 class Campaign:
@@ -127,19 +134,17 @@ class Campaign:
         self.stop = stop or threading.Event()
         self.log_level = log_level
         self.session = None
-        self.followers: list[mp.Process] = []
+        self.followers: list[WorkerProcess] = []
 
     def __enter__(self) -> "Campaign":
-        from ..app import local_endpoint, session_config
-
         bc = self.bus_config
-        probe = bc.apply(RunConfig(task="quadratic"))
-        self.session = bus.open_session(session_config(probe), stop=self.stop, on_wait=log.warning)
+        conf = session_config(bc.apply(RunConfig(task="quadratic")))
+        # Refused (a secure endpoint without the workers' profile) before the bus opens.
+        wcfg = bc.worker_config(self.prefix, bus.endpoints(conf, "listen")) if bc.local_workers > 0 else None
+        self.session = open_session(conf, stop=self.stop, on_wait=log.warning)
         if self.session is None:
             raise ConnectionError("stopped while waiting for a Zenoh router")
-        if bc.local_workers > 0:
-            endpoints = tuple(bc.connect) if bc.connect else tuple(local_endpoint(e) for e in bc.listen)
-            wcfg = WorkerConfig(connect=endpoints, worker_id=f"local-{self.prefix}", zenoh_config=bc.zenoh_config, link_lease_ms=bc.link_lease_ms)
+        if wcfg is not None:
             self.followers = start_followers(wcfg, self.prefix, bc.local_workers, self.log_level)
         return self
 

@@ -15,7 +15,7 @@ Seeds (common random numbers):
   the same K contexts and the same z_k; the per-sample costs are its final_batch.npz, paired by
   sample index across algorithms (Table I's matched pairs).
 - bench/tune_baselines.py tunes on the seed roots `TUNE_SEED_OFFSET + s`, disjoint from both.
-Training runs always do `iterations` batches (no bound threshold), so convergence curves align.
+Training runs always do `max_iterations` batches (no bound threshold), so convergence curves align.
 The final policy of a run is the one that drew its last batch.
 
 Layout of the evaluation directory:
@@ -58,7 +58,7 @@ log = logging.getLogger("props.evaluate")
 
 EVAL_SEED_OFFSET = 1_000_000
 TUNE_SEED_OFFSET = 500_000
-# No bound reaches this (J+ >= 2 sqrt(log(1/delta) ...) > 0): training runs do exactly `iterations` batches.
+# No bound reaches this (J+ >= 2 sqrt(log(1/delta) ...) > 0): training runs do exactly `max_iterations` batches.
 NEVER = 1e-300
 SCHEMA = "props.evaluation/1"
 EVALUATION = "evaluation.json"
@@ -74,11 +74,11 @@ class EvalError(ValueError):
 
 @dataclass(frozen=True)
 class EvalConfig:
-    task: str = "car"  # car | quadrotor | quadratic
+    task: str = "car"  # car | quadrotor | quadratic | cartpole | a plugin's
     trials: int = 10  # training trials T per algorithm (paper: 10)
     test_contexts: int = 1000  # K test contexts each final policy is run on (paper: 1000)
     algorithms: tuple[str, ...] = ALGORITHM_NAMES  # the first is the reference of Table I
-    iterations: int = 100  # batches per training run (paper's figures: 100)
+    max_iterations: int = 100  # batches per training run, exactly: no bound threshold (the paper's figures: 100)
     M: int = 300  # samples per batch (paper: 300)
     L: int = 20  # replay length (paper: 20)
     delta: float = 0.05  # confidence (paper: 0.05)
@@ -98,7 +98,7 @@ class EvalConfig:
             task_class(self.task)
         except TaskSpecError as e:
             bad("task", str(e))
-        for name, low in (("trials", 1), ("test_contexts", 2), ("iterations", 1), ("M", 2), ("L", 1)):
+        for name, low in (("trials", 1), ("test_contexts", 2), ("max_iterations", 1), ("M", 2), ("L", 1)):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 bad(name, f"must be an integer >= {low}, got {v!r}")
@@ -131,6 +131,11 @@ class EvalConfig:
     def reference(self) -> str:
         return self.algorithms[0]
 
+    @property
+    def iterations(self) -> int:
+        """Batches per training run (max_iterations; the name of evaluation.json before it was renamed)."""
+        return self.max_iterations
+
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["algorithms"] = list(self.algorithms)
@@ -138,14 +143,57 @@ class EvalConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> "EvalConfig":
+        values = _renamed(values)
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:
             raise EvalError(f"unknown evaluation setting(s) {unknown}; known: {sorted(names)}")
-        values = dict(values)
         if "algorithms" in values:
             values["algorithms"] = tuple(values["algorithms"])
         return cls(**values)
+
+    @classmethod
+    def from_sources(cls, options: dict, *, hyperparameters_file: str | Path | None = None, saved: dict | None = None,
+                     where: str | Path = "") -> "EvalConfig":
+        """The evaluation's settings from its sources: defaults < the command line (options; None:
+        not given; algorithms may be a comma list) for a new evaluation, or the saved settings of
+        the one in `where` (its evaluation.json 'config'), which the given ones must agree with.
+
+        The hyperparameters: options['hyperparameters'] if given, else read from
+        hyperparameters_file (--hyperparameters), else for a new evaluation the shipped tuned values;
+        a continued evaluation keeps its own. Where they were read from does not matter, only their values.
+        """
+        given = _renamed({k: v for k, v in options.items() if v is not None})
+        if isinstance(given.get("algorithms"), str):
+            given["algorithms"] = tuple(a.strip() for a in given["algorithms"].split(",") if a.strip())
+            if not given["algorithms"]:
+                del given["algorithms"]
+        base = _renamed(saved) if saved is not None else {}
+        if "hyperparameters" not in given and (hyperparameters_file is not None or saved is None):
+            source = hyperparameters_file or DEFAULT_HYPERPARAMETERS
+            task, M = given.get("task") or base.get("task") or "car", given.get("M") or base.get("M") or 300
+            given["hyperparameters"] = load_hyperparameters(source, task, M)
+            given["hyperparameters_source"] = str(source) if hyperparameters_file is not None else DEFAULT_SOURCE
+        if saved is None:
+            return cls.from_dict(given)
+        ec = cls.from_dict(base)
+        current = ec.to_dict()
+        differ = [k for k, v in cls.from_dict({**base, **given}).to_dict().items() if v != current[k] and k != "hyperparameters_source"]
+        if differ:
+            raise EvalError(
+                f"{where} holds an evaluation with other settings ({', '.join(f'{k}={current[k]!r}' for k in differ)}); "
+                "run it again without those options to continue it, or choose another --eval-dir"
+            )
+        return ec
+
+
+def _renamed(values: dict) -> dict:
+    """Settings with their names of today: 'iterations' is max_iterations (evaluation.json before the rename)."""
+    values = dict(values)
+    if "iterations" in values:
+        legacy = values.pop("iterations")
+        values.setdefault("max_iterations", legacy)
+    return values
 
 
 def load_hyperparameters(path: str | Path, task: str, M: int = 300) -> dict:
@@ -157,7 +205,7 @@ def load_hyperparameters(path: str | Path, task: str, M: int = 300) -> dict:
     tasks = set(task_names()) | {task}
     p = Path(path)
     try:
-        data = load_toml(p, "--algorithm-config")
+        data = load_toml(p, "--hyperparameters")
     except ConfigError as e:
         raise EvalError(str(e)) from None
     out: dict[str, dict] = {}
@@ -198,7 +246,7 @@ def load_hyperparameters(path: str | Path, task: str, M: int = 300) -> dict:
 def training_config(ec: EvalConfig, eval_dir: Path, alg: str, trial: int) -> RunConfig:
     return RunConfig(
         task=ec.task, task_params=dict(ec.task_params), algorithm=alg, algorithm_config=dict(ec.hyperparameters.get(alg, {})),
-        M=ec.M, L=ec.L, delta=ec.delta, seed=ec.train_seed(trial), bound_threshold=NEVER, max_iterations=ec.iterations,
+        M=ec.M, L=ec.L, delta=ec.delta, seed=ec.train_seed(trial), bound_threshold=NEVER, max_iterations=ec.max_iterations,
         run_id=f"{ec.eval_id}-{alg}-t{trial}", run_dir=str(train_dir(eval_dir, alg, trial)),
     )
 
@@ -216,42 +264,21 @@ def test_config(ec: EvalConfig, eval_dir: Path, alg: str, trial: int, final: dic
     )
 
 
-def requested_settings(eval_dir: Path, options: dict, algorithm_config: str | Path | None) -> dict:
-    """The settings a command line asks of the evaluation in eval_dir (None: not given). The
-    hyperparameters are read from --algorithm-config when given, or for a new evaluation from the
-    tuned defaults; a continued evaluation keeps its own (prepare checks that the rest agrees)."""
-    requested = dict(options)
-    if isinstance(requested.get("algorithms"), str):
-        requested["algorithms"] = tuple(a.strip() for a in requested["algorithms"].split(",") if a.strip()) or None
-    if algorithm_config is not None or not (Path(eval_dir) / EVALUATION).is_file():
-        source = algorithm_config or DEFAULT_HYPERPARAMETERS
-        requested["hyperparameters"] = load_hyperparameters(source, requested.get("task") or "car", requested.get("M") or 300)
-        requested["hyperparameters_source"] = str(source) if algorithm_config is not None else DEFAULT_SOURCE
-    return requested
-
-
-def prepare(eval_dir: Path, requested: dict) -> EvalConfig:
+def prepare(eval_dir: Path, requested: dict, hyperparameters_file: str | Path | None = None) -> EvalConfig:
     """The evaluation of `eval_dir`: the saved one (the requested settings must agree with it), or
-    a new one from the requested settings (written to evaluation.json)."""
+    a new one from the requested settings (written to evaluation.json). EvalConfig.from_sources
+    says how the sources merge."""
     eval_dir = Path(eval_dir)
     path = eval_dir / EVALUATION
-    requested = {k: v for k, v in requested.items() if v is not None}
+    saved = None
     if path.is_file():
         saved = ckpt.read_json(path)
         if saved.get("schema") != SCHEMA:
             raise EvalError(f"{path}: not an evaluation of this version (schema {saved.get('schema')!r})")
-        ec = EvalConfig.from_dict(saved["config"])
-        current = ec.to_dict()
-        # Where the hyperparameters were read from does not matter, only their values.
-        differ = [k for k, v in EvalConfig.from_dict({**saved["config"], **requested}).to_dict().items()
-                  if v != current[k] and k != "hyperparameters_source"]
-        if differ:
-            raise EvalError(
-                f"{eval_dir} holds an evaluation with other settings ({', '.join(f'{k}={current[k]!r}' for k in differ)}); "
-                "run it again without those options to continue it, or choose another --eval-dir"
-            )
+        saved = saved["config"]
+    ec = EvalConfig.from_sources(requested, hyperparameters_file=hyperparameters_file, saved=saved, where=eval_dir)
+    if saved is not None:
         return ec
-    ec = EvalConfig.from_dict(requested)
     if not ec.eval_id:
         ec = dataclasses.replace(ec, eval_id="ev" + secrets.token_hex(3))
     eval_dir.mkdir(parents=True, exist_ok=True)
@@ -360,7 +387,7 @@ def analyze(eval_dir: Path, figures: bool = True) -> dict:
     ckpt.save_arrays(eval_dir / "test_costs.npz", costs=np.stack([costs[a] for a in ec.algorithms]),
                      collided=np.stack([collided[a] for a in ec.algorithms]), algorithms=np.array(ec.algorithms))
     training = {alg: [ckpt.read_progress(train_dir(eval_dir, alg, t)) for t in range(ec.trials)] for alg in ec.algorithms}
-    curves = {alg: st.convergence(training[alg], ec.iterations) for alg in ec.algorithms}
+    curves = {alg: st.convergence(training[alg], ec.max_iterations) for alg in ec.algorithms}
 
     per_alg = {}
     for alg in ec.algorithms:
@@ -562,12 +589,12 @@ def report_markdown(ec: EvalConfig, results: dict) -> str:
             fig_lines.append(f"![{key}]({figs[key]})\n\n*{caption}.*\n")
     return f"""# Evaluation {ec.eval_id}: {ec.task}
 
-Regenerate: `props-coord evaluate --task {ec.task} --trials {ec.trials} --test-contexts {ec.test_contexts} --iterations {ec.iterations} -M {ec.M} -L {ec.L} --seed {ec.seed} --algorithms {",".join(ec.algorithms)}{f" --algorithm-config {ec.hyperparameters_source}" if ec.hyperparameters_source and ec.hyperparameters_source != DEFAULT_SOURCE else ""}`
+Regenerate: `props-coord evaluate --task {ec.task} --trials {ec.trials} --test-contexts {ec.test_contexts} --max-iterations {ec.max_iterations} -M {ec.M} -L {ec.L} --seed {ec.seed} --algorithms {",".join(ec.algorithms)}{f" --hyperparameters {ec.hyperparameters_source}" if ec.hyperparameters_source and ec.hyperparameters_source != DEFAULT_SOURCE else ""}`
 
 | setting | value |
 |---|---|
 | task | {ec.task} {json.dumps(ec.task_params) if ec.task_params else "(default parameters)"} |
-| training | {ec.trials} trials x {len(ec.algorithms)} algorithms, {ec.iterations} iterations of M = {ec.M}, replay L = {ec.L}, delta = {ec.delta} |
+| training | {ec.trials} trials x {len(ec.algorithms)} algorithms, {ec.max_iterations} iterations of M = {ec.M}, replay L = {ec.L}, delta = {ec.delta} |
 | seeds | trial t trains on seed root {ec.seed} + t ({", ".join(str(s) for s in results["train_seeds"][:12])}{", ..." if ec.trials > 12 else ""}), the same for every algorithm; test contexts: seed root {results["eval_seed"]}, the same for every policy |
 | test | K = {ec.test_contexts} contexts per final policy (common random numbers: same contexts and normal draws) |
 | wall time | {results["wall_s"]:.0f} s over {len(sessions)} invocation(s) |

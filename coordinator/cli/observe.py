@@ -1,0 +1,137 @@
+"""`props-coord status`, `watch` and `dashboard`: the runs on the bus, read from any host that reaches a router."""
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.markup import escape
+
+from ..display import bound_text, progress_line
+from . import options as o
+from .common import app, client, console, err_console, fail, stop_on_sigterm
+
+
+@app.command()
+def status(
+    connect: o.Connect = None, run: o.RunFilter = "", as_json: o.Json = False,
+    timeout: Annotated[float, typer.Option(metavar="S", help="Seconds to wait for answers.")] = 3.0,
+    zenoh_config: o.ZenohConfig = None,
+) -> None:
+    """Ask the coordinators on the bus for their run's state, settings and latest progress."""
+    from protocol import bus, keys
+    from protocol.records import decode_record
+
+    key = keys.RunKeys(run).status if run else keys.ALL_STATUS
+    with client(connect, zenoh_config, give_up_s=timeout) as session:
+        records = [decode_record(payload) for payload in bus.ask_all(session, key, timeout)]
+    for rec in records:
+        if as_json:
+            print(json.dumps(rec))
+        else:
+            console.print(status_line(rec))
+    if not records:
+        fail(f"no coordinator answered on {', '.join(connect or []) or 'the default endpoint'} within {timeout}s: "
+             "is a run going (props-coord ls lists those on disk)?", 1)
+
+
+def status_line(rec: dict) -> str:
+    p = rec.get("progress") or {}
+    bound, trivial = p.get("bound") or {}, p.get("b", float("inf"))
+    reason = bound.get("undefined_reason")
+    bounds = (f"bound on cost {bound_text(bound.get('cost'), trivial, reason)}, on P(collision) {bound_text(bound.get('collision'), 1.0, reason)}"
+              if bound else "no bound yet (first batch)")
+    return (f"[bold]{rec['run']}[/] {rec['config']['task']}/{rec['config']['algorithm']}: {rec['state']}, iteration {rec['iteration']}, "
+            f"{rec['collected']}/{rec['config']['M']} samples, {len(rec['workers'])} workers; {bounds}")
+
+
+@app.command()
+def watch(
+    connect: o.Connect = None, run: o.RunFilter = "", as_json: o.Json = False,
+    count: Annotated[int, typer.Option(metavar="N", help="Exit after this many progress records (0: never).")] = 0,
+    zenoh_config: o.ZenohConfig = None,
+) -> None:
+    """Follow the progress of runs on the bus (any run, from any host that reaches a router): one
+    line per iteration, the held-out certificate, and a line when a run finishes."""
+    import queue
+
+    from protocol import keys, records
+    from protocol.records import decode_record
+
+    k = keys.RunKeys(run) if run else None
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    seen = 0
+    with client(connect, zenoh_config) as session:
+        subs = [session.declare_subscriber(key, lambda s: q.put(s.payload.to_bytes()))
+                for key in ((k.progress, k.events) if k else (keys.ALL_PROGRESS, keys.ALL_EVENTS))]
+        try:
+            while count == 0 or seen < count:
+                try:
+                    rec = decode_record(q.get(timeout=0.5))
+                except queue.Empty:
+                    continue
+                except ValueError as e:  # a stranger's bytes on our keys: say so, keep watching
+                    err_console.print(f"[yellow]ignoring an unreadable record:[/] {escape(str(e))}")
+                    continue
+                if rec.get("schema") == records.EVENT:
+                    if show_event(rec, as_json) and k is not None:
+                        return
+                    continue
+                seen += 1
+                if as_json:
+                    print(json.dumps(rec), flush=True)
+                else:
+                    console.print(progress_line(rec), soft_wrap=True, highlight=False)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            for sub in subs:
+                sub.undeclare()
+
+
+def show_event(rec: dict, as_json: bool) -> bool:
+    """Print a run's certificate or its end; True when the run finished."""
+    if rec.get("event") == "certified":
+        if as_json:
+            print(json.dumps(rec), flush=True)
+        for t in (rec.get("detail", {}).get("certificate") or {}).get("targets", []) if not as_json else []:
+            console.print(f"{rec['run']} certificate ({t['target']}): {t['text']}", soft_wrap=True, highlight=False)
+        return False
+    if rec.get("event") != "run_finished":
+        return False
+    reasons = ", ".join(r for r, fired in (rec.get("detail", {}).get("reasons") or {}).items() if fired)
+    if as_json:
+        print(json.dumps(rec), flush=True)
+    else:
+        console.print(f"{rec['run']} finished after iteration {rec['iteration']} ({reasons or 'stopped'})")
+    return True
+
+
+@app.command(cls=o.renamed("dashboard"))
+def dashboard(
+    http: Annotated[str, typer.Option("--http", metavar="HOST:PORT", help="Address of the web page (http://HOST:PORT also accepted; port 0 picks a free one).")] = "127.0.0.1:8050",
+    connect: o.Connect = None,
+    zenoh_config: o.ZenohConfig = None,
+    runs: Annotated[Optional[Path], typer.Option("--runs", metavar="DIR", help="Also show the run directories in DIR (finished runs; the history of live ones), e.g. runs.")] = None,
+) -> None:
+    """A local web page of every run on the bus, live: cost with the PAC and the predicted bound,
+    collisions with their bound, mu and sigma of each gain, workers, rollouts/s, leases, refusals,
+    the held-out certificate and the ETA to the stopping rule. Needs the extra:
+    pip install 'props-zenoh[dashboard]'."""
+    try:
+        from ..dashboard import server
+    except ImportError as e:
+        if e.name not in ("starlette", "uvicorn") and not str(e.name).startswith(("starlette.", "uvicorn.")):
+            raise
+        fail(f"the dashboard needs its extra ({e.name.split('.')[0]} is not installed): pip install 'props-zenoh[dashboard]'")
+    stop = threading.Event()
+    try:
+        with stop_on_sigterm(stop):
+            server.serve(http, list(connect or []), zenoh_config, runs, stop=stop,
+                         on_ready=lambda url: typer.echo(f"dashboard on {url} (Ctrl-C to stop)"))
+    except KeyboardInterrupt:
+        pass
+    except (ValueError, OSError) as e:  # a bad --http, a port in use, a bad or missing --zenoh-config
+        fail(str(e))

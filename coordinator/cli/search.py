@@ -1,0 +1,178 @@
+"""`props-coord start` and `certify`: a run to its stopping rule, and the held-out certificate of a finished one."""
+from __future__ import annotations
+
+import gc
+import json
+import threading
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from ..config import ConfigError, RunConfig, check_endpoints, load_toml, read_saved_config
+from ..display import bound_text
+from . import options as o
+from .common import app, console, err_console, fail, given, need_tensorboard, note, refusals, stop_on_sigterm, tensorboard_log
+
+# The options of `start` that are RunConfig settings, by the name of both.
+START_SETTINGS = ("task", "algorithm", "M", "batch_seconds", "L", "delta", "seed", "bound_threshold", "collision_threshold",
+                  "max_iterations", "pipeline_depth", "certify_samples", "run_id", "run_dir", "listen", "connect", "zenoh_config",
+                  "worker_zenoh_config", "local_workers", "coordinator_threads")
+CERTIFY_SETTINGS = ("listen", "connect", "zenoh_config", "worker_zenoh_config", "local_workers", "certify_samples")
+
+
+@app.command()
+def start(
+    task: o.Task = None, algorithm: o.Algorithm = None, M: o.M = None, batch_seconds: o.BatchSeconds = None, L: o.L = None,
+    delta: o.Delta = None, seed: o.Seed = None, bound_threshold: o.BoundThreshold = None,
+    collision_threshold: o.CollisionThreshold = None, max_iterations: o.MaxIterations = None,
+    pipeline_depth: o.PipelineDepth = None, certify_samples: o.CertifySamples = None, run_id: o.RunId = None,
+    run_dir: o.RunDirOpt = None, listen: o.Listen = None, connect: o.Connect = None, zenoh_config: o.ZenohConfig = None,
+    worker_zenoh_config: o.WorkerZenohConfig = None, local_workers: o.LocalWorkers = None,
+    coordinator_threads: o.CoordinatorThreads = None, config: o.ConfigFile = None, resume: o.Resume = None,
+    display: o.Display = True, tensorboard: o.TensorBoard = None, tensorboard_figures_every: o.FiguresEvery = 10,
+) -> None:
+    """Run policy search to its stopping rule: PAC bound <= --bound-threshold, or --max-iterations.
+
+    Publishes the policy, leases sample indices to workers, keeps the replay of the last L batches,
+    certifies each policy with the PAC bound, writes progress, checkpoints and the final policy to
+    the run directory. Kill it at any time and continue with --resume RUN_DIR.
+    """
+    say = console if display else err_console
+    need_tensorboard(tensorboard)
+    cfg = run_config(given(locals(), *START_SETTINGS), config, resume, say)
+    board = tensorboard_log(tensorboard, tensorboard_figures_every, lambda run: Path(cfg.run_dir))
+    result = run(cfg, resume is not None, display, say, also=board)
+    if result.get("interrupted"):
+        say.print("[yellow]interrupted[/] before the run began; nothing was written" if result.get("nothing_written") else
+                  f"[yellow]interrupted[/]; continue with: props-coord start --resume {cfg.run_dir}", soft_wrap=True)
+        raise typer.Exit(130)
+    say.print()
+    say.print(closing_text(result), soft_wrap=True)
+
+
+def run_config(options: dict, config: Path | None, resume: Path | None, say: Console) -> RunConfig:
+    """The resolved RunConfig of `start` (its run id drawn, once), its notes said; a refused setting ends the command."""
+    try:
+        for name in ("listen", "connect"):  # before the settings that load a task or the algorithms
+            check_endpoints(f"--{name}", options[name] or ())
+        cfg, notes = RunConfig.from_sources(
+            options, toml=load_toml(config) if config else None, toml_path=config,
+            resumed=read_saved_config(resume) if resume else None, resume_dir=resume,
+        )
+    except ConfigError as e:
+        fail(str(e))
+    for text in notes:
+        note(text, say)
+    return cfg.resolved()
+
+
+def run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only=None, also=None) -> dict:
+    """The run with its live view (or JSON lines), stopped cleanly by Ctrl-C or SIGTERM; `say` tells
+    a person what it waits for (a router that is not up yet); `also` gets every progress record too
+    and is closed at the end (its last figure, the certificate once the run finished)."""
+    result = None
+    try:
+        result = _run(cfg, resume, display, say, certify_only, also)
+    finally:
+        if also is not None:
+            also.close(finished=result is not None and not result.get("interrupted"))
+    return result
+
+
+def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only, also) -> dict:
+    from .. import app as runner
+    from ..display import RunDisplay
+
+    stop = threading.Event()
+    view = RunDisplay(console) if display else None
+
+    def on_progress(record):
+        if view is not None:
+            view.on_progress(record)
+        else:
+            print(json.dumps(record), flush=True)
+        if also is not None:
+            also(record)
+
+    def attach(coordinator):
+        if view is not None:
+            view.coordinator = coordinator
+        # This process is the run's: the modules, the task and its kernels, built by now, live as
+        # long as it does. Out of the collector's sight, a full collection cannot stall an update for
+        # tens of ms (measured in the workers: 35 ms, every ~75 batches).
+        gc.freeze()
+
+    with refusals(), stop_on_sigterm(stop):
+        if view is not None:
+            view.__enter__()
+        try:
+            return runner.start(cfg, resume=resume, on_progress=on_progress, stop=stop, attach=attach,
+                                on_wait=lambda message: say.print(f"[yellow]{message}[/]", soft_wrap=True),
+                                certify_only=certify_only)
+        except KeyboardInterrupt:
+            stop.set()
+            # Ctrl-C may come before the coordinator wrote its directory (waiting for a router).
+            return {"interrupted": True, "nothing_written": not (Path(cfg.run_dir) / "config.json").is_file()}
+        finally:
+            if view is not None:
+                view.__exit__(None, None, None)
+    raise AssertionError("unreachable")
+
+
+def closing_text(result: dict) -> str:
+    """The run's last words: why it stopped and its bounds, read as a person should (vacuous, undefined and why)."""
+    b, trivial = result["bound"], result.get("b", float("inf"))
+    reasons = ", ".join(k for k, v in result["stopped_by"].items() if v) or "stopped"
+    return (
+        f"[bold green]done[/] after iteration {result['iteration']} ({reasons}): "
+        f"with probability >= {1 - result['delta']:.0%} the expected cost is <= {bound_text(b['cost'], trivial, b.get('undefined_reason'))} "
+        f"and P(collision) <= {bound_text(b['collision'], 1.0, b.get('undefined_reason'))} "
+        f"(the paper's bound, on the replay window that chose the policy). "
+        f"Empirical cost {result['cost_mean']:.4g}, collisions {100 * result['collision_rate']:.1f}%. "
+        f"Final policy: {Path(result['run_dir']) / 'final_policy.json'}"
+        + "".join(f"\n[bold]certificate[/] ({t['target']}): {t['text']}" for t in (result.get("certificate") or {}).get("targets", []))
+    )
+
+
+@app.command(cls=o.renamed("certify"))
+def certify(
+    run_dir: o.RunDir, certify_samples: o.CertifySamples = None, gains: o.Gains = "mean", listen: o.Listen = None,
+    connect: o.Connect = None, zenoh_config: o.ZenohConfig = None, worker_zenoh_config: o.WorkerZenohConfig = None,
+    local_workers: o.LocalWorkers = None,
+) -> None:
+    """Certify a finished run on held-out rollouts: its final Gaussian policy, and one gain vector
+    (the controller a robot runs), each on K samples drawn after they were fixed, from seed streams no
+    training batch uses. Writes certificate.json and certificate_batch.npz and publishes the
+    certificate; the same K and gains give the same certificate as the run's own (K: the run's
+    --certify-samples, else 10 M)."""
+    from .. import certification
+
+    cfg, job = certification_job(run_dir, given(locals(), *CERTIFY_SETTINGS), gains)
+    result = run(cfg, False, False, console, certify_only=job)
+    if result.get("interrupted"):
+        console.print("[yellow]interrupted[/]; nothing is certified until all K samples are in: run the same command again", soft_wrap=True)
+        raise typer.Exit(130)
+    for t in result["certificate"]["targets"]:
+        console.print(f"[bold]certificate[/] ({t['target']}): {t['text']}", soft_wrap=True)
+    console.print(f"wrote {run_dir / certification.CERTIFICATE} and {run_dir / certification.CERTIFICATE_BATCH}", soft_wrap=True)
+
+
+def certification_job(run_dir: Path, options: dict, gains: str) -> tuple[RunConfig, tuple[dict, list]]:
+    """The finished run's config on this bus, and (its final record, the targets to certify); a
+    run that has not finished, bad gains or K = 0 end the command."""
+    from .. import certification
+
+    try:
+        cfg, _ = RunConfig.from_sources(options, resumed=read_saved_config(run_dir), resume_dir=run_dir)
+        cfg = cfg.resolved()
+        final_path = run_dir / "final_policy.json"
+        if not final_path.is_file():
+            raise ConfigError(f"{run_dir} has not finished (no final_policy.json); continue it with props-coord start --resume {run_dir}")
+        final = json.loads(final_path.read_text())
+        targets = certification.targets(final, certification.parse_gains(gains, final["gain_names"], final["mu"]))
+        if cfg.certify_samples == 0:
+            raise ConfigError("--certify-samples 0 certifies nothing; give K >= 1")
+    except (ConfigError, certification.GainsError, ValueError) as e:
+        fail(str(e))
+    return cfg, (final, targets)
