@@ -48,14 +48,19 @@ class Serving:
             self.events.queue("input_rejected", {"code": code, "reason": reason})
         return Reject(run=self.run, it=it, code=code, reason=reason)
 
-    def read(self, payload: bytes | None, *types):
-        """The message, or the Reject that refuses it (malformed, or of another run)."""
+    def read(self, payload: bytes | None, *types, key_id: str | None = None):
+        """The message, or the Reject that refuses it (malformed, of another run, or, sent on a
+        worker's own key, naming another worker than `key_id`, that key's id)."""
         try:
             msg = decode(payload, *types)
         except ProtocolError as e:
             return self.refusal(0, e.code, str(e))
         if msg.run != self.run:
             return self.refusal(msg.it, "wrong_run", f"this coordinator runs {self.run!r}, not {msg.run!r}")
+        if key_id is not None and msg.worker != key_id:
+            # On the secure profile the key's id is the sender's certificate's (the router's access
+            # control): a message naming another id is someone else's claim.
+            return self.refusal(msg.it, "id_mismatch", f"worker {msg.worker!r} in a message sent on the key of worker {key_id!r}")
         return msg
 
     def lease_reply(self, req: LeaseRequest, now: float) -> Lease | Wait:
@@ -149,8 +154,8 @@ class Serving:
                                                 "stop": rec.stop, "why": "worker left"})
 
     # ---- handlers: bytes in, bytes out ----------------------------------------------------------------
-    def on_lease(self, request) -> None:
-        req = self.read(request.payload, LeaseRequest)
+    def on_lease(self, request, key_id: str | None = None) -> None:
+        req = self.read(request.payload, LeaseRequest, key_id=key_id)
         if isinstance(req, Reject):
             request.refuse(req.encode())
             return
@@ -181,8 +186,8 @@ class Serving:
             finally:
                 request.close()
 
-    def on_submit(self, request) -> None:
-        sub = self.read(request.payload, Submit)
+    def on_submit(self, request, key_id: str | None = None) -> None:
+        sub = self.read(request.payload, Submit, key_id=key_id)
         if isinstance(sub, Reject):
             request.refuse(sub.encode())
             return

@@ -237,7 +237,11 @@ class Request:
     the handler returns, unless the handler `hold`s it to answer later)."""
 
     def __init__(self, query: zenoh.Query, key: str, encoding: zenoh.Encoding) -> None:
-        self._query, self._key, self._encoding = query, key, encoding
+        self._query, self._encoding = query, encoding
+        self.key = str(query.key_expr)  # the key the query was sent on
+        # A queryable of many keys (props/<run>/lease/*) answers on the key asked: the router's access
+        # control lets a reply reach its asker only on the asker's own keys.
+        self._key = self.key if "*" in key else key
         payload = query.payload
         self.payload: bytes | None = payload.to_bytes() if payload is not None else None
         self.held = False

@@ -21,8 +21,11 @@ class RunKeys:
         self.run = check_id(run, "run id")
         base = f"{ROOT}/{run}"
         self.policy = f"{base}/policy"
-        self.lease = f"{base}/lease"
+        self.lease = f"{base}/lease"  # unkeyed: any id (plain profile only; see lease_of)
         self.submit = f"{base}/submit"
+        # The coordinator's queryables of the per-worker keys: props/<run>/lease/<worker id>, ...
+        self.leases = f"{base}/lease/*"
+        self.submits = f"{base}/submit/*"
         self.progress = f"{base}/progress"
         self.events = f"{base}/events"
         self.status = f"{base}/status"
@@ -33,6 +36,23 @@ class RunKeys:
 
     def alive_worker(self, worker: str) -> str:
         return f"{ROOT}/{self.run}/alive/worker/{check_id(worker, 'worker id')}"
+
+    def lease_of(self, worker: str) -> str:
+        """Where worker `worker` asks for leases. On the secure profile the router lets only the
+        certificate whose common name is that id query it (or CN `<CN>` for the ids `<CN>-p<k>` of
+        its processes: deploy/zenoh/make-router-secure.py)."""
+        return f"{ROOT}/{self.run}/lease/{check_id(worker, 'worker id')}"
+
+    def submit_of(self, worker: str) -> str:
+        """Where worker `worker` submits its results (bound to its certificate as lease_of)."""
+        return f"{ROOT}/{self.run}/submit/{check_id(worker, 'worker id')}"
+
+    @staticmethod
+    def keyed_worker(key: str) -> str:
+        """The worker id chunk of a query on a per-worker key (lease_of, submit_of): its last chunk,
+        as sent, which may be no valid id at all (a wildcard); the coordinator compares it with the
+        message's id and refuses a mismatch."""
+        return key.rsplit("/", 1)[-1]
 
     def worker_of(self, alive_key: str) -> str | None:
         prefix = f"{ROOT}/{self.run}/alive/worker/"

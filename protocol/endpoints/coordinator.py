@@ -1,4 +1,4 @@
-"""The coordinator's side of the bus: its token, its five queryables, the workers' tokens it watches
+"""The coordinator's side of the bus: its token, its queryables, the workers' tokens it watches
 and its four publications, behind plain handlers and plain `publish_*` verbs.
 
     endpoint = CoordinatorEndpoint(session, RunKeys(run), handlers)   # declares everything
@@ -6,7 +6,10 @@ and its four publications, behind plain handlers and plain `publish_*` verbs.
     endpoint.close()                                                   # undeclares, newest first
 
 Handlers get a bus.Request (payload bytes, answer/refuse/hold) or, for liveliness, (worker id,
-appeared); they run on zenoh threads and must not block.
+appeared); they run on zenoh threads and must not block. Leases and submissions are served on two
+keys each: the per-worker one (props/<run>/lease/<worker id>; the handler also gets that id, which
+the message's must equal: on the secure profile the router lets only the certificate of that name
+ask there) and the unkeyed one (props/<run>/lease: any id, the plain profile's).
 """
 from __future__ import annotations
 
@@ -19,8 +22,8 @@ from ..keys import RunKeys
 
 @dataclass(frozen=True)
 class CoordinatorHandlers:
-    lease: Callable[[bus.Request], None]
-    submit: Callable[[bus.Request], None]
+    lease: Callable[..., None]  # (request) on the unkeyed key, (request, worker id of the key) on a worker's own
+    submit: Callable[..., None]
     policy: Callable[[bus.Request], None]
     status: Callable[[bus.Request], None]
     stop: Callable[[bus.Request], None]
@@ -43,7 +46,9 @@ class CoordinatorEndpoint:
         self._handles = [
             bus.token(session, keys.alive_coordinator),
             bus.serve(session, keys.lease, handlers.lease, bus.MSGPACK),
+            bus.serve(session, keys.leases, lambda r: handlers.lease(r, keys.keyed_worker(r.key)), bus.MSGPACK),
             bus.serve(session, keys.submit, handlers.submit, bus.MSGPACK),
+            bus.serve(session, keys.submits, lambda r: handlers.submit(r, keys.keyed_worker(r.key)), bus.MSGPACK),
             bus.serve(session, keys.policy, handlers.policy, bus.MSGPACK),
             bus.serve(session, keys.status, handlers.status, bus.JSON),
             bus.serve(session, keys.stop, handlers.stop, bus.JSON),
