@@ -11,23 +11,7 @@ from rich.markup import escape
 
 from ..display import bound_text
 from . import options as o
-from .common import app, console, fail
-
-CONFIG = "config.json"  # what makes a directory a run's (coordinator.checkpoint.CONFIG; not imported here: --help stays light)
-
-
-def is_run_dir(path: Path) -> bool:
-    return (Path(path) / CONFIG).is_file()
-
-
-def need_run_dir(path: Path) -> None:
-    """A directory that is not a run's ends the command, saying which directories are."""
-    if not Path(path).is_dir():
-        fail(f"{path}: no such directory; give a run directory (props-coord ls lists them)")
-    if not is_run_dir(path):
-        fail(f"{path} is not a run directory (no {CONFIG}): give one that props-coord start wrote, e.g. runs/<run id> "
-             f"(props-coord ls {path} lists the runs in it)")
-
+from .common import CONFIG, app, console, fail, is_run_dir, need_run_dir
 
 @app.command("ls")
 def ls(

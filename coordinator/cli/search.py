@@ -12,7 +12,9 @@ from rich.console import Console
 from ..config import ConfigError, RunConfig, check_endpoints, load_toml, read_saved_config
 from ..display import bound_text
 from . import options as o
-from .common import app, console, err_console, fail, given, need_tensorboard, note, refusals, stop_on_sigterm, tensorboard_log
+from .common import (
+    app, console, err_console, fail, given, need_run_dir, need_tensorboard, note, refusals, stop_on_sigterm, tensorboard_log,
+)
 
 # The options of `start` that are RunConfig settings, by the name of both.
 START_SETTINGS = ("task", "algorithm", "M", "batch_seconds", "L", "delta", "seed", "bound_threshold", "collision_threshold",
@@ -163,6 +165,7 @@ def certification_job(run_dir: Path, options: dict, gains: str) -> tuple[RunConf
     run that has not finished, bad gains or K = 0 end the command."""
     from .. import certification
 
+    need_run_dir(run_dir)
     try:
         cfg, _ = RunConfig.from_sources(options, resumed=read_saved_config(run_dir), resume_dir=run_dir)
         cfg = cfg.resolved()
