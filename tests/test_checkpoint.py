@@ -3,8 +3,10 @@
 - a run stopped mid-run and resumed gives exactly the uninterrupted run's policies (PROPS, CMA-ES),
   each batch written once, the old ones deleted (PROPS) or kept (CMA-ES rebuilds pycma from them);
 - every algorithm's state round-trips to the bit; CMA-ES's is rebuilt from its batches;
-- a corrupt, truncated, empty, edited, foreign-version or incomplete checkpoint is refused naming
-  the file, and a hostile one (an object array, an old pickle) is refused without running anything;
+- a corrupt, truncated, empty, edited, foreign-version or incomplete checkpoint, in both kept
+  generations (one of them damaged is resumed from the other: test_checkpoint_recovery.py), is
+  refused naming the file, and a hostile one (an object array, an old pickle) is refused without
+  running anything;
 - a full disk (a real tmpfs, filled) keeps the last good checkpoint, which then resumes.
 """
 from __future__ import annotations
@@ -291,24 +293,38 @@ def test_cmaes_state_is_rebuilt_from_the_batches_told_and_refused_if_they_differ
 # ---- refused: never loaded, never executed -------------------------------------------------------------
 
 
-def rewrite_manifest(run_dir: Path, edit) -> None:
-    """Edit the manifest as someone who knows the format would: its own SHA-256 made to match."""
-    path = run_dir / ckpt.CHECKPOINT
+def rewrite_manifest(run_dir: Path, edit, name: str = ckpt.CHECKPOINT) -> None:
+    """Edit a manifest as someone who knows the format, and holds the run's state key, would: its
+    own SHA-256 made to match and, where the run signs, its signature too (so that the check after
+    the signature's is the one that refuses it; a forger without the key: test_checkpoint_recovery.py)."""
+    path = run_dir / name
     body = json.loads(path.read_text())
     edit(body)
+    if body.get("signature"):
+        body["signature"] = ckpt._signature({**body, "signature": None}, ckpt.state_key(run_dir))
     body["sha256"] = ckpt._body_hash(body)
     path.write_text(json.dumps(body))
 
 
-def test_one_flipped_byte_in_a_batch_file_is_refused_naming_it(tmp_path, interrupted):
-    cfg, run_dir, at = copy_run(interrupted, "props", tmp_path)
-    victim = run_dir / ckpt.batch_file(at - 2)
-    data = bytearray(victim.read_bytes())
+# A resume loads the newest whole generation (tests/test_checkpoint_recovery.py, test_resume_damaged.py):
+# it is refused only when the damage leaves none whole, so each damage below hits both generations.
+
+
+def flip_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
-    victim.write_bytes(bytes(data))
-    with pytest.raises(CheckpointError, match="SHA-256 .* differs from the manifest's") as e:
+    path.write_bytes(bytes(data))
+
+
+def test_one_flipped_byte_in_a_batch_file_and_its_copy_is_refused_naming_it(tmp_path, interrupted):
+    cfg, run_dir, at = copy_run(interrupted, "props", tmp_path)
+    victim = run_dir / ckpt.batch_file(at - 2)  # in both generations' windows
+    flip_byte(victim)
+    flip_byte(run_dir / ckpt.copy_file(ckpt.batch_file(at - 2)))
+    with pytest.raises(CheckpointError, match="SHA-256 .* differs from the manifest's .* and its copy .* differs") as e:
         Coordinator(cfg, resume=True)
     assert e.value.path == victim and str(victim) in str(e.value)
+    assert [s.generation.name for s in e.value.skipped] == [ckpt.CHECKPOINT, ckpt.PREVIOUS]
 
 
 @pytest.mark.parametrize("how", ["empty", "truncated", "edited", "version", "missing part", "foreign path", "config edited"])
@@ -316,34 +332,39 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(how, tmp_path, interrup
     cfg, run_dir, at = copy_run(interrupted, "props", tmp_path)
     manifest = run_dir / ckpt.CHECKPOINT
     blame, match = manifest, None
-    if how == "empty":
-        manifest.write_bytes(b"")
-        match = "empty"
-    elif how == "truncated":
-        manifest.write_bytes(manifest.read_bytes()[: manifest.stat().st_size // 2])
-        match = "not valid JSON, truncated or corrupt"
-    elif how == "edited":  # a count changed by hand, the hash left as it was
-        manifest.write_text(manifest.read_text().replace(f'"iteration": {at}', f'"iteration": {at - 1}', 1))
-        match = "its SHA-256 does not match its contents"
-    elif how == "version":
-        rewrite_manifest(run_dir, lambda body: body.update(version=4))
-        match = "checkpoint format version 4; this version of props-coord reads versions 2 and 3 only"
-    elif how == "missing part":
-        blame = run_dir / ckpt.state_file(at)
-        blame.unlink()
-        match = "missing: the manifest .* names it"
-    elif how == "foreign path":
-        def edit(body):
-            body["batches"][0]["file"] = "../../../etc/passwd"
-        rewrite_manifest(run_dir, edit)
-        match = "a batch file is not named by its iteration"
-    elif how == "config edited":
-        blame = run_dir / ckpt.CONFIG
-        blame.write_text(blame.read_text().replace(f'"seed": {SEED}', f'"seed": {SEED + 1}'))
-        match = "SHA-256 .* differs"
+    for name, it in ((ckpt.CHECKPOINT, at), (ckpt.PREVIOUS, at - 1)):
+        path = run_dir / name
+        if how == "empty":
+            path.write_bytes(b"")
+            match = "empty"
+        elif how == "truncated":
+            path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+            match = "not valid JSON, truncated or corrupt"
+        elif how == "edited":  # a count changed by hand, the hash left as it was
+            path.write_text(path.read_text().replace(f'"iteration": {it}', f'"iteration": {it - 1}', 1))
+            match = "its SHA-256 does not match its contents"
+        elif how == "version":
+            rewrite_manifest(run_dir, lambda body: body.update(version=4), name)
+            match = "checkpoint format version 4; this version of props-coord reads versions 2 and 3 only"
+        elif how == "missing part":
+            blame = run_dir / ckpt.state_file(at)
+            (run_dir / ckpt.state_file(it)).unlink()
+            match = "missing: the manifest .* names it"
+        elif how == "foreign path":
+            def edit(body):
+                body["batches"][0]["file"] = "../../../etc/passwd"
+            rewrite_manifest(run_dir, edit, name)
+            match = "a batch file is not named by its iteration"
+        elif how == "config edited":
+            blame = run_dir / ckpt.CONFIG
+            for victim in (ckpt.CONFIG, ckpt.CONFIG_COPY):
+                (run_dir / victim).write_text((run_dir / victim).read_text().replace(f'"seed": {SEED}', f'"seed": {SEED + 1}'))
+            match = "SHA-256 .* differs"
+            break
     with pytest.raises(CheckpointError, match=match) as e:
         Coordinator(cfg, resume=True)
     assert e.value.path == blame and str(blame) in str(e.value)
+    assert "no older checkpoint to fall back to" in str(e.value)
 
 
 class Marker:
@@ -359,17 +380,19 @@ class Marker:
 def test_an_npz_holding_an_object_array_is_refused_without_unpickling(tmp_path, interrupted):
     cfg, run_dir, at = copy_run(interrupted, "props", tmp_path)
     marker = tmp_path / "pwned"
-    victim = run_dir / ckpt.batch_file(at - 1)
+    victim = run_dir / ckpt.batch_file(at - 2)  # a batch both generations hold
     with np.load(victim) as z:
         arrays = dict(z)
     arrays["costs"] = np.array([Marker(marker)] * M, dtype=object)
     np.savez(victim, **arrays)  # np.savez pickles object arrays: the hostile file
     data = victim.read_bytes()
+    shutil.copy(victim, run_dir / ckpt.copy_file(ckpt.batch_file(at - 2)))
 
-    def edit(body):  # an attacker who writes the whole checkpoint consistently
-        entry = body["batches"][-1]
+    def edit(body):  # an attacker who writes the whole checkpoint consistently (the key in hand)
+        entry = next(e for e in body["batches"] if e["iteration"] == at - 2)
         entry.update(sha256=ckpt.sha256(data), size=len(data))
-    rewrite_manifest(run_dir, edit)
+    for name in ckpt.GENERATIONS:
+        rewrite_manifest(run_dir, edit, name)
     with pytest.raises(CheckpointError, match="Object arrays cannot be loaded when allow_pickle=False") as e:
         Coordinator(cfg, resume=True)
     assert e.value.path == victim
@@ -381,7 +404,7 @@ def test_an_npz_holding_an_object_array_is_refused_without_unpickling(tmp_path, 
 def test_an_old_pickle_checkpoint_is_refused_without_running_it(tmp_path, interrupted):
     cfg, run_dir, at = copy_run(interrupted, "props", tmp_path)
     marker = tmp_path / "pwned"
-    for name in (ckpt.CHECKPOINT, ckpt.PARTS):  # a run directory as the older version left it
+    for name in (*ckpt.GENERATIONS, ckpt.STATE_KEY, ckpt.PARTS):  # a run directory as the older version left it
         shutil.rmtree(run_dir / name) if (run_dir / name).is_dir() else (run_dir / name).unlink()
     (run_dir / ckpt.OLD_CHECKPOINT).write_bytes(pickle.dumps({"format": 1, "alg_state": Marker(marker)}))
     with pytest.raises(CheckpointError, match="written by an older version .* pickles are not loaded") as e:
@@ -521,12 +544,15 @@ def coord(*args) -> subprocess.CompletedProcess:
 
 def test_props_coord_start_exits_65_on_a_refused_checkpoint_and_75_on_a_full_disk(tmp_path, interrupted, small_disk):
     _, run_dir, at = copy_run(interrupted, "props", tmp_path)
-    victim = run_dir / ckpt.batch_file(at - 1)
-    victim.write_bytes(victim.read_bytes()[:-10])
+    victim = run_dir / ckpt.batch_file(at - 2)  # and its copy: no generation is whole
+    for path in (victim, run_dir / ckpt.copy_file(ckpt.batch_file(at - 2))):
+        path.write_bytes(path.read_bytes()[:-10])
     r = coord("--resume", str(run_dir))
     assert (r.returncode, ckpt.EXIT_DATAERR) == (65, 65), r.stderr[-3000:]
     assert str(victim) in r.stderr and "Traceback" not in r.stderr
     fill(small_disk)
     r = coord("--task", "quadratic", "-M", "8", "--run-dir", str(small_disk / "new"))
     assert (r.returncode, ckpt.EXIT_TEMPFAIL) == (75, 75), r.stderr[-3000:]
-    assert f"disk full writing {small_disk / 'new' / 'config.json'}" in r.stderr and "Traceback" not in r.stderr
+    # The run's first write is its state key (then config.json): refused whole, never half a key.
+    assert f"disk full writing {small_disk / 'new' / ckpt.STATE_KEY}: no checkpoint was written yet" in r.stderr
+    assert "Traceback" not in r.stderr and not (small_disk / "new" / ckpt.STATE_KEY).exists()
