@@ -855,3 +855,131 @@ def test_dashboard_follows_a_run_through_the_secure_router_as_an_observer(procs,
     summary = get_json(f"{url}api/runs/{run_id}")["summary"]
     assert summary["certificate"] is not None and summary["events"]["run_finished"] == 1
     assert all(math.isfinite(t["cost_bound"]) for t in summary["certificate"]["targets"])
+
+
+# ---- the stop button ------------------------------------------------------------------------------------
+
+
+def start_named_dashboard(procs: Procs, name: str, *args: str, timeout: float = 30) -> str:
+    """start_dashboard under another name: several dashboards in one test."""
+    p = procs.start(name, [sys.executable, "-m", "coordinator.cli", "dashboard", "--listen", "127.0.0.1:0", *args])
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        m = re.search(r"dashboard on (http://\S+)", procs.text(name, "out"))
+        if m:
+            return m.group(1)
+        assert p.poll() is None, f"the dashboard exited ({p.returncode}): {procs.text(name)}"
+        time.sleep(0.05)
+    raise AssertionError(f"the dashboard did not start within {timeout}s: {procs.text(name)}")
+
+
+def stop_ui(browser: Browser, page: str) -> dict:
+    return browser.evaluate(page, """(() => { const b = document.getElementById('stop-run'), n = document.getElementById('stop-note');
+        return {shown: !!b && !b.hidden, disabled: !!b && b.disabled, label: b ? b.textContent : null,
+                note: n && !n.hidden ? n.textContent : null, note_state: n ? n.dataset.state : null,
+                state: document.querySelector('section.run').dataset.state, asked: window.__asked || null}; })()""")
+
+
+def press_stop(browser: Browser, page: str, confirm: bool) -> None:
+    """Press the stop button, answering its confirmation with `confirm` (the question is kept in window.__asked)."""
+    browser.evaluate(page, f"""(() => {{ window.confirm = q => {{ window.__asked = q; return {json.dumps(confirm)}; }};
+                                        document.getElementById('stop-run').click(); }})()""")
+
+
+def slow_quadratic(tmp: Path, work: int = 6000) -> Path:
+    """Rollouts slow enough that a run is still going when the page is looked at (~50 rollouts/s)."""
+    slow = tmp / "slow.toml"
+    slow.write_text(f"[task_params]\nwork = {work}\n")
+    return slow
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_the_stop_button_ends_a_live_run_at_an_iteration_boundary(procs, tmp_path):
+    """A live run's page has a stop button; cancelling its confirmation does nothing, accepting it
+    ends the run at its next iteration boundary (final_policy.json: stopped_by.stop_requested), and
+    the button goes once the run has finished."""
+    require_extra()
+    require_chromium()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_id = "dash-stop-" + uuid.uuid4().hex[:6]
+    url = start_dashboard(procs, "--connect", endpoint)
+    coord = procs.start("coordinator", coordinator_argv(run_id, tmp_path / "run", "--listen", endpoint, iterations=500, workers=1,
+                                                        config=slow_quadratic(tmp_path)))
+    browser = Browser(tmp_path / "chromium-profile", width=1400, height=1000)
+    try:
+        page = open_page(browser, f"{url}runs/{run_id}", "run")
+        wait_for("the live run with its stop button", lambda: stop_ui(browser, page)["shown"] and
+                 page_state(browser, page, run_id)["charts"]["cost"]["points"] >= 2, 90)
+        ui = stop_ui(browser, page)
+        assert (ui["label"], ui["disabled"], ui["note"], ui["state"]) == ("stop run", False, None, "running")
+        # Cancelled: nothing is asked of the run.
+        press_stop(browser, page, confirm=False)
+        time.sleep(1.5)
+        ui = stop_ui(browser, page)
+        assert run_id in ui["asked"] and "next iteration boundary" in ui["asked"]
+        assert ui["note"] is None and ui["label"] == "stop run"
+        assert get_json(f"{url}api/runs/{run_id}")["summary"]["stop_requested"] is None
+        assert coord.poll() is None
+        # Confirmed: the run is asked, says so on the page, and ends at an iteration boundary.
+        press_stop(browser, page, confirm=True)
+        ui = wait_for("the stop requested on the page", lambda: (u := stop_ui(browser, page))["note_state"] == "requested" and u, 20)
+        assert ui["note"].startswith("stop requested by dashboard (stop button of the dashboard): the run ends at its next iteration boundary")
+        assert ui["disabled"] and ui["label"] == "stop requested"
+        browser.screenshot(page, tmp_path / "dashboard-stop.png")
+        assert coord.wait(90) == 0, procs.text("coordinator")
+        wait_for("the run finished on the page", lambda: stop_ui(browser, page)["state"] == "finished", 20)
+        ui = stop_ui(browser, page)
+        assert not ui["shown"] and ui["note"] is None  # a finished run has nothing to stop
+        browser.screenshot(page, tmp_path / "dashboard-stopped.png")
+    finally:
+        browser.close()
+    final = json.loads((tmp_path / "run" / "final_policy.json").read_text())
+    records = jsonl(tmp_path / "run" / "progress.jsonl")
+    assert final["stopped_by"]["stop_requested"] is True and final["stopped_by"]["max_iterations"] is False
+    assert final["iteration"] == records[-1]["iteration"] < 499  # at a boundary: its last reported batch
+    events = jsonl(tmp_path / "run" / "events.jsonl")
+    assert [e["detail"] for e in events if e["event"] == "stop_requested"] == [{"by": "dashboard", "reason": "stop button of the dashboard"}]
+    assert get_json(f"{url}api/runs/{run_id}")["summary"]["stopped_by"]["stop_requested"] is True
+    # Nothing to stop any more: said, not done.
+    req = urllib.request.Request(f"{url}api/runs/{run_id}/stop", data=b"{}", method="POST")
+    with pytest.raises(urllib.error.HTTPError) as e:
+        urllib.request.urlopen(req, timeout=5)
+    assert e.value.code == 409 and "not live" in json.loads(e.value.read())["error"]
+
+
+def test_the_stop_endpoint_refuses_a_bad_body_and_a_run_that_is_not_live(tmp_path):
+    """POST /api/runs/<run>/stop in this process (no browser, no bus): 400 for a bad body, 409 for a
+    run not live (here: one on disk only), never a crash."""
+    require_extra()
+    from coordinator.dashboard.server import serve
+
+    run = tmp_path / "runs" / "r1"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"config": {"run_id": "r1", "max_iterations": 5}}))
+    (run / "progress.jsonl").write_text(json.dumps(progress(0, 30.0)) + "\n")
+    ready, stop = [], threading.Event()
+    thread = threading.Thread(target=serve, args=("127.0.0.1:0", [f"tcp/127.0.0.1:{free_port()}"], None, tmp_path / "runs"),
+                              kwargs={"on_ready": ready.append, "stop": stop}, daemon=True)
+    thread.start()
+    try:
+        url = wait_for("the server", lambda: ready and ready[0], 20)
+
+        def post(path: str, body: bytes) -> tuple[int, dict]:
+            req = urllib.request.Request(url + path, data=body, method="POST", headers={"Content-Type": "application/json"})
+            try:
+                with urllib.request.urlopen(req, timeout=10) as r:
+                    return r.status, json.loads(r.read())
+            except urllib.error.HTTPError as e:
+                return e.code, json.loads(e.read())
+
+        assert post("api/runs/r1/stop", b"not json")[0] == 400
+        assert post("api/runs/r1/stop", json.dumps({"reason": "x" * 513}).encode())[0] == 400
+        code, body = post("api/runs/r1/stop", b"{}")
+        assert code == 409 and body["error"].startswith("run 'r1' is not live (coordinator not seen after iteration 0")
+        code, body = post("api/runs/nobody/stop", b"")
+        assert code == 409 and "not live (not seen)" in body["error"]
+        assert json.loads(urllib.request.urlopen(url + "api/runs", timeout=5).read())["runs"][0]["run"] == "r1"  # still serving
+    finally:
+        stop.set()
+        thread.join(15)

@@ -15,6 +15,7 @@ from .model import Board
 
 STATUS_EVERY_S = 1.0
 STATUS_TIMEOUT_S = 1.5
+STOP_TIMEOUT_S = 3.0
 SCAN_EVERY_S = 2.0
 
 
@@ -22,11 +23,13 @@ class BusFeed:
     """A client session (the same config as `props-coord watch`: --connect, --zenoh-config) in a
     thread of its own: the web page is up while it still waits for a router."""
 
-    def __init__(self, board: Board, connect: list[str], zenoh_config: str | None = None) -> None:
+    def __init__(self, board: Board, connect: list[str], zenoh_config: str | None = None, stop_by: str = "dashboard") -> None:
         self.board = board
         # Built here, so that a missing or bad config file fails the command at once.
         self.conf = bus.make_config("client", connect=connect or None, config_file=zenoh_config)
         self.endpoints = bus.endpoints(self.conf, "connect")
+        self.stop_by = keys.check_id(stop_by, "the dashboard's name in stop requests")
+        self.session = None  # while open: the stop button's requests go through it
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="dashboard-bus", daemon=True)
 
@@ -48,6 +51,7 @@ class BusFeed:
             return
         if session is None:  # stopped while waiting
             return
+        self.session = session
         with session:
             on_record = lambda key, raw: self.board.add_record(raw, key)
             subs = [bus.subscribe(session, key, on_record) for key in (keys.ALL_PROGRESS, keys.ALL_EVENTS)]
@@ -61,7 +65,22 @@ class BusFeed:
                         self.board.set_bus("lost", f"the router at {where} went away; waiting for it to come back")
                     self.stop.wait(STATUS_EVERY_S)
             finally:
+                self.session = None
                 bus.undeclare(subs)
+
+    def request_stop(self, run: str, reason: str = "") -> dict:
+        """Ask run `run` to stop at its next iteration boundary (the stop button): the run's status
+        record once it took the request. StopRefused when it refused, nobody answered (the run is
+        gone, or on the secure profile this dashboard's identity is not the operator's: the router
+        drops the request), or the dashboard reaches no bus."""
+        from ..control import StopRefused, stop_run
+
+        session = self.session
+        if session is None or not bus.has_router(session):
+            raise StopRefused(f"the dashboard reaches no bus now ({self.board.bus['text']}): cannot ask run {run!r} to stop")
+        status = stop_run(session, run, by=self.stop_by, reason=reason, timeout=STOP_TIMEOUT_S)
+        self.board.add_status(json.dumps(status).encode())  # its stop_requested shows at once
+        return status
 
 
 class DirFeed:

@@ -153,6 +153,8 @@ def _event_summary(rec: dict) -> str:
         return f"lease {d.get('lease')} of {d.get('worker')} [{d.get('start')}, {d.get('stop')})"
     if kind == "input_rejected":
         return ", ".join(f"{k} x{v}" for k, v in (d.get("counts") or {}).items())
+    if kind == "stop_requested":
+        return f"by {d.get('by')}" + (f": {d.get('reason')}" if d.get("reason") else "")
     if kind == "run_finished":
         return ", ".join(k for k, v in (d.get("reasons") or {}).items() if v)
     return ""
@@ -341,6 +343,8 @@ class RunView:
             "certificate": self.certificate,
             "thresholds": self.thresholds(),
             "stopped_by": self.finished,
+            # A stop asked of a live run (by whom, why): it ends at its next iteration boundary.
+            "stop_requested": status.get("stop_requested") if state == "running" else None,
             "best": self.best(),
             "eta": eta(rows, self.thresholds()) if state == "running" else None,  # no coordinator, no ETA
             "version": self.version,

@@ -6,7 +6,8 @@
 // the last K; bounds are never smoothed). It polls the server's JSON once a second. What it shows is in
 // window.PROPS_DASHBOARD (rows as received; `plotted`: the arrays of each chart), and each chart's box
 // carries data-points, data-legend (the labels drawn) and data-xticks (the iteration axis' labels): the
-// browser test reads them.
+// browser test reads them. A live run's page has a stop button (#stop-run, with a confirmation): the
+// server asks the run over the bus, and #stop-note says what came of it (data-state requested, refused, error).
 "use strict";
 (function () {
   const POLL_MS = 1000;
@@ -458,7 +459,11 @@
   function buildRun(view, id) {
     const page = el("section", { class: "run", id: `run-${id}`, "data-run": id });
     const head = el("div", { class: "runhead" });
-    head.append(el("h2", {}, id), el("span", { class: "badge" }), el("span", { class: "what muted" }));
+    const stop = el("button", { type: "button", id: "stop-run", class: "stop", hidden: "",
+      title: "ask the run to stop at its next iteration boundary (final policy and certificate as at any stopping rule)" }, "stop run");
+    stop.addEventListener("click", () => requestStop(page.run));
+    head.append(el("h2", {}, id), el("span", { class: "badge" }), el("span", { class: "what muted" }), stop,
+      el("span", { id: "stop-note", class: "stop-note", hidden: "" }));
     const gone = el("p", { class: "gone-note", hidden: "" });
     const bar = el("div", { class: "toolbar" });
     const pick = el("select", { id: "compare-with" });
@@ -506,6 +511,50 @@
       go.removeAttribute("href");
       go.setAttribute("aria-disabled", "true");
     }
+  }
+
+  // ---- the stop button: live runs only, after a confirmation; the server asks the run over the bus --------
+  async function requestStop(run) {
+    const s = run.summary;
+    if (!s || s.state !== "running" || run.stopping) return;
+    if (!window.confirm(`Stop run ${run.id}?\n\nIt ends at its next iteration boundary: the final policy is written and ` +
+      "certified as at any stopping rule. This cannot be undone (a stopped run is finished).")) return;
+    run.stopping = true;
+    run.stopResult = { state: "asking", text: "asking the run to stop..." };
+    renderStop(run);
+    try {
+      const r = await fetch(`/api/runs/${encodeURIComponent(run.id)}/stop`, {
+        method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ reason: "stop button of the dashboard" }),
+      });
+      let d = {};
+      try { d = await r.json(); } catch (e) { d = { error: `HTTP ${r.status}` }; }
+      run.stopResult = r.ok ? { state: "requested", text: stopText(d.stop_requested) }
+        : { state: r.status === 403 ? "refused" : "error", text: `stop refused: ${d.error || "HTTP " + r.status}` };
+    } catch (e) {
+      run.stopResult = { state: "error", text: `stop failed: the dashboard server is unreachable (${e.message})` };
+    }
+    run.stopping = false;
+    renderStop(run);
+  }
+
+  function stopText(req) {
+    return req ? `stop requested by ${req.by}${req.reason ? ` (${req.reason})` : ""}: the run ends at its next iteration boundary`
+      : "stop requested: the run ends at its next iteration boundary";
+  }
+
+  function renderStop(run) {
+    const page = run.page, s = run.summary, live = !!s && s.state === "running";
+    const button = page.querySelector("#stop-run"), note = page.querySelector("#stop-note");
+    let result = run.stopResult;
+    if (live && s.stop_requested) result = { state: "requested", text: stopText(s.stop_requested) };
+    else if (!live && result && result.state !== "refused" && result.state !== "error") result = null; // the run ended: its state says how
+    const asked = !!(live && result && result.state === "requested");
+    button.hidden = !live;
+    button.disabled = !!(run.stopping || asked);
+    button.textContent = asked ? "stop requested" : run.stopping ? "stopping..." : "stop run";
+    note.hidden = !result;
+    note.textContent = result ? result.text : "";
+    note.setAttribute("data-state", result ? result.state : "");
   }
 
   function tile(run, field) {
@@ -572,6 +621,7 @@
     setTile(run, "certificate", c ? (c.targets || []).map(t => `${t.target}: cost <= ${g4(t.cost_bound)}, P(collision) <= ${pct(t.collision_bound)} (K = ${t.K})`).join("; ")
       : (s.state === "finished" ? "none" : live ? "after the stopping rule" : "none"), c ? "yes" : null);
     renderSide(run);
+    renderStop(run);
   }
 
   function table(title, obj, fmt) {
