@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -38,14 +39,18 @@ CASES = {
 }
 
 
-def once(tree: Path, args: list[str], code: int) -> float:
+def once(tree: Path, args: list[str], code: int) -> tuple[float, float]:
+    """(wall seconds, CPU seconds) of one process: its CPU time (user + system, its children
+    included) is what a quiet machine's wall time would be, near enough, when the load is high."""
     env = {**os.environ, "PYTHONPATH": str(tree), "COLUMNS": "100"}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     p = subprocess.run([sys.executable, *args], cwd=tree, env=env, capture_output=True, text=True, timeout=120)
     wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != code:
         raise SystemExit(f"{tree}: {' '.join(args)} exited {p.returncode}, expected {code}:\n{p.stdout[-800:]}{p.stderr[-800:]}")
-    return wall
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def main() -> None:
@@ -59,19 +64,21 @@ def main() -> None:
     trees = {"this": ROOT} | ({"before": args.baseline.resolve()} if args.baseline else {})
     print(machine())
     ep = f"tcp/127.0.0.1:{free_port()}"
-    times: dict[tuple[str, str], list[float]] = {(t, c): [] for t in trees for c in CASES}
+    times: dict[tuple[str, str], list[tuple[float, float]]] = {(t, c): [] for t in trees for c in CASES}
     with bus.open_session(bus.make_config("router", listen=[ep])):
         for tree, case in times:  # one warm-up each: the page cache, .pyc files
             once(trees[tree], [a.format(ep=ep) for a in CASES[case][0]], CASES[case][1])
         for _ in range(args.repeats):
             for (tree, case), out in times.items():
                 out.append(once(trees[tree], [a.format(ep=ep) for a in CASES[case][0]], CASES[case][1]))
-    print(f"\n{args.repeats} runs each, seconds from launch to exit")
-    print(f"{'case':<14}{'tree':<8}{'median':>8}{'min':>8}{'max':>8}")
+    print(f"\n{args.repeats} runs each; wall: seconds from launch to exit; cpu: the process's user + system seconds")
+    print(f"{'case':<14}{'tree':<8}{'wall median':>12}{'min':>8}{'max':>8}{'cpu median':>12}")
     rows = []
-    for (tree, case), ts in times.items():
-        rows.append({"case": case, "tree": tree, "median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "runs": ts})
-        print(f"{case:<14}{tree:<8}{statistics.median(ts):8.3f}{min(ts):8.3f}{max(ts):8.3f}")
+    for (tree, case), runs in times.items():
+        ts, cpu = [w for w, _ in runs], [c for _, c in runs]
+        rows.append({"case": case, "tree": tree, "median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts),
+                     "cpu_median_s": statistics.median(cpu), "runs": ts, "cpu": cpu})
+        print(f"{case:<14}{tree:<8}{statistics.median(ts):12.3f}{min(ts):8.3f}{max(ts):8.3f}{statistics.median(cpu):12.3f}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     if args.json:
         args.json.write_text(json.dumps({"machine": machine(), "rows": rows}, indent=1))
