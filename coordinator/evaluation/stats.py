@@ -11,10 +11,17 @@ Pure functions of arrays (scipy only), so a test can recompute every number inde
              means): the test that also counts the variability of training over seeds.
   p-values of each family (one per baseline) are Holm-adjusted (`holm`); CIs are the plain 95%
   intervals, as in the paper.
-- Table II (`collision_table`): the collision probability of each algorithm's final policies: pooled
-  over trials with a Clopper-Pearson interval (scipy.stats.binomtest(k, n).proportion_ci(method=
-  "exact")), per trial likewise, and McNemar's exact test of the reference against each algorithm on
-  the paired collision flags (a binomial test on the discordant pairs).
+- Table II (`collision_table`): the collision probability of each algorithm's final policies. The
+  T x K test flags are not T K independent trials: every policy of a task meets the same K test
+  contexts (common random numbers), so a context that is hard for one is hard for all, and the T
+  policies are themselves draws of the algorithm's training. The pooled rate's interval is therefore
+  two-way cluster-robust (`two_way_ci`: Cameron, Gelbach & Miller 2011, clusters = policies and
+  contexts, a t quantile with T - 1 degrees of freedom), for the algorithm's expected collision
+  probability over training seeds and contexts (`ci_two_way`); the Clopper-Pearson interval of the
+  pooled flags, which assumes independence and is too narrow (car CMA-ES: above the truth in 10 of
+  10 trials), stays `ci` (alias `ci_iid`) for the readers written before. Per trial, each policy's own Clopper-Pearson interval is valid: its K contexts
+  are i.i.d. given the policy. McNemar's exact test of the reference against each algorithm on the
+  paired collision flags (a binomial test on the discordant pairs).
 - `bound_exceedance`: how often the bound PROPS predicted for nu_{i+1} (progress record i+1's
   `predicted_bound`) was exceeded by the empirical mean cost of the fresh batch drawn from nu_{i+1}
   (record i+1's `cost.mean`): the paper's measure of the certificate (never in 100 car iterations,
@@ -104,8 +111,47 @@ def mcnemar_exact(a, b) -> dict:
     return {"a_only": a_only, "b_only": b_only, "p": p}
 
 
+TWO_WAY = "two-way cluster-robust (policies x shared test contexts), t with T - 1 degrees of freedom"
+
+
+def two_way_ci(x, confidence: float = 0.95) -> dict:
+    """The mean of x: (T, K) (T policies, each on the same K contexts) with a two-way cluster-robust
+    interval: {mean, se, df, ci, v_policies, v_contexts}.
+
+    With e = x - mean and N = T K, V = c_T sum_t (sum_k e_tk)^2 / N^2 + c_K sum_k (sum_t e_tk)^2 / N^2
+    - c_N sum_tk e_tk^2 / N^2 (Cameron, Gelbach & Miller 2011, eq. 2.11 for a mean; c_G = G / (G - 1)),
+    or the sum of the first two if that is not positive; the interval is mean +- t_{1-a/2, min(T,K)-1}
+    sqrt(V), clipped to [0, 1]. The first term is the spread of the policies (training seeds, and
+    their own contexts' noise), the second what the shared contexts add to every policy at once. With
+    T = 10 clusters it is an approximation (tests/test_stats_shared_contexts.py measures its coverage);
+    when every flag is equal (V = 0) it is each policy's one observation, Clopper-Pearson on T."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or min(x.shape) < 2:
+        raise ValueError(f"two_way_ci needs (T, K) with T, K >= 2, got {x.shape}")
+    T, K = x.shape
+    N = T * K
+    mean = float(x.mean())
+    e = x - mean
+    v_t = T / (T - 1) * float((e.sum(axis=1) ** 2).sum()) / N**2
+    v_k = K / (K - 1) * float((e.sum(axis=0) ** 2).sum()) / N**2
+    v_n = N / (N - 1) * float((e**2).sum()) / N**2
+    v = v_t + v_k - v_n
+    if v <= 0:
+        v = v_t + v_k
+    df = min(T, K) - 1
+    if v <= 0:
+        lo, hi = clopper_pearson(int(round(mean * T)), T, confidence)
+        return {"mean": mean, "se": 0.0, "df": df, "ci": [lo, hi], "v_policies": v_t, "v_contexts": v_k}
+    half = float(stats.t.ppf(0.5 + confidence / 2, df)) * math.sqrt(v)
+    return {"mean": mean, "se": math.sqrt(v), "df": df, "ci": [max(0.0, mean - half), min(1.0, mean + half)],
+            "v_policies": v_t, "v_contexts": v_k}
+
+
 def collision_table(collided: dict[str, np.ndarray], reference: str = "props", confidence: float = 0.95) -> list[dict]:
-    """Table II: one row per algorithm of `collided` ({name: (T, K) bool})."""
+    """Table II: one row per algorithm of `collided` ({name: (T, K) bool}): rate, ci_two_way (the
+    interval to report: two-way cluster-robust, `ci_two_way_method`), ci and its alias ci_iid (the
+    pooled Clopper-Pearson interval, which assumes independent flags: too narrow), per_trial (each
+    policy's own Clopper-Pearson interval), mcnemar_vs_reference."""
     rows = []
     for name, c in collided.items():
         c = np.asarray(c, dtype=bool)
@@ -114,7 +160,11 @@ def collision_table(collided: dict[str, np.ndarray], reference: str = "props", c
         for t in range(c.shape[0]):
             kt, nt = int(c[t].sum()), int(c[t].size)
             per_trial.append({"k": kt, "n": nt, "rate": kt / nt, "ci": list(clopper_pearson(kt, nt, confidence))})
-        row = {"algorithm": name, "k": k, "n": n, "rate": k / n, "ci": list(clopper_pearson(k, n, confidence)), "per_trial": per_trial}
+        two = two_way_ci(c, confidence) if min(c.shape) >= 2 else None
+        pooled = list(clopper_pearson(k, n, confidence))
+        row = {"algorithm": name, "k": k, "n": n, "rate": k / n, "ci": pooled, "ci_iid": pooled,
+               "ci_two_way": two["ci"] if two else pooled, "ci_two_way_method": TWO_WAY if two else "clopper-pearson (one policy)",
+               "per_trial": per_trial}
         if reference in collided and name != reference:
             row["mcnemar_vs_reference"] = mcnemar_exact(collided[reference], c)
         rows.append(row)
