@@ -1,4 +1,4 @@
-"""`python -m rollout_worker.process CONFIG_JSON`: one simulation process (worker.WorkerProcess).
+"""`python -m rollout_worker.process CONFIG_JSON`: one simulation process (lifecycle.WorkerProcess).
 
 Started by props-worker --procs and by props-coord start's local workers; not a command for users.
 Also what a new host runs once, `props-worker --warm-cache` (warm_cache): every task's compiled
@@ -88,6 +88,6 @@ def _cache_note(task) -> str:
 
 if __name__ == "__main__":
     import_numba_lean()  # before anything imports numba: the task's module, once a policy names it
-    from rollout_worker.worker import config_from_json, process_main
+    from rollout_worker.lifecycle import config_from_json, process_main
 
     process_main(*config_from_json(sys.argv[1]))

@@ -227,36 +227,44 @@ def test_coordinator_sigkilled_mid_iteration_resumes_to_the_same_result(tmp_path
 
 
 # ---- a worker host cut off from the network, then healed ---------------------------------------------
-# A worker of the test: the real Worker with two hooks. It announces its n-th computed lease and waits
-# for a line on stdin before submitting it (n = argv[4]; so a result is in hand when the test acts),
-# and it prints every answer to a submission (or that none came).
+# A worker of the test: the real Worker on an endpoint with two hooks. It announces its n-th computed
+# lease and waits for a line on stdin before submitting it (n = argv[4]; so a result is in hand when
+# the test acts), and it prints every answer to a submission (or that none came).
 GATED_WORKER = textwrap.dedent(
     """
     import json, sys
     from protocol import Ack, decode
+    from protocol.endpoints.worker import RunLink, WorkerEndpoint
     from rollout_worker.worker import Worker, WorkerConfig
 
-    class Gated(Worker):
-        submits = 0
-        def _submit(self, session, k, payload, *meanwhile):
-            self.submits += 1
-            if self.submits == int(sys.argv[4]):
-                print(json.dumps({"computed": True}), flush=True)
-                sys.stdin.readline()
-            return super()._submit(session, k, payload, *meanwhile)
-        def _ask(self, session, key, payload, *meanwhile):
-            got = super()._ask(session, key, payload, *meanwhile)
-            if key.endswith("/submit"):
-                if got is None:
-                    print(json.dumps({"unanswered": True}), flush=True)
-                elif got[0]:
-                    a = decode(got[1], Ack)
+    class GatedLink(RunLink):
+        submits, last = 0, None
+        def ask_submit(self, payload):
+            if payload is not self.last:  # a new submission, not a retry of the last one
+                self.last, self.submits = payload, self.submits + 1
+                if self.submits == int(sys.argv[4]):
+                    print(json.dumps({"computed": True}), flush=True)
+                    sys.stdin.readline()
+            return self.told(super().ask_submit(payload))
+        def told(self, replies):
+            answered = False
+            for ok, raw in replies:
+                if ok and not answered:
+                    answered = True
+                    a = decode(raw, Ack)
                     print(json.dumps({"ack": {"it": a.it, "lease": a.lease, "accepted": a.accepted, "duplicates": a.duplicates}}), flush=True)
-            return got
+                yield ok, raw
+            if not answered:
+                print(json.dumps({"unanswered": True}), flush=True)
+
+    class Gated(WorkerEndpoint):
+        def join(self, run, worker_id, on_policy):
+            return GatedLink(self, run, worker_id, on_policy)
 
     cfg = WorkerConfig(connect=(sys.argv[1],), run=sys.argv[2], worker_id=sys.argv[3], exit_when_done=True,
                        link_lease_ms=1000, request_timeout_s=1.0)
-    raise SystemExit(Gated(cfg).run())
+    raise SystemExit(Worker(cfg, endpoint=Gated(connect=cfg.connect, link_lease_ms=cfg.link_lease_ms,
+                                                timeout_s=cfg.request_timeout_s)).run())
     """
 )
 

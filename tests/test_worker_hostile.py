@@ -8,7 +8,7 @@ keeps asking (backing off), its peak resident memory stays bounded, and once the
 and a real coordinator serves the run, the worker serves it and the run finishes.
 
 The worker's own checks (rollout_worker.worker: read, check_policy, check_lease, lease_cap,
-wait_seconds, check_ack, Worker._take_push) are fuzzed with hypothesis on random and mutated wire
+wait_seconds, check_ack, and the Trust that hears pushes) are fuzzed with hypothesis on random and mutated wire
 maps of every message a worker receives: they never raise, and what they let through stays inside
 the caps.
 """
@@ -31,6 +31,7 @@ from props.sampling import FixedGains, SamplingPlan, gains_from_draws, standard_
 from protocol import Ack, Lease, Policy, ProtocolError, Reject, RunKeys, Submit, Wait, bus, decode
 from protocol.codec import MAX_MESSAGE_BYTES, encode_array
 from rollout_worker.tasks import TaskSpecError, default_task, make_task
+from rollout_worker.trust import SPEC_REFUSAL_S, Act, Answer, Heard, Source, Trust
 from rollout_worker.worker import (
     GAIN_LIMIT, MAX_PUSHED, MAX_WAIT_S, Worker, WorkerConfig, check_ack, check_lease, check_policy,
     lease_cap, read, same_policy, start_processes, wait_seconds,
@@ -252,8 +253,6 @@ def test_a_forged_unrunnable_spec_beside_the_coordinator_does_not_make_a_worker_
     policy query first, three times, with the same: the coordinator's runnable policy is among the
     replies, so the worker serves it and never exits with EXIT_SPEC_REFUSED (before: the first
     reply was taken, refused three times over 5 s, and the worker left)."""
-    from rollout_worker.worker import SPEC_REFUSAL_S
-
     run_id = "wh-" + uuid.uuid4().hex[:6]
     k = RunKeys(run_id)
     # About 40 ms of work a lease: the run lasts well beyond SPEC_REFUSAL_S.
@@ -488,7 +487,7 @@ def test_what_the_checks_let_through_stays_inside_the_caps(data):
         why = check_policy(msg, task)
         event("policy let through" if why is None else f"policy refused: {why.split(' ')[0]} {why.split(' ')[1]}")
         if why is None:
-            # What the worker then does with it (Worker._install, _work): draw gains and simulate, without an exception.
+            # What the worker then does with it (PolicyKeeper.install, RunServer._work): draw gains and simulate, without an exception.
             plan = FixedGains(msg.mu) if msg.job == "certify/gains" else SamplingPlan(msg.mu, msg.factor, msg.antithetic)
             idx = np.arange(min(4, msg.M))
             xi = gains_from_draws(plan, standard_draws(msg.seed, msg.it, idx, plan.n, plan.antithetic, msg.purpose))
@@ -524,16 +523,14 @@ def test_a_submission_of_a_full_capped_lease_fits_a_message():
         assert len(sub.encode()) <= MAX_MESSAGE_BYTES
 
 
-def _pushing_worker() -> Worker:
-    w = Worker(WorkerConfig(worker_id="fuzzed"))
-    w.run_id = RUN
-    return w
+def _plan(policy: Policy) -> SamplingPlan:
+    return SamplingPlan(policy.mu, policy.factor, policy.antithetic)
 
 
 @FUZZ
 @given(data=st.data())
 def test_pushed_policies_never_raise_and_stay_bounded(data):
-    worker = _pushing_worker()
+    trust = Trust(RUN)
     base = _wire_replies()["policy"]
     for _ in range(data.draw(st.integers(1, 12))):
         kind = data.draw(st.sampled_from(["genuine", "other_it", "other_gains", "mutated", "bytes"]))
@@ -549,40 +546,71 @@ def test_pushed_policies_never_raise_and_stay_bounded(data):
         else:
             assume(packable(obj))
             raw = packed(obj)
-        worker._take_push(raw)
-        assert len(worker._pushed) <= MAX_PUSHED
-        assert worker.cache.policy is None  # a push never installs a policy by itself
+        heard = trust.hear_push(raw)
+        assert isinstance(heard.heard, Heard)
+        assert len(trust.pending()) <= MAX_PUSHED
+        assert trust.belief is None  # a push never installs a policy by itself
 
 
-def test_a_push_contradicting_another_or_the_cached_policy_sends_the_worker_to_the_queryable():
-    worker = _pushing_worker()
+def test_a_push_contradicting_another_or_the_believed_policy_sends_the_worker_to_the_queryable():
     genuine = packed(_wire_replies()["policy"])
     forged_obj = _wire_replies()["policy"]
     forged_obj["mu"] = {"dtype": "<f8", "shape": [4], "data": (np.arange(4.0) + 0.5).tobytes()}
     forged = packed(forged_obj)
     # Forged first, genuine later (the issue's freeze): neither is trusted, the queryable decides.
-    assert worker._take_push(forged) and worker._pushed[2] is not None
-    assert worker._take_push(genuine) and worker._pushed[2] is None
-    assert not worker._take_push(genuine) and worker._pushed[2] is None  # it stays in doubt
-    # A push that contradicts the cached policy of its iteration does not replace it: doubt, ask again.
-    worker = _pushing_worker()
-    assert worker._take_push(genuine) and not worker._take_push(genuine)  # the same push again is nothing new
-    worker.cache.policy, worker.cache.source = decode(genuine, Policy), "push"
-    assert worker._take_push(forged) and worker._doubt == 2
-    assert worker.cache.policy is not None and same_policy(worker.cache.policy, decode(genuine, Policy))
-    # ... unless the queryable confirmed the cached one: then pushes of that iteration no longer count.
-    worker._doubt, worker.cache.source = None, "confirmed"
-    assert not worker._take_push(forged) and worker._doubt is None
+    trust = Trust(RUN)
+    assert trust.hear_push(forged).heard is Heard.NEW
+    step = trust.next_step(2)
+    assert step.act is Act.TAKE_PUSH and same_policy(step.push, decode(forged, Policy))
+    assert trust.hear_push(genuine).heard is Heard.CONTRADICTS and trust.next_step(2).act is Act.ASK
+    assert not trust.hear_push(genuine).heard.wakes and trust.next_step(2).act is Act.ASK  # it stays in doubt
+    # A push that contradicts the believed policy of its iteration does not replace it: doubt, ask again.
+    trust = Trust(RUN)
+    assert trust.hear_push(genuine).heard.wakes and not trust.hear_push(genuine).heard.wakes  # the same push again is nothing new
+    believed = decode(genuine, Policy)
+    trust.believe(believed, _plan(believed), Source.PUSH)
+    assert trust.next_step(2).act is Act.WORK
+    assert trust.hear_push(forged).heard is Heard.CONTRADICTS
+    step = trust.next_step(2)
+    assert step.act is Act.ASK and same_policy(step.doubted, believed)
+    assert trust.belief is not None and same_policy(trust.belief.policy, believed)
+    # ... unless the queryable confirmed the believed one: then pushes of that iteration no longer count.
+    assert trust.answered(step, decode(genuine, Policy)) is Answer.CONFIRMED and trust.belief.source is Source.CONFIRMED
+    assert not trust.hear_push(forged).heard.wakes and trust.next_step(2).act is Act.WORK
+
+
+def test_the_queryable_answering_two_policies_for_a_doubted_one_is_trusted_for_neither():
+    genuine = decode(packed(_wire_replies()["policy"]), Policy)
+    forged_obj = _wire_replies()["policy"]
+    forged_obj["mu"] = {"dtype": "<f8", "shape": [4], "data": (np.arange(4.0) + 0.5).tobytes()}
+    forged = packed(forged_obj)
+    trust = Trust(RUN)
+    trust.believe(genuine, _plan(genuine), Source.QUERY)
+    assert trust.hear_push(forged).heard is Heard.CONTRADICTS
+    step = trust.next_step(2)
+    assert trust.answered(step, decode(forged, Policy)) is Answer.TWO_POLICIES
+    trust.forget(2)  # what the worker then does: the queryable is asked afresh
+    assert trust.belief is None and trust.next_step(2).act is Act.ASK
+    assert trust.answered(trust.next_step(3), genuine) is Answer.OTHER_ITERATION
+
+
+def test_a_spec_the_queryable_keeps_serving_is_refused_only_after_the_streak():
+    trust = Trust(RUN)
+    assert [trust.refused("spec", t).final for t in (0.0, 1.0, SPEC_REFUSAL_S - 0.1)] == [False, False, False]
+    assert trust.refused("spec", SPEC_REFUSAL_S).final  # the fourth time, SPEC_REFUSAL_S after the first
+    assert not trust.refused("another spec", SPEC_REFUSAL_S + 1).final  # another spec starts a new streak
+    trust.ran()
+    assert trust.refused("spec", 100.0).count == 1
 
 
 def test_a_forged_push_of_many_iterations_keeps_the_nearest():
-    worker = _pushing_worker()
+    trust = Trust(RUN)
     for it in range(100, 0, -1):
         obj = _wire_replies()["policy"]
         obj["it"] = it
-        worker._take_push(packed(obj))
-    assert sorted(worker._pushed) == list(range(1, MAX_PUSHED + 1))
-    assert not worker._take_push(b"\x00" * (1 << 20))  # oversized: refused before decoding
+        trust.hear_push(packed(obj))
+    assert trust.pending() == list(range(1, MAX_PUSHED + 1))
+    assert trust.hear_push(b"\x00" * (1 << 20)).heard is Heard.UNREADABLE  # oversized: refused before decoding
 
 
 def test_standard_draws_stay_small_enough_for_the_gain_limit():
