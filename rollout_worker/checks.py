@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from protocol import Ack, Lease, Policy, ProtocolError, Submit, Wait, decode
+from protocol import Ack, Lease, Policy, ProtocolError, Reject, Submit, Wait, decode
 from protocol.codec import MAX_MESSAGE_BYTES
 from protocol.messages import MAX_SAMPLES, Message
 
@@ -50,6 +50,18 @@ def read(raw, run: str, *types: type[Message], limit: int = MAX_REPLY_BYTES) -> 
     if msg.run != run:
         raise ProtocolError("wrong_run", f"{msg.TYPE} of run {msg.run!r}, not {run!r}")
     return msg
+
+
+def is_reject(raw: bytes) -> bool:
+    """Whether an error reply is a protocol Reject (a coordinator's refusal, of whatever run), not
+    zenoh's own error text ('Timeout' when a queryable held the query past its timeout)."""
+    if len(raw) > MAX_REPLY_BYTES:
+        return False
+    try:
+        decode(raw, Reject)
+    except ProtocolError:
+        return False
+    return True
 
 
 def check_policy(policy: Policy, task: Task) -> str | None:

@@ -17,7 +17,7 @@ from protocol import Ack, Lease, LeaseRequest, Policy, ProtocolError, Reject, Su
 from protocol.endpoints.worker import Replies, RunLink
 
 from .batch import PrepareFailed
-from .checks import Take, check_ack, check_lease, read, wait_seconds
+from .checks import Take, check_ack, check_lease, is_reject, read, wait_seconds
 from .policy import PolicyKeeper
 from .trust import Heard
 
@@ -134,7 +134,8 @@ class RunServer:
         wins (a reply that would make this worker leave or give up: `finished`, a refusal, a spec it
         cannot run). A forged `finished` or unrunnable spec alone can therefore make a worker leave
         only where no genuine coordinator answers at all. When it takes none, the first reply is
-        returned (the caller reads it again and says why)."""
+        returned (the caller reads it again and says why). An error reply that is no protocol Reject
+        is zenoh's own ('Timeout': a queryable held the query past its timeout): no answer."""
         if meanwhile is not None:
             meanwhile()
         first = fallback = None
@@ -142,6 +143,10 @@ class RunServer:
             if n >= MAX_REPLIES:
                 break
             ok, raw = got
+            if not ok and not is_reject(raw):
+                self.w.complaints.say("bus_error", f"run {self.run}: an error reply from the bus, not the coordinator's "
+                                                   f"({bytes(raw[:80])!r}): taken as no answer", logging.DEBUG)
+                continue
             if first is None:
                 first = got
             try:
