@@ -39,6 +39,7 @@ class RunServer:
         self.w, self.run = worker, run
         self.config, self.trust, self.tasks = worker.config, worker.trust, worker.tasks
         self.link: RunLink | None = None
+        self.held = False  # the last query reached a queryable that held it past its timeout (zenoh's error reply)
         self.keeper = PolicyKeeper(self)
 
     def serve(self) -> str:
@@ -79,7 +80,7 @@ class RunServer:
                 return "gone"
             if got is None:
                 if silent % SILENT_SAY_EVERY == 0:  # said once, then about every 30 s: a pinned worker may wait for hours
-                    log.info("coordinator of run %s is not answering; asking again (every 2 s at most)", self.run)
+                    self._say_unanswered()
                 silent += 1
                 w.stop.wait(backoff)
                 backoff = min(2.0, backoff * 2)
@@ -124,6 +125,23 @@ class RunServer:
         """Whether the run's coordinator's token is on the bus."""
         return bool(self.w.alive_runs(run=self.run))
 
+    def _say_unanswered(self) -> None:
+        """No lease request answered: say so, naming an access-control denial where it is one."""
+        if not self.held and self._denied():
+            log.error("worker %s: access to run %s denied: its coordinator is on the bus and answers policy queries, but "
+                      "no lease request of this worker gets through the router's access control; give this worker a "
+                      "worker's certificate (deploy/README.md: identities); asking again", self.w.worker_id, self.run)
+        else:
+            log.info("coordinator of run %s is not answering; asking again (every 2 s at most)", self.run)
+
+    def _denied(self) -> bool:
+        """The coordinator's token is on the bus and its policy queryable answers, but its lease
+        queryable does not: zenoh's access control drops a denied query silently, and this is how
+        that looks from here (the observer's certificate may read policies, not ask for work; the
+        coordinator declares its lease queryable before its policy one and undeclares it after; a
+        lease request it held past the timeout is no denial, see `held`)."""
+        return self._alive() and any(ok for ok, _ in self.link.ask_policy())
+
     def ask(self, replies: Replies, meanwhile: Callable[[], None] | None, take: Callable[[bytes], Take]) -> tuple[bool, bytes] | None:
         """A query's answer: (ok, payload) of the reply to act on, or None when nobody answered
         (coordinator away). `meanwhile` runs between sending the query and reading its answer.
@@ -139,11 +157,13 @@ class RunServer:
         if meanwhile is not None:
             meanwhile()
         first = fallback = None
+        self.held = False
         for n, got in enumerate(replies):
             if n >= MAX_REPLIES:
                 break
             ok, raw = got
             if not ok and not is_reject(raw):
+                self.held = True
                 self.w.complaints.say("bus_error", f"run {self.run}: an error reply from the bus, not the coordinator's "
                                                    f"({bytes(raw[:80])!r}): taken as no answer", logging.DEBUG)
                 continue
