@@ -6,6 +6,8 @@ import socket
 import uuid
 from dataclasses import dataclass
 
+from .report import REPORT_EVERY_S
+
 
 @dataclass(frozen=True)
 class WorkerConfig:
@@ -26,6 +28,7 @@ class WorkerConfig:
     max_lease_samples: int = 16_384  # samples simulated per lease (16 x the coordinator's default max lease)
     max_lease_rollout_steps: int = 4_000_000  # task.work_per_rollout x samples per lease: its time (a quadrotor lease of 1024 is 1.5 M)
     max_lease_bytes: int = 256 << 20  # task.bytes_per_rollout x samples per lease: its memory
+    report_s: float = REPORT_EVERY_S  # seconds between two INFO lines of what the worker did (leases, rollouts/s); 0: none
 
 
 def default_worker_id() -> str:

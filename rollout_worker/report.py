@@ -1,4 +1,5 @@
-"""What a worker says about bad input: rate-limited (Complaints), and answered by backing off (Backoff)."""
+"""What a worker says: bad input, rate-limited (Complaints) and answered by backing off (Backoff),
+and, without -v, its first lease of a run and a line every REPORT_EVERY_S of what it did (Pulse)."""
 from __future__ import annotations
 
 import logging
@@ -7,6 +8,7 @@ import time
 
 log = logging.getLogger("props.worker")
 
+REPORT_EVERY_S = 60.0  # a worker says what it did (leases, rollouts/s, run) this often, at INFO
 COMPLAIN_EVERY_S = 10.0  # bad input of one kind is logged at most this often (with a count of the rest)
 BACKOFF_S = (0.1, 2.0)  # after bad input: sleep from 0.1 s, doubling to 2 s (MAX_WAIT_S), reset by an acknowledged submission
 
@@ -44,3 +46,36 @@ class Backoff:
     def reset(self) -> None:
         """Served: whatever went wrong before is over."""
         self.seconds = BACKOFF_S[0]
+
+
+class Pulse:
+    """A worker's life at INFO, for a terminal without -v: its first lease of each run, then every
+    `every_s` (0: never) the leases and rollouts of the period, its rate, and the run's total."""
+
+    def __init__(self, worker_id: str, every_s: float = REPORT_EVERY_S, clock=time.monotonic) -> None:
+        self.worker_id, self.every_s, self.clock = worker_id, float(every_s), clock
+        self.start("")
+
+    def start(self, run: str) -> None:
+        """A run served from now on."""
+        self.run, self.leases, self.total = run, 0, 0
+        self._since, self._leases, self._rollouts = self.clock(), 0, 0
+
+    def leased(self, it: int, start: int, stop: int) -> None:
+        """Samples [start, stop) of iteration `it` simulated."""
+        if self.leases == 0:
+            log.info("worker %s: first lease of run %s: iteration %d, samples [%d, %d)", self.worker_id, self.run, it, start, stop)
+        self.leases += 1
+        self.total += stop - start
+        self._leases += 1
+        self._rollouts += stop - start
+
+    def tick(self) -> None:
+        """Say what the last period held, once it is `every_s` long."""
+        now = self.clock()
+        elapsed = now - self._since
+        if self.every_s <= 0 or elapsed < self.every_s:
+            return
+        log.info("worker %s, run %s: %d leases, %d rollouts in the last %.3g s (%.1f rollouts/s); %d leases, %d rollouts in all",
+                 self.worker_id, self.run, self._leases, self._rollouts, elapsed, self._rollouts / elapsed, self.leases, self.total)
+        self._since, self._leases, self._rollouts = now, 0, 0

@@ -48,6 +48,7 @@ class RunServer:
         # A new run: nothing of the last one may be taken for this one's (iteration numbers repeat).
         self.trust.reset(self.run)
         w.ahead.reset()
+        w.pulse.start(self.run)
         with w.endpoint.join(self.run, w.worker_id, self.on_push) as self.link:
             return self._loop()
 
@@ -73,6 +74,7 @@ class RunServer:
         # bus), and so does a throw-away worker (exit_when_done) once it has served its run.
         may_leave = not config.run or config.exit_when_done
         while not w.stop.is_set():
+            w.pulse.tick()
             req = LeaseRequest(run=self.run, it=self.trust.iteration(), worker=w.worker_id, rate=self.tasks.rate)
             got = self.ask(self.link.ask_lease(req.encode()), None, self._lease_take)
             if got is None and may_leave and (served or not config.run) and not self._alive():
@@ -205,6 +207,7 @@ class RunServer:
             return
         tasks.record_rate((stop - lease.start) / max(sim_s, 1e-6))
         self.w.stats["leases"] += 1
+        self.w.pulse.leased(lease.it, lease.start, stop)
         # The batch's last lease: the coordinator updates the policy as soon as these results are in,
         # so prepare the next iteration's seed-only work while the acknowledgement and the update
         # run, instead of after a lease request answered "wait" (measured: 5-7 ms a batch idle).

@@ -11,7 +11,7 @@ worker's caps before any work (checks.py), the policy it works on is what its Tr
 (trust.py), bad input is logged (rate-limited) and answered by backing off, and no message makes a
 worker exit but a task spec the coordinator keeps serving that this worker cannot run
 (SPEC_REFUSALS). The rooms: Worker (this file: sessions and runs), RunServer (serve.py: one run's
-lease loop), PolicyKeeper (policy.py), TaskCache and Lookahead (batch.py), Complaints (report.py); the
+lease loop), PolicyKeeper (policy.py), TaskCache and Lookahead (batch.py), Pulse (report.py); the
 bus is protocol.endpoints.worker's WorkerEndpoint, and nothing here touches a zenoh object.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ from .lifecycle import (  # noqa: F401  (process handling, importable from here 
     PARENT_FD_ENV, STOP_GRACE_S, WorkerProcess, config_from_json, exit_process, leave_soon, process_main, run_then_exit,
     start_processes, stop_on_signals, watch_parent,
 )
-from .report import BACKOFF_S, COMPLAIN_EVERY_S, Backoff, Complaints  # noqa: F401
+from .report import BACKOFF_S, COMPLAIN_EVERY_S, REPORT_EVERY_S, Backoff, Complaints, Pulse  # noqa: F401
 from .serve import MAX_REPLIES, RunServer  # noqa: F401
 from .tasks import TaskSpecError
 from .trust import MAX_PUSHED, SPEC_REFUSAL_S, SPEC_REFUSALS, SpecRefused, Trust  # noqa: F401
@@ -65,6 +65,7 @@ class Worker:
         self.ahead = Lookahead()
         self.complaints = Complaints(self.worker_id)
         self.backoff = Backoff()
+        self.pulse = Pulse(self.worker_id, config.report_s)
         self.wake = threading.Event()  # set on a push that taught something: a waiting worker asks at once
         self.stats = {"leases": 0, "samples": 0, "submits": 0, "retries": 0, "rejected": 0, "prepared_used": 0,
                       "prepared_after_submit": 0, "bad_input": 0, "distrusted": 0}

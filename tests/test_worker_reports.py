@@ -1,16 +1,19 @@
 """What a worker says (issue 25), on a real Zenoh bus on loopback: a lease request its coordinator
-held past the query's timeout is no answer (not an unreadable reply logged as an ERROR)."""
+held past the query's timeout is no answer (not an unreadable reply logged as an ERROR), and
+without -v a worker says its first lease of a run and, every WorkerConfig.report_s, what it did."""
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import uuid
 
 import pytest
 
 from protocol import RunKeys, bus
+from rollout_worker.report import REPORT_EVERY_S, Pulse
 from rollout_worker.worker import Worker, WorkerConfig
-from test_worker_hostile import wait_until
+from test_worker_hostile import genuine_config, wait_until
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -56,3 +59,71 @@ def test_a_lease_request_held_past_its_timeout_is_no_answer_not_an_unreadable_re
     lines = worker_lines(caplog)
     assert f"coordinator of run {k.run} is not answering; asking again (every 2 s at most)" in lines
     assert any("taken as no answer" in line and "Timeout" in line for line in lines), lines
+
+
+def test_a_worker_says_its_first_lease_and_what_it_did_each_period(router, tmp_path, run_in_thread, caplog):
+    """Without -v (INFO): the first lease of the run, then a line every report_s (here 0.2 s, passed
+    in by the config; REPORT_EVERY_S, a minute, by default) with the leases, rollouts and rollouts/s
+    of the period and the run's totals."""
+    run_id = "pulse-" + uuid.uuid4().hex[:6]
+    # About 40 ms of work a lease, 10 iterations of 8 samples: a run of a few report periods.
+    run = run_in_thread(genuine_config(tmp_path, router, run_id, max_iterations=10, task_params={"work": 20000}))
+    worker = Worker(WorkerConfig(connect=(router,), run=run_id, worker_id="pulsing", exit_when_done=True, link_lease_ms=1000,
+                                 report_s=0.2))
+    thread = threading.Thread(target=worker.run, daemon=True)
+    with caplog.at_level(logging.INFO, logger="props.worker"):
+        thread.start()
+        try:
+            final = run.join(90)
+            thread.join(20)
+        finally:
+            worker.stop.set()
+    assert final["stopped_by"]["max_iterations"] and worker.stats["samples"] == 80
+    lines = worker_lines(caplog)
+    first = [line for line in lines if "first lease" in line]
+    assert len(first) == 1 and re.fullmatch(rf"worker pulsing: first lease of run {run_id}: iteration 0, samples \[0, \d+\)", first[0]), lines
+    pattern = (rf"worker pulsing, run {run_id}: (\d+) leases, (\d+) rollouts in the last ([\d.]+) s \(([\d.]+) rollouts/s\); "
+               r"(\d+) leases, (\d+) rollouts in all")
+    periodic = [m for m in (re.fullmatch(pattern, line) for line in lines) if m]
+    assert len(periodic) >= 2, lines
+    for m in periodic:
+        leases, rollouts, seconds, rate, total_leases, total = (float(x) for x in m.groups())
+        assert seconds >= 0.2 and rate == pytest.approx(rollouts / seconds, abs=0.06)
+        assert leases <= total_leases <= worker.stats["leases"] and rollouts <= total <= 80
+    totals = [int(m.group(6)) for m in periodic]
+    assert totals == sorted(totals) and sum(int(m.group(2)) for m in periodic) == totals[-1]
+    busy = next(m.group(0) for m in periodic if int(m.group(1)) > 0)
+    assert lines.index(first[0]) < lines.index(busy)
+
+
+def test_the_periodic_line_comes_once_a_minute_by_default():
+    """The period is REPORT_EVERY_S (60 s) unless the config says otherwise; counted on a clock the
+    test moves, not by sleeping a minute."""
+    assert WorkerConfig().report_s == REPORT_EVERY_S == 60.0
+    now = [100.0]
+    said: list[str] = []
+
+    class Catch(logging.Handler):
+        def emit(self, record):
+            said.append(record.getMessage())
+
+    handler, logger = Catch(), logging.getLogger("props.worker")
+    logger.addHandler(handler)
+    old, logger.level = logger.level, logging.INFO
+    try:
+        pulse = Pulse("w", WorkerConfig().report_s, clock=lambda: now[0])
+        pulse.start("r")
+        pulse.leased(0, 0, 4)
+        pulse.leased(0, 4, 12)
+        now[0] += 59.9
+        pulse.tick()
+        assert said == ["worker w: first lease of run r: iteration 0, samples [0, 4)"]
+        now[0] += 0.1
+        pulse.tick()
+        assert said[1:] == ["worker w, run r: 2 leases, 12 rollouts in the last 60 s (0.2 rollouts/s); 2 leases, 12 rollouts in all"]
+        now[0] += 60.0
+        pulse.tick()  # a quiet minute is said too: the worker is alive, and waits
+        assert said[2:] == ["worker w, run r: 0 leases, 0 rollouts in the last 60 s (0.0 rollouts/s); 2 leases, 12 rollouts in all"]
+    finally:
+        logger.removeHandler(handler)
+        logger.level = old
