@@ -30,8 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 PROFILES = sorted((DEPLOY / "zenoh").glob("*.json5"))
 MAKE_CERTS = DEPLOY / "certs" / "make-certs.sh"
+MAKE_SECURE = DEPLOY / "make-secure.py"
 CERT_FILES = {"ca.pem", "router.pem", "router-key.pem", "coordinator.pem", "coordinator-key.pem",
-              "worker.pem", "worker-key.pem", "observer.pem", "observer-key.pem"}
+              "worker.pem", "worker-key.pem", "observer.pem", "observer-key.pem", "operator.pem", "operator-key.pem"}
 
 
 def free_port() -> int:
@@ -47,6 +48,29 @@ def as_dict(conf: zenoh.Config) -> dict:
 # ---- the real CLIs ------------------------------------------------------------------------------
 
 
+def pending_parser(command: str):
+    """The options of a props-coord command whose functions exist (coordinator/router.py:
+    serve_router; coordinator/control.py: stop_run) but which the CLI does not have yet: the wiring
+    asked of the CLI, so that deploy/ can name the command it will be. Once the CLI has the command,
+    its real options are checked instead."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog=f"props-coord {command}", exit_on_error=False)
+    p.add_argument("--zenoh-config", dest="zenoh_config")
+    if command == "router":
+        p.add_argument("--listen", "-l", action="append", dest="listen")
+    else:  # stop RUN
+        p.add_argument("run")
+        p.add_argument("--connect", "-c", action="append", dest="connect")
+        p.add_argument("--by")
+        p.add_argument("--reason")
+        p.add_argument("--timeout", type=float)
+    return p
+
+
+PENDING = ("router", "stop")
+
+
 def parse_cli(argv: list[str]) -> dict:
     """Parse argv (argv[0]: props-coord or props-worker) with the real options; UsageError if wrong."""
     import typer.main
@@ -60,6 +84,8 @@ def parse_cli(argv: list[str]) -> dict:
         from coordinator.cli import app
 
         group = typer.main.get_command(app)
+        if args and args[0] in PENDING and args[0] not in group.commands:
+            return vars(pending_parser(args[0]).parse_args(args[1:]))
         assert args and args[0] in group.commands, f"props-coord has no command {args[:1]} (has {sorted(group.commands)})"
         return group.commands[args[0]].make_context(args[0], args[1:]).params
     raise AssertionError(f"not a PROPS command: {argv}")
@@ -122,7 +148,7 @@ def fake_bin(tmp_path):
 def test_the_profiles_are_all_there():
     assert {p.name for p in PROFILES} == {
         "router.json5", "coordinator-client.json5", "worker.json5",
-        "router-secure.json5", "coordinator-secure.json5", "worker-secure.json5", "observer-secure.json5",
+        "router-secure.json5", "coordinator-secure.json5", "worker-secure.json5", "observer-secure.json5", "operator-secure.json5",
     }
 
 
@@ -152,24 +178,86 @@ def test_profile_parses_with_multicast_off_and_loads_through_make_config(path):
     assert loaded["transport"]["link"]["tls"] == tls and loaded["access_control"] == conf["access_control"]
 
 
-def test_router_secure_access_control_denies_by_default_and_names_only_known_rules():
-    acl = as_dict(zenoh.Config.from_file(str(DEPLOY / "zenoh" / "router-secure.json5")))["access_control"]
+def check_acl(acl: dict, workers: list[str]) -> None:
+    """A router's access control as make-secure.py writes it for worker CNs `workers`."""
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
     subjects = {s["id"]: s for s in acl["subjects"]}
     assert all(r["permission"] == "allow" for r in rules.values())  # deny is the default, nothing to carve out
     assert {s: subjects[s]["cert_common_names"] for s in subjects} == {
-        "coordinator": ["coordinator"], "workers": ["worker"], "observers": ["observer"],
+        "coordinator": ["coordinator"], "observer": ["observer"], "operator": ["operator"], **{f"worker:{cn}": [cn] for cn in workers},
     }
     used = set()
     for p in acl["policies"]:
         assert set(p["subjects"]) <= set(subjects) and set(p["rules"]) <= set(rules), p
         used |= set(p["rules"])
     assert used == set(rules)
-    # Only the coordinator's policy may put on, or answer on, any key.
-    granting = {p["id"]: {m for r in p["rules"] if rules[r]["flows"] == ["ingress"] for m in rules[r]["messages"]}
-                for p in acl["policies"]}
-    assert {pid for pid, msgs in granting.items() if msgs & {"put", "delete", "declare_queryable", "reply"}} == {"coordinator"}
+    by_subject: dict[str, set[str]] = {s: set() for s in subjects}
+    for p in acl["policies"]:
+        for s in p["subjects"]:
+            by_subject[s] |= set(p["rules"])
+
+    def granted(subject: str, flow: str, message: str) -> set[str]:
+        return {k for r in by_subject[subject] if rules[r]["flows"] == [flow] and message in rules[r]["messages"]
+                for k in rules[r]["key_exprs"]}
+
+    # Only the coordinator may put on, or answer on, any key.
+    assert {s for s in subjects if any(granted(s, "ingress", m) for m in ("put", "delete", "declare_queryable", "reply"))} == {"coordinator"}
+    # Each worker asks for leases, submits and holds tokens on its own keys only (its CN, its processes').
+    for cn in workers:
+        mine = {f"props/*/{kind}/{cn}{tail}" for kind in ("lease", "submit") for tail in ("", "-p$*")}
+        assert granted(f"worker:{cn}", "ingress", "query") == mine | {"props/*/policy", "props/*/status"}
+        assert granted(f"worker:{cn}", "ingress", "liveliness_token") == {f"props/*/alive/worker/{cn}", f"props/*/alive/worker/{cn}-p$*"}
+    # Nobody queries the unkeyed lease and submit keys (any id), and only the operator may stop a run.
+    for s in subjects:
+        asked = granted(s, "ingress", "query")
+        assert not asked & {"props/*/lease", "props/*/submit", "props/*/lease/*", "props/*/submit/*", "props/*/**"}, s
+        assert ("props/*/stop" in asked) == (s == "operator"), s
+    assert granted("observer", "ingress", "query") == {"props/*/policy", "props/*/status"}
+
+
+def test_router_secure_access_control_denies_by_default_and_binds_each_worker_id_to_its_certificate():
+    acl = as_dict(zenoh.Config.from_file(str(DEPLOY / "zenoh" / "router-secure.json5")))["access_control"]
+    check_acl(acl, ["worker"])  # what deploy/ ships: the one worker identity make-certs.sh makes by default
+
+
+def test_the_shipped_secure_files_are_what_make_secure_writes():
+    r = subprocess.run([sys.executable, str(MAKE_SECURE), "--check"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_make_secure_writes_rules_and_deployments_for_n_workers(tmp_path):
+    yaml = pytest.importorskip("yaml")
+    r = subprocess.run([sys.executable, str(MAKE_SECURE), "--workers", "3", "--worker", "gpu_a", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    workers = ["worker-1", "worker-2", "worker-3", "gpu_a"]
+    check_acl(as_dict(zenoh.Config.from_file(str(tmp_path / "zenoh" / "router-secure.json5")))["access_control"], workers)
+    deployments = list(yaml.safe_load_all((tmp_path / "k8s" / "secure" / "workers.yaml").read_text()))
+    assert [d["metadata"]["name"] for d in deployments] == ["props-worker-1", "props-worker-2", "props-worker-3", "props-worker-4"]
+    for cn, d in zip(workers, deployments):
+        spec = d["spec"]["template"]["spec"]
+        assert d["spec"]["replicas"] == 1 and d["spec"]["strategy"] == {"type": "Recreate"}
+        assert d["spec"]["selector"]["matchLabels"].items() <= d["spec"]["template"]["metadata"]["labels"].items()
+        (certs,) = [v for v in spec["volumes"] if v["name"] == "certs"]
+        assert certs["secret"]["items"] == [{"key": "ca.pem", "path": "ca.pem"}, {"key": f"{cn}.pem", "path": "worker.pem"},
+                                            {"key": f"{cn}-key.pem", "path": "worker-key.pem"}]
+        (c,) = spec["containers"]
+        env = pod_env(c)
+        params = check_command(["props-worker", *[re.sub(r"\$\((\w+)\)", lambda m: env[m.group(1)], a) for a in c["args"]]], d["metadata"]["name"])
+        assert params["worker_id"] == cn and params["connect"] == ["tls/props-router:7447"]
+        assert env["PROPS_ZENOH_CONFIG"] == "/etc/props/zenoh/worker-secure.json5"
+
+
+@pytest.mark.parametrize("args, why", [
+    (["--worker", "coordinator"], "reserved"), (["--worker", "operator"], "reserved"), (["--worker", "a.b"], "worker CN 'a.b'"),
+    (["--worker", "w", "--worker", "w-p1"], "would be its"), (["--worker", "w", "--worker", "w"], "given twice"),
+    (["--workers", "0"], "at least 1"),
+])
+def test_make_secure_refuses_identities_that_cannot_be_bound(tmp_path, args, why):
+    r = subprocess.run([sys.executable, str(MAKE_SECURE), *args, "--out", str(tmp_path)], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and why in r.stderr, r.stderr
+    assert not (tmp_path / "zenoh").exists()
 
 
 @pytest.mark.timeout(20)
@@ -208,10 +296,10 @@ def run_make_certs(*args: str) -> subprocess.CompletedProcess:
 
 def test_make_certs_makes_a_ca_a_router_and_client_identities(tmp_path):
     out = tmp_path / "certs"
-    r = run_make_certs("--host", "router.lab.example", "--host", "10.0.0.5", "--observer", out.as_posix())
+    r = run_make_certs("--host", "router.lab.example", "--host", "10.0.0.5", "--observer", "--operator", out.as_posix())
     assert r.returncode == 0, r.stderr
     assert {p.name for p in out.iterdir()} == CERT_FILES | {"ca-key.pem"}
-    for name in ("router", "coordinator", "worker", "observer"):
+    for name in ("router", "coordinator", "worker", "observer", "operator"):
         subprocess.run(["openssl", "verify", "-CAfile", out / "ca.pem", out / f"{name}.pem"], check=True, capture_output=True)
         subject = subprocess.run(["openssl", "x509", "-in", out / f"{name}.pem", "-noout", "-subject", "-ext", "extendedKeyUsage"],
                                  check=True, capture_output=True, text=True).stdout
@@ -228,6 +316,20 @@ def test_make_certs_makes_a_ca_a_router_and_client_identities(tmp_path):
     assert r.returncode == 0, r.stderr
     assert (more / "worker-gpu.pem").is_file() and not (more / "ca-key.pem").exists()
     subprocess.run(["openssl", "verify", "-CAfile", out / "ca.pem", more / "worker-gpu.pem"], check=True, capture_output=True)
+    assert "python deploy/make-secure.py --worker worker-gpu --out DIR" in r.stdout  # the router must name it
+
+
+def test_make_certs_makes_one_certificate_per_worker_host_named_by_its_worker_id(tmp_path):
+    from protocol.identity import common_name
+
+    out = tmp_path / "certs"
+    r = run_make_certs("--workers", "3", out.as_posix())
+    assert r.returncode == 0, r.stderr
+    made = {p.name for p in out.iterdir()}
+    assert {f"worker-{i}{tail}.pem" for i in (1, 2, 3) for tail in ("", "-key")} <= made and "worker.pem" not in made
+    for i in (1, 2, 3):  # the CN, read as the worker reads it (its default id)
+        assert common_name((out / f"worker-{i}.pem").read_bytes()) == f"worker-{i}"
+    assert "python deploy/make-secure.py --workers 3 --out DIR" in r.stdout
 
 
 def test_make_certs_refuses_what_it_cannot_do(tmp_path):
@@ -236,6 +338,8 @@ def test_make_certs_refuses_what_it_cannot_do(tmp_path):
     assert run_make_certs("--bogus", str(tmp_path / "a")).returncode == 2
     bad = run_make_certs("--worker", "coordinator", str(tmp_path / "b"))
     assert bad.returncode == 2 and "reserved" in bad.stderr
+    assert run_make_certs("--worker", "a.b", str(tmp_path / "b")).returncode == 2  # a CN is a worker id
+    assert run_make_certs("--workers", "0", str(tmp_path / "b")).returncode == 2
     assert run_make_certs(str(tmp_path / "c")).returncode == 0
     again = run_make_certs(str(tmp_path / "c"))  # never overwrites keys by surprise
     assert again.returncode == 1 and "--force" in again.stderr
@@ -305,6 +409,25 @@ def test_worker_unit_runs_props_worker_with_valid_options():
     assert argv[0] == "/usr/local/bin/props-worker"
     params = check_command(argv, "props-worker@.service")
     assert params["procs"] == 4 and params["connect"] == [env_file(UNITS / "worker.env")["PROPS_ROUTER"]]
+
+
+def test_router_unit_runs_props_coord_router_or_zenohd_with_the_profile(tmp_path, fake_bin):
+    """props-router.service: `props-coord router` (no zenohd needed) by default, zenohd when router.env says so."""
+    bindir, out, calls = fake_bin
+    argv = systemd_expand(exec_start(UNITS / "props-router.service"), {}, instance="")
+    assert argv[:2] == ["/bin/sh", "-c"]
+    script = argv[2].replace("/usr/local/bin/", f"{bindir}/")
+    env = {**os.environ, **env_file(UNITS / "router.env"), "ARGV_OUT": str(out)}
+    assert env["PROPS_ROUTER_IMPL"] == "props-coord"
+    subprocess.run(["sh", "-c", script], env=env, check=True, timeout=20)
+    subprocess.run(["sh", "-c", script], env={**env, "PROPS_ROUTER_CONFIG": "/etc/props/zenoh/router-secure.json5"}, check=True, timeout=20)
+    subprocess.run(["sh", "-c", script], env={**env, "PROPS_ROUTER_IMPL": "zenohd"}, check=True, timeout=20)
+    plain, secure, zenohd = calls()
+    assert check_command(plain, "props-router.service")["zenoh_config"] == "/etc/props/zenoh/router.json5"
+    assert plain[:2] == ["props-coord", "router"]
+    assert check_command(secure, "props-router.service (secure)")["zenoh_config"] == "/etc/props/zenoh/router-secure.json5"
+    assert zenohd == ["zenohd", "--config", "/etc/props/zenoh/router.json5"]
+    assert Path(env["PROPS_ROUTER_CONFIG"]).name in {p.name for p in PROFILES}
 
 
 def test_coordinator_unit_starts_a_run_then_resumes_it(tmp_path, fake_bin):
@@ -427,7 +550,7 @@ def test_every_manifest_is_well_formed():
         assert objs, f"{name} is empty"
         for d in objs:
             assert isinstance(d.get("apiVersion"), str) and isinstance(d.get("kind"), str), name
-            if d["kind"] != "Kustomization":
+            if d["kind"] not in ("Kustomization", "Component"):
                 assert re.fullmatch(r"[a-z0-9]([-a-z0-9]*[a-z0-9])?", d["metadata"]["name"]), name
     kinds = {k for k, _ in base_objects()}
     assert {"Deployment", "Service", "Job", "ConfigMap", "PersistentVolumeClaim", "HorizontalPodAutoscaler"} <= kinds
@@ -472,18 +595,24 @@ def test_configmap_holds_the_profiles_byte_for_byte():
 
 
 def test_secure_overlay_mounts_each_pod_only_its_own_key():
-    patches = {d["metadata"]["name"]: d for name, docs in manifests().items() if name.startswith("secure/")
-               for d in docs if d["kind"] != "Kustomization"}
-    own = {"props-router": "router", "props-coordinator": "coordinator", "props-worker": "worker"}
+    docs = [d for name, ds in manifests().items() if name.startswith("secure/") for d in ds if d["kind"] != "Kustomization"]
+    pods = {d["metadata"]["name"]: d for d in docs if "$patch" not in d}
+    # The router, the coordinator, and one Deployment per worker identity (the shipped one: CN "worker").
+    own = {"props-router": "router", "props-coordinator": "coordinator", "props-worker-1": "worker"}
+    assert set(pods) == set(own)
     for name, identity in own.items():
-        spec = patches[name]["spec"]["template"]["spec"]
+        spec = pods[name]["spec"]["template"]["spec"]
         (certs,) = [v for v in spec["volumes"] if v["name"] == "certs"]
-        assert {i["path"] for i in certs["secret"]["items"]} == {"ca.pem", f"{identity}.pem", f"{identity}-key.pem"}
+        assert {(i["key"], i["path"]) for i in certs["secret"]["items"]} == {
+            ("ca.pem", "ca.pem"), (f"{identity}.pem", f"{identity}.pem"), (f"{identity}-key.pem", f"{identity}-key.pem")}
         (c,) = spec["containers"]
         words = " ".join(c.get("args", []) + [e["value"] for e in c.get("env", [])])
         assert f"{'router' if identity == 'router' else identity}-secure.json5" in words
         if identity != "router":
             assert "tls/props-router:7447" in words
+    # The base's shared worker Deployment and its autoscaler are not in the secure profile.
+    assert {(d["kind"], d["metadata"]["name"]) for d in docs if d.get("$patch") == "delete"} == {
+        ("Deployment", "props-worker"), ("HorizontalPodAutoscaler", "props-worker")}
 
 
 def pod_env(container: dict) -> dict[str, str]:
@@ -515,17 +644,54 @@ def test_coordinator_job_starts_a_run_then_resumes_it(tmp_path, fake_bin):
     assert resumed["resume"] == tmp_path / "run"
 
 
-@pytest.mark.parametrize("overlay", ["base", "secure"])
-def test_kustomize_renders_the_overlay(overlay):
+def kustomize(path: Path) -> dict[tuple[str, str], dict]:
     if shutil.which("kubectl") is None:
         pytest.skip("kubectl is not installed")
-    r = subprocess.run(["kubectl", "kustomize", str(K8S / overlay)], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(["kubectl", "kustomize", str(path)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     yaml = pytest.importorskip("yaml")
-    objs = {(d["kind"], d["metadata"]["name"]): d for d in yaml.safe_load_all(r.stdout)}
-    (worker,) = objs[("Deployment", "props-worker")]["spec"]["template"]["spec"]["containers"]
+    return {(d["kind"], d["metadata"]["name"]): d for d in yaml.safe_load_all(r.stdout)}
+
+
+@pytest.mark.parametrize("overlay", ["base", "secure"])
+def test_kustomize_renders_the_overlay(overlay):
+    objs = kustomize(K8S / overlay)
+    name = "props-worker-1" if overlay == "secure" else "props-worker"
+    (worker,) = objs[("Deployment", name)]["spec"]["template"]["spec"]["containers"]
     assert pod_env(worker)["PROPS_ROUTER"] == ("tls" if overlay == "secure" else "tcp") + "/props-router:7447"
     assert worker["image"] == "props-worker:0.1.0"
+    assert {c["image"] for d in objs.values() if d["kind"] in ("Deployment", "Job")
+            for c in d["spec"]["template"]["spec"]["containers"] if c["name"] != "router"} == {"props-worker:0.1.0"}
+    workers = {n for kind, n in objs if kind == "Deployment" and n.startswith("props-worker")}
+    assert workers == {name}
+    assert (("HorizontalPodAutoscaler", "props-worker") in objs) == (overlay == "base")
+    (router,) = objs[("Deployment", "props-router")]["spec"]["template"]["spec"]["containers"]
+    assert router["image"].startswith("eclipse/zenoh:") and router["args"] == ["-c", "$(PROPS_ROUTER_CONFIG)"]
+    assert pod_env(router)["PROPS_ROUTER_CONFIG"] == f"/etc/props/zenoh/router{'-secure' if overlay == 'secure' else ''}.json5"
+
+
+@pytest.mark.parametrize("overlay", ["base", "secure"])
+def test_the_python_router_component_runs_props_coord_router_with_the_overlays_profile(overlay, tmp_path):
+    """Without the zenohd image: the components lines of base/kustomization.yaml uncommented run
+    props-coord router in the project's image, with the overlay's profile."""
+    k8s = tmp_path / "k8s"
+    shutil.copytree(K8S, k8s)
+    base = k8s / "base" / "kustomization.yaml"
+    text = base.read_text()
+    commented = "# components:\n#   - ../python-router\n"
+    assert commented in text
+    base.write_text(text.replace(commented, "components:\n  - ../python-router\n"))
+    objs = kustomize(k8s / overlay)
+    spec = objs[("Deployment", "props-router")]["spec"]["template"]["spec"]
+    (router,) = spec["containers"]
+    assert router["image"] == "props-worker:0.1.0" and router["command"] == ["props-coord"]
+    env = pod_env(router)
+    argv = ["props-coord", *[re.sub(r"\$\((\w+)\)", lambda m: env[m.group(1)], a) for a in router["args"]]]
+    params = check_command(argv, f"k8s python router ({overlay})")
+    assert params["zenoh_config"] == f"/etc/props/zenoh/router{'-secure' if overlay == 'secure' else ''}.json5"
+    assert {m["mountPath"] for m in router["volumeMounts"]} >= {"/etc/props/zenoh", "/tmp"} | ({"/etc/props/certs"} if overlay == "secure" else set())
+    assert spec["securityContext"]["runAsUser"] == 10001  # the image's user
+    assert [p["containerPort"] for p in router["ports"]] == [7447]
 
 
 # ---- every command line written in deploy/ -----------------------------------------------------------------

@@ -2,7 +2,9 @@
 #   kubectl create secret generic props-certs --from-file=DIR/ca.pem --from-file=DIR/router.pem ...
 # (see deploy/k8s/secure/kustomization.yaml). To use this file instead, paste each PEM file made by
 # deploy/certs/make-certs.sh under its key, indented, and `kubectl apply -f` it. Never put
-# ca-key.pem here, and never commit a filled-in copy.
+# ca-key.pem here, and never commit a filled-in copy. With N worker identities (make-certs.sh
+# --workers N, make-secure.py --workers N) the keys are worker-1.pem, worker-1-key.pem, ... in
+# place of worker.pem and worker-key.pem; operator.pem is not needed in the cluster.
 apiVersion: v1
 kind: Secret
 metadata:

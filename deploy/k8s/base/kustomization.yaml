@@ -13,6 +13,10 @@ resources:
   - coordinator.yaml
   - worker.yaml
   - worker-hpa.yaml
+# Without the zenohd image (the router as `props-coord router` in the project's image), uncomment:
+# components:
+#   - ../python-router
+# Keep the image in step with deploy/k8s/secure/kustomization.yaml's.
 images:
   - name: props-worker
     newName: props-worker  # e.g. registry.example.org/props-worker

@@ -1,5 +1,7 @@
 # The Zenoh router (zenohd) that the coordinator and every worker join as clients.
 # Workers outside the cluster: make the Service a LoadBalancer (or NodePort) and open 7447/tcp.
+# Without the zenohd image: the component ../python-router runs `props-coord router` from the
+# worker image instead, with the same profile (PROPS_ROUTER_CONFIG).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -22,10 +24,13 @@ spec:
         runAsGroup: 65534
         fsGroup: 65534
       containers:
-        - name: zenohd
+        - name: router
           # zenohd of the same zenoh release line as eclipse-zenoh in pyproject.toml (1.x).
           image: eclipse/zenoh:1.10.2
-          args: ["-c", "/etc/props/zenoh/router.json5"]
+          env:
+            - name: PROPS_ROUTER_CONFIG
+              value: /etc/props/zenoh/router.json5
+          args: ["-c", "$(PROPS_ROUTER_CONFIG)"]
           ports:
             - name: zenoh
               containerPort: 7447

@@ -6,8 +6,10 @@ spec:
   template:
     spec:
       containers:
-        - name: zenohd
-          args: ["-c", "/etc/props/zenoh/router-secure.json5"]
+        - name: router
+          env:
+            - name: PROPS_ROUTER_CONFIG
+              value: /etc/props/zenoh/router-secure.json5
           volumeMounts:
             - name: certs
               mountPath: /etc/props/certs
