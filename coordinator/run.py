@@ -438,6 +438,7 @@ class Coordinator:
                 if stop.is_set():
                     return None
                 self.expire(cur)
+                self.check_contract()  # a task that breaks [0, b] stops the run, in certification too
             self.events.flush()
             return None if stop.is_set() else cur.book
 
