@@ -38,6 +38,7 @@ class Block:
     names: list[str]
     detected: int
     liars: set[str] = field(default_factory=set)
+    right: dict[str, int] = field(default_factory=dict)  # audited samples found right, by worker
 
 
 def audit_block(task, seed: int, it: int, book, p: float, rng: np.random.Generator) -> Block:
@@ -49,16 +50,19 @@ def audit_block(task, seed: int, it: int, book, p: float, rng: np.random.Generat
     audited = rng.random(K) < p if p < 1.0 else np.ones(K, dtype=bool)  # p = 0: none
     idx = np.flatnonzero(audited)
     b = float(task.cost_bound)
-    detected, liars = 0, set()
+    detected, liars, right = 0, set(), {}
     if idx.size:
         truth = task.simulate(xi[idx], seeds[idx])
         wrong = (np.abs(truth.costs - costs[idx]) > AUDIT_TOLERANCE * b) | (truth.collided != collided[idx])
         costs[idx], collided[idx] = truth.costs, truth.collided
         detected = int(np.count_nonzero(wrong))
         liars = {names[source[j]] for j in idx[wrong] if source[j] >= 0}
+        for w, n in zip(*np.unique(source[idx[~wrong]], return_counts=True)):
+            if w >= 0 and names[w] not in liars:
+                right[names[w]] = int(n)
     samples = Samples(xi, seeds, costs, collided, np.full(K, it, dtype=np.int64), np.arange(K, dtype=np.int64),
                       audited, audited.copy())
-    block = Block(samples, source, names, detected, liars)
+    block = Block(samples, source, names, detected, liars, right)
     recompute(task, block, liars)
     return block
 
@@ -79,14 +83,17 @@ def recompute(task, block: Block, liars: set[str]) -> tuple[int, int]:
 
 
 def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: dict, config, run_dir, run: str,
-            quarantine: Callable[[str, int], None], emit: Callable, rng: np.random.Generator | None = None) -> dict | None:
+            quarantine: Callable[[str, int], None], emit: Callable, rng: np.random.Generator | None = None,
+            verified: Callable[[dict[str, int]], None] | None = None) -> dict | None:
     """Claim the next number of the run's ledger for `tgts` and return the certificate record saved
     (certification.save), or None when the run was stopped meanwhile (the reservation stays: the
     same request later draws the same samples).
 
     batch(it, plan, job, M) publishes a certification batch and returns its complete LeaseBook (None
     when stopped). quarantine(worker, mismatches) quarantines a liar; emit(kind, it=..., **detail)
-    writes an event. rng: the audit's coins (default: seeded from the OS's entropy)."""
+    writes an event; verified({worker: n}) is told the audited samples each worker got right (ids
+    on probation graduate; the certificate's claim never depends on it). rng: the audit's coins
+    (default: seeded from the OS's entropy)."""
     K, until = int(config.certify_samples), tgts.until
     p = float(config.certify_audit_fraction)
     rng = rng if rng is not None else np.random.default_rng(secrets.randbits(128))
@@ -109,6 +116,8 @@ def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: di
             block = audit_block(task, int(config.seed), it, book, p, rng)
             for liar in sorted(block.liars - caught):
                 quarantine(liar, block.detected)
+            if verified is not None and block.right:
+                verified(block.right)
             caught |= block.liars
             mine.append(block)
             if until is not None and k + 1 < per:

@@ -450,8 +450,13 @@ class Coordinator:
                              leases_dropped=len(dropped))
             log.warning("worker %s quarantined: a certification sample it sent differs from its re-simulation", worker)
 
+        def verified(right):
+            with self.state.lock:
+                for worker, n in right.items():
+                    self.state.workers.verified[worker] += n
+
         cert = certify_phase.certify(batch, targets, final["iteration"], self.task, self.published_spec, self.config,
-                                     self.run_dir, self.keys.run, quarantine, self.events.emit)
+                                     self.run_dir, self.keys.run, quarantine, self.events.emit, verified=verified)
         if cert is None:
             return False
         self.audited += sum(t["audit"]["audited"] + t["audit"]["recomputed"] for t in cert["targets"])
