@@ -37,6 +37,10 @@ def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundRe
             "collision": collision_bound.value,
             "collision_alpha": collision_bound.alpha,
             "undefined_reason": cost_bound.reason or collision_bound.reason,
+            # The paper's eq. (5) on the replay window that chose this policy: it steers the search and
+            # the stopping rule, and holds no probability for a policy chosen on that data (the
+            # held-out certificate does). Named so that no reader takes it for the guarantee.
+            "kind": INRUN,
         },
         "predicted_bound": predicted,
         "policy": {"mu": policy.mu.tolist(), "factor": policy.factor.tolist(), "gain_names": list(task.gain_names)},
@@ -52,6 +56,12 @@ def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundRe
     }
 
 
+INRUN = "inrun"  # bound["kind"] of the in-run bound (progress records, final_policy.json)
+INRUN_NOTE = ("the in-run bound: the paper's eq. (5) on the replay window that chose this policy; it steers the "
+              "search and the stopping rule and is not a guarantee for this policy (its data chose it): the "
+              "deployable claim is the held-out certificate")
+
+
 def final_record(run: str, it: int, task, config: RunConfig, policy: SamplingPlan, record: dict, reasons: dict) -> dict:
     """final_policy.json: the policy the stopping rule left, with its last progress record's numbers."""
     return {
@@ -62,7 +72,7 @@ def final_record(run: str, it: int, task, config: RunConfig, policy: SamplingPla
         "gain_names": list(task.gain_names),
         "mu": policy.mu.tolist(),
         "factor": policy.factor.tolist(),
-        "bound": record["bound"],
+        "bound": {**record["bound"], "note": INRUN_NOTE},
         "delta": config.delta,
         "b": record["b"],
         "cost_mean": record["cost"]["mean"],

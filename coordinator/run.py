@@ -40,6 +40,7 @@ from .serving import Serving
 from . import sizing
 from .sizing import Sizer
 from .state import ExpectedDraws, IterationState, Phase, RunState
+from .writer import Writer
 
 log = logging.getLogger("props.coordinator")
 
@@ -100,8 +101,9 @@ class Coordinator:
         self.serving = Serving(self.state, self.keys.run, float(self.task.cost_bound), self.events,
                                lambda: {"config": self.config.to_dict(), "task_spec": self.task.spec},
                                probation=self.config.audit_fraction > 0)
+        self.writer = Writer()  # progress lines and checkpoints, in order, off the critical path
         if certify_only is None and not resume and not self.needs_sizing:
-            self.checkpoint()  # so that a run killed during its first batch resumes too (sized runs: once M is known)
+            self.checkpoint(now=True)  # so that a run killed during its first batch resumes too (sized runs: once M is known)
 
     def _algorithm(self, algorithm):
         if self.config.algorithm.startswith(CUSTOM_ALGORITHM):
@@ -136,14 +138,20 @@ class Coordinator:
     def status_record(self) -> bytes:
         return self.serving.status_record()
 
-    def checkpoint(self, finished: bool = False) -> None:
-        self.dir.save(self.keys.run, self.iteration, self.alg_state, self.replay, {
+    def checkpoint(self, finished: bool = False, now: bool = False) -> None:
+        """The run as it is, saved by the writer thread (in order after the writes before it), or at
+        once (now: before the run is on the bus)."""
+        args = (self.keys.run, self.iteration, self.alg_state, self.replay, {
             "rejected": dict(self.state.rejected),
             "lease_counts": dict(self.state.lease_counts),
             "predicted": self.history_predicted,
             "alpha_hints": self.alpha_hints,
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
-        }, finished=finished)
+        })
+        if now:
+            self.dir.save(*args, finished=finished)
+        else:
+            self.writer.submit(lambda: self.dir.save(*args, finished=finished))
 
     # ---- the run -------------------------------------------------------------------------------
     def run(self, session, stop: threading.Event | None = None) -> dict:
@@ -174,6 +182,7 @@ class Coordinator:
             return self.finish(final)
         finally:
             blas.restore_original_limits()
+            self.writer.close()  # what is queued lands (a failure after the last flush stays unraised: it was not needed)
             if self.state.finished_reason:
                 self.linger(stop)
             self.endpoint.close()
@@ -353,7 +362,7 @@ class Coordinator:
         self.replay, redone = audit.recompute_window(self.task, self.config.seed, self.replay, self.iteration,
                                                      self.window_sources, liars)
         for r in redone:
-            self.dir.revise(r.it)
+            self.writer.submit(lambda it=r.it: self.dir.revise(it))  # in order with the saves (the writer's PartStore)
             self.events.emit("window_recomputed", it=r.it, workers=r.workers, samples=r.samples, changed=r.changed)
             log.warning("iteration %d: %d samples of quarantined worker(s) recomputed (%d differed)", r.it, r.samples, r.changed)
 
@@ -395,7 +404,7 @@ class Coordinator:
                                  self.alg.policy(self.alg_state), self.state, self.audited, cur.wall,
                                  self.elapsed_before + time.monotonic() - self.t0)
         raw = records.encode_record(records.PROGRESS, self.keys.run, cur.it, record)
-        ckpt.append_line(self.run_dir / ckpt.PROGRESS, raw)
+        self.writer.submit(lambda: ckpt.append_line(self.run_dir / ckpt.PROGRESS, raw))
         self.endpoint.publish_progress(raw)
         self.state.latest = records.decode_record(raw)
         self.on_progress(self.state.latest)
@@ -403,6 +412,7 @@ class Coordinator:
 
     def conclude(self, cur: IterationState, record: dict, reasons: dict) -> dict:
         """The stopping rule fired: the final policy and its last batch are written."""
+        self.writer.flush()  # every progress line first (and a failed write raised here)
         self.state.finished_reason = reasons
         final = final_record(self.keys.run, cur.it, self.task, self.config, self.alg.policy(self.alg_state), record, reasons)
         ckpt.write_json(self.run_dir / ckpt.FINAL, records._clean(final))
@@ -475,6 +485,7 @@ class Coordinator:
         a finished run leaves its checkpoint and its run_finished event as they were)."""
         if self.certify_only is None:
             self.checkpoint(finished=True)
+            self.writer.flush()
         with self.state.lock:
             self.state.phase = Phase.FINISHED
         self.serving.answer_parked()

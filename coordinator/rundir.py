@@ -40,13 +40,13 @@ class RunDir:
 
     def create(self) -> None:
         """A new run's directory: its config and empty logs; refused where a run already is."""
-        for name in (ckpt.CHECKPOINT, ckpt.OLD_CHECKPOINT):
-            if (self.path / name).exists():
-                older = " (written by an older version, which this one does not load)" if name == ckpt.OLD_CHECKPOINT else ""
-                raise FileExistsError(
-                    f"run directory {self.path} already holds a run{older}; continue it with --resume {self.path} "
-                    "or choose another --run-dir"
-                )
+        if ckpt.has_checkpoint(self.path):  # any generation: a run whose newest checkpoint is gone is still there
+            older = " (written by an older version, which this one does not load)" if (
+                self.path / ckpt.OLD_CHECKPOINT).exists() else ""
+            raise FileExistsError(
+                f"run directory {self.path} already holds a run{older}; continue it with --resume {self.path} "
+                "or choose another --run-dir"
+            )
         with ckpt.writing(self.path, self.path, None):
             self.path.mkdir(parents=True, exist_ok=True)
         # The manifest is signed (HMAC-SHA-256) with the run's state key, made here (mode 0600) unless
