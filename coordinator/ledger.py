@@ -19,7 +19,9 @@ On disk, in the run directory (docs/run-directory.md):
 
     certificates/ledger.json   this file's Ledger: the budget, the rule, the next free block and
                                every claim (reserved or claimed, its blocks, its delta_j, its file
-                               and that file's SHA-256), with the SHA-256 of its own body
+                               and that file's SHA-256), with the SHA-256 of its own body and, when
+                               the run has a state key (RUN_DIR/state.key, coordinator/checkpoint.py),
+                               an HMAC-SHA-256 of it: a ledger rewritten without the key is refused
     certificates/.lock         flock'd around every read-modify-write (two `certify` at once get
                                two numbers and disjoint blocks)
 
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import hmac
 import json
 import math
 import os
@@ -157,20 +160,32 @@ class Ledger:
         they all hold together."""
         return 1.0 - spent([e.number for e in self.claimed if upto is None or e.number <= upto], self.delta)
 
-    def to_data(self) -> dict:
+    def to_data(self, key=None) -> dict:
         body = {"format": FORMAT, "version": VERSION, "run": self.run, "delta": self.delta, "rule": RULE,
                 "first_iteration": self.first_iteration, "next_block": self.next_block,
                 "claims": [e.to_data() for e in self.entries], "note": self.note}
         body["joint_level"] = self.joint_level()
+        if key is not None:
+            body["signature"] = {"alg": ckpt.SIGNATURE_ALG, "key_id": key.id}
+            body["signature"]["hmac"] = key.sign(_mac_message(body))
         return {**body, "sha256": hashlib.sha256(_canonical(body)).hexdigest()}
 
     @classmethod
-    def from_data(cls, data: dict, path: Path | str = LEDGER) -> "Ledger":
+    def from_data(cls, data: dict, path: Path | str = LEDGER, key=None, signed: bool = True) -> "Ledger":
+        """signed: with a state key, the ledger must carry its HMAC (False: an auditor without the
+        key, who re-checks every claim itself)."""
         if not isinstance(data, dict) or data.get("format") != FORMAT or data.get("version") != VERSION:
             raise LedgerError(path, f"not a {FORMAT} version {VERSION} file")
         body = {k: v for k, v in data.items() if k != "sha256"}
         if hashlib.sha256(_canonical(body)).hexdigest() != data.get("sha256"):
             raise LedgerError(path, "its SHA-256 does not match its contents (edited or torn): refused")
+        if signed and key is not None:
+            sig = body.get("signature")
+            if not isinstance(sig, dict) or not isinstance(sig.get("hmac"), str):
+                raise LedgerError(path, f"not signed, but this run has a state key ({key.path}): written without it; refused")
+            if not hmac.compare_digest(key.sign(_mac_message(body)), sig["hmac"]):
+                raise LedgerError(path, f"its signature does not match its contents and the state key {key.path}: "
+                                        "rewritten without the key; refused")
         if data.get("rule") != RULE:
             raise LedgerError(path, f"rule {data.get('rule')!r} is not {RULE!r}")
         try:
@@ -200,6 +215,19 @@ def _canonical(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
 
 
+def _mac_message(body: dict) -> bytes:
+    """What the HMAC covers: the body but its sha256 and the MAC itself (the key id included)."""
+    signed = {k: v for k, v in body.items() if k not in ("sha256", "signature")}
+    if isinstance(body.get("signature"), dict):
+        signed["signature"] = {k: v for k, v in body["signature"].items() if k != "hmac"}
+    return b"props-ledger\0" + _canonical(signed)
+
+
+def _key(run_dir: Path):
+    """The run's state key (RUN_DIR/state.key) or None; a key file that is refused is refused here too."""
+    return ckpt.state_key(run_dir)
+
+
 # ---- the file, under its lock ------------------------------------------------------------------------
 
 
@@ -218,8 +246,9 @@ def locked(run_dir: Path | str):
         os.close(fd)
 
 
-def read(run_dir: Path | str) -> Ledger | None:
-    """The run's ledger, None when it has none; LedgerError when it is not exactly what was written."""
+def read(run_dir: Path | str, signed: bool = True) -> Ledger | None:
+    """The run's ledger, None when it has none; LedgerError when it is not exactly what was written
+    (signed=False: its HMAC is not required, for an auditor without the run's state key)."""
     path = Path(run_dir) / LEDGER
     if not path.is_file():
         return None
@@ -227,11 +256,11 @@ def read(run_dir: Path | str) -> Ledger | None:
         data = json.loads(path.read_bytes())
     except ValueError as e:
         raise LedgerError(path, f"not valid JSON ({e})") from None
-    return Ledger.from_data(data, path)
+    return Ledger.from_data(data, path, key=_key(Path(run_dir)) if signed else None, signed=signed)
 
 
 def write(run_dir: Path | str, ledger: Ledger) -> None:
-    ckpt.write_json(Path(run_dir) / LEDGER, ledger.to_data())
+    ckpt.write_json(Path(run_dir) / LEDGER, ledger.to_data(key=_key(Path(run_dir))))
 
 
 def _fresh(run_dir: Path, run: str, delta: float, first_iteration: int) -> Ledger:

@@ -278,7 +278,7 @@ def verify(path: Path | str, resimulate: int = 0, rng: np.random.Generator | Non
         return rep
     run_dir = path.parent if path.name == ledger.DIRECTORY else path
     try:
-        led = ledger.read(run_dir)
+        led = ledger.read(run_dir, signed=False)  # an auditor need not hold the run's state key: it re-checks every claim
     except ledger.LedgerError as e:
         rep.failures.append(str(e))
         return rep

@@ -155,3 +155,31 @@ def test_keeping_the_best_of_20_certified_gain_vectors_holds_at_the_joint_level_
         s = context_seeds(0, led.iteration(e.blocks[0]), np.arange(K), "certify")
         assert seen.isdisjoint(s.tolist())
         seen |= set(s.tolist())
+
+
+def test_with_a_state_key_the_ledger_is_signed_and_a_resealed_one_is_refused(tmp_path):
+    import hashlib
+
+    from coordinator import checkpoint as ckpt
+
+    ckpt.state_key(tmp_path, create=True)
+    led, e = ledger.reserve(tmp_path, "r", 0.05, 7, {"x": 1}, 2)
+    path = tmp_path / ledger.LEDGER
+    data = json.loads(path.read_text())
+    assert data["signature"]["alg"] == "HMAC-SHA-256" and ledger.read(tmp_path) == led
+    # Rewritten and re-hashed by someone without the key: a claim's blocks moved back onto used seeds.
+    data["next_block"] = 0
+    body = {k: v for k, v in data.items() if k != "sha256"}
+    data["sha256"] = hashlib.sha256(ledger._canonical(body)).hexdigest()
+    path.write_text(json.dumps(data))
+    with pytest.raises(ledger.LedgerError, match="signature does not match"):
+        ledger.read(tmp_path)
+    # An auditor without the key still reads it (and re-checks every claim itself), but the rule holds.
+    with pytest.raises(ledger.LedgerError, match="pass next_block"):
+        ledger.read(tmp_path, signed=False)
+    del data["signature"]
+    body = {k: v for k, v in data.items() if k != "sha256"}
+    data["sha256"] = hashlib.sha256(ledger._canonical(body)).hexdigest()
+    path.write_text(json.dumps(data))
+    with pytest.raises(ledger.LedgerError, match="not signed"):
+        ledger.read(tmp_path)
