@@ -90,3 +90,19 @@ def test_a_real_run_signs_its_checkpoints_and_a_resealed_one_is_refused_by_name(
         (run_dir / name).write_text(json.dumps(body))
     with pytest.raises(ckpt.CheckpointError, match=r"checkpoint\.json.*signature does not match"):
         RunInThread(config(run_dir, "sealed"), resume=True).join(60)
+
+
+def test_doctor_names_the_damaged_file_and_the_generation_resume_would_use(tmp_path):
+    from typer.testing import CliRunner
+
+    from coordinator.cli import app
+
+    run_dir = tmp_path / "run"
+    stopped_after(run_dir, "doctored", 1)
+    healthy = CliRunner().invoke(app, ["doctor", str(run_dir)])
+    assert healthy.exit_code == 0, healthy.output
+    truncate(run_dir / ckpt.CHECKPOINT)
+    sick = CliRunner().invoke(app, ["doctor", str(run_dir)])
+    assert sick.exit_code == 1, sick.output  # damaged, but resumable
+    assert ckpt.CHECKPOINT in sick.output and "checkpoint.prev.json" in sick.output
+    assert CliRunner().invoke(app, ["doctor", str(tmp_path)]).exit_code == 2  # not a run directory

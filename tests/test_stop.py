@@ -46,3 +46,25 @@ def test_nobody_answering_a_stop_request_is_said_plainly(endpoint, client):
             stop_run(client(), "no-such-run", timeout=0.5)
     finally:
         router.close()
+
+
+@pytest.mark.slow
+def test_props_coord_stop_ends_a_live_run_and_says_when(tmp_path, endpoint, run_in_thread):
+    from typer.testing import CliRunner
+
+    from coordinator.cli import app
+
+    cfg = RunConfig(task="quadratic", M=16, L=2, max_iterations=10_000, bound_threshold=1e-9, certify_samples=0,
+                    run_id="stop-" + os.urandom(3).hex(), run_dir=str(tmp_path / "run"), listen=(endpoint,),
+                    local_workers=1, link_lease_ms=1000)
+    run = run_in_thread(cfg)
+    deadline = time.monotonic() + 60
+    while not run.records and time.monotonic() < deadline:
+        time.sleep(0.02)
+    out = CliRunner().invoke(app, ["stop", cfg.run_id, "--connect", endpoint, "--reason", "from the CLI"])
+    assert out.exit_code == 0, out.output
+    assert f"run {cfg.run_id} stops after iteration" in out.output
+    final = run.join(60)
+    assert final["stopped_by"]["stop_requested"] is True
+    again = CliRunner().invoke(app, ["stop", cfg.run_id, "--connect", endpoint, "--timeout", "0.5"])  # the run is over
+    assert again.exit_code == 1 and "Traceback" not in again.output and len(again.output.strip().splitlines()) == 1

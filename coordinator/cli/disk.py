@@ -124,3 +124,19 @@ def export(
         fail(str(e))
     for path, rows in written:
         console.print(f"wrote {path} ({rows} rows)", soft_wrap=True, highlight=False)
+
+
+@app.command()
+def doctor(run_dir: o.RunDir, as_json: o.Json = False) -> None:
+    """What in a run directory is intact and what --resume would recover: config.json and its copy,
+    the state key, each checkpoint generation part by part against its SHA-256, the logs, the final
+    files and the certificate. Reads only. Exit 0: intact; 1: damaged but resumable (from the
+    generation named); 65: no generation loadable; 2: not a run directory."""
+    from .. import checkpoint as ckpt
+
+    report = ckpt.doctor(run_dir)
+    if as_json:
+        print(json.dumps(report.to_dict()))
+    else:
+        console.print(escape(report.render()), soft_wrap=True, highlight=False)
+    raise typer.Exit(report.exit_code)

@@ -135,3 +135,24 @@ def dashboard(
         pass
     except (ValueError, OSError) as e:  # a bad --http, a port in use, a bad or missing --zenoh-config
         fail(str(e))
+
+
+@app.command()
+def stop(
+    run: Annotated[str, typer.Argument(metavar="RUN", help="The run id (props-coord status lists the runs on the bus).")],
+    connect: o.Connect = None, zenoh_config: o.ZenohConfig = None,
+    reason: Annotated[str, typer.Option(metavar="TEXT", help="Why, for the run's events.")] = "",
+    by: Annotated[str, typer.Option(metavar="ID", help="Who asks, for the run's events.")] = "operator",
+    timeout: Annotated[float, typer.Option(metavar="S", help="Seconds to wait for the run's answer.")] = 5.0,
+) -> None:
+    """Ask a run to stop cleanly at its next iteration boundary: its final policy is written and
+    certified as at any stopping rule. On the secure profile only the operator identity may
+    (--zenoh-config deploy/zenoh/operator-secure.json5)."""
+    from ..control import StopRefused, stop_run
+
+    with client(connect, zenoh_config, give_up_s=timeout) as session:
+        try:
+            rec = stop_run(session, run, by=by, reason=reason, timeout=timeout)
+        except (StopRefused, ValueError) as e:
+            fail(str(e), 1)
+    console.print(f"run {escape(run)} stops after iteration {rec['iteration']} (asked by {escape(by)})", highlight=False)
