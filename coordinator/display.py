@@ -26,13 +26,19 @@ def bound_text(value: float | None, trivial: float, reason: str | None = None, s
     return format(value, spec)
 
 
+def bound_claim(value: float | None, trivial: float, reason: str | None = None, spec: str = ".4g", *, why: bool = True) -> str:
+    """A bound after its quantity: "<= 4.493", but "vacuous (>= 20)" or "undefined", never "<= vacuous"."""
+    text = bound_text(value, trivial, reason, spec, why=why)
+    return f"<= {text}" if value is not None and value < trivial else text
+
+
 def progress_line(r: dict) -> str:
     """One progress record on one line: what `watch` prints per iteration."""
     b, trivial = r["bound"], r.get("b", float("inf"))
     reason = b.get("undefined_reason")
     line = (
         f"{r['run']} it {r['iteration']}: cost {r['cost']['mean']:.4g}, collisions {100 * r['collision_rate']:.1f}%, "
-        f"bound: cost <= {bound_text(b['cost'], trivial, why=False)}, P(collision) <= {bound_text(b['collision'], 1.0, why=False)}; "
+        f"in-run bound: cost {bound_claim(b['cost'], trivial, why=False)}, P(collision) {bound_claim(b['collision'], 1.0, why=False)}; "
         f"{r['workers']} workers, {fmt(r.get('rollouts_per_s'), '.0f')} rollouts/s"
     )
     return line + (f" (bound undefined: {reason})" if reason and (b["cost"] is None or b["collision"] is None) else "")
@@ -41,8 +47,8 @@ def progress_line(r: dict) -> str:
 def progress_table(rows: list[dict], title: str = "") -> Table:
     t = Table(title=title, expand=False, header_style="bold")
     for col, justify in (
-        ("it", "right"), ("cost (mean)", "right"), ("collisions", "right"), ("paper's bound: cost", "right"),
-        ("paper's bound: P(collision)", "right"), ("predicted", "right"), ("workers", "right"), ("rollouts/s", "right"),
+        ("it", "right"), ("cost (mean)", "right"), ("collisions", "right"), ("in-run bound: cost", "right"),
+        ("in-run bound: P(collision)", "right"), ("predicted", "right"), ("workers", "right"), ("rollouts/s", "right"),
     ):
         t.add_column(col, justify=justify)
     reason = None

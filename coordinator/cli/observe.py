@@ -41,7 +41,8 @@ def status_line(rec: dict) -> str:
     p = rec.get("progress") or {}
     bound, trivial = p.get("bound") or {}, p.get("b", float("inf"))
     reason = bound.get("undefined_reason")
-    bounds = (f"bound on cost {bound_text(bound.get('cost'), trivial, reason)}, on P(collision) {bound_text(bound.get('collision'), 1.0, reason)}"
+    bounds = (f"in-run bound (eq. 5, not a guarantee) on cost {bound_text(bound.get('cost'), trivial, reason)}, "
+              f"on P(collision) {bound_text(bound.get('collision'), 1.0, reason)}"
               if bound else "no bound yet (first batch)")
     return (f"[bold]{rec['run']}[/] {rec['config']['task']}/{rec['config']['algorithm']}: {rec['state']}, iteration {rec['iteration']}, "
             f"{rec['collected']}/{rec['config']['M']} samples, {len(rec['workers'])} workers; {bounds}")

@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 
 from ..config import ConfigError, RunConfig, check_endpoints, load_toml, read_saved_config
-from ..display import bound_text
+from ..display import bound_claim
 from . import options as o
 from .common import (
     app, console, err_console, fail, given, need_run_dir, need_tensorboard, note, refusals, stop_on_sigterm, tensorboard_log,
@@ -123,17 +123,22 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
 
 
 def closing_text(result: dict) -> str:
-    """The run's last words: why it stopped and its bounds, read as a person should (vacuous, undefined and why)."""
+    """The run's last words, the deployable claim first: the held-out certificates (each with its
+    probability), then why it stopped and the in-run bound, named for what it is (eq. 5 on the data
+    that chose the policy: no probability is claimed for it), as a person should read it (vacuous,
+    undefined and why)."""
     b, trivial = result["bound"], result.get("b", float("inf"))
     reasons = ", ".join(k for k, v in result["stopped_by"].items() if v) or "stopped"
+    certificates = "".join(f"[bold]certificate[/] ({t['target']}): {t['text']}\n"
+                           for t in (result.get("certificate") or {}).get("targets", []))
     return (
-        f"[bold green]done[/] after iteration {result['iteration']} ({reasons}): "
-        f"with probability >= {1 - result['delta']:.0%} the expected cost is <= {bound_text(b['cost'], trivial, b.get('undefined_reason'))} "
-        f"and P(collision) <= {bound_text(b['collision'], 1.0, b.get('undefined_reason'))} "
-        f"(the paper's bound, on the replay window that chose the policy). "
+        certificates
+        + f"[bold green]done[/] after iteration {result['iteration']} ({reasons}); in-run bound (the paper's eq. 5 on the "
+        f"replay window that chose the policy: it steers the search and is not a guarantee): cost "
+        f"{bound_claim(b['cost'], trivial, b.get('undefined_reason'))}, P(collision) "
+        f"{bound_claim(b['collision'], 1.0, b.get('undefined_reason'))}. "
         f"Empirical cost {result['cost_mean']:.4g}, collisions {100 * result['collision_rate']:.1f}%. "
         f"Final policy: {Path(result['run_dir']) / 'final_policy.json'}"
-        + "".join(f"\n[bold]certificate[/] ({t['target']}): {t['text']}" for t in (result.get("certificate") or {}).get("targets", []))
     )
 
 
