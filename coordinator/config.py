@@ -85,6 +85,10 @@ class RunConfig:
     coordinator_threads: int = _doc(-1, "Threads of the coordinator's bound computations (default: the cores its local workers leave, at least 1); never changes a result.")
     lease: LeasePolicy = _doc(None, "How leases are sized and timed ([lease] in TOML).", factory=LeasePolicy)
     link_lease_ms: int = _doc(3000, "Zenoh link lease in ms: how soon a silent worker's token is dropped.")
+    # Settings that observe a run: kept in config.json, so that --resume goes on as the run was going.
+    tensorboard: str = _doc("", "Write TensorBoard event files to DIR/<run id> (kept on --resume; '' for none).")
+    tensorboard_figures_every: int = _doc(10, "With tensorboard: the policy's rollouts as an image every K iterations and at the last one (0: never).")
+    state_key: str = _doc("", "File of the secret that signs the checkpoint manifests (HMAC-SHA-256), e.g. kept outside the run directory (default: RUN_DIR/state.key, made with mode 0600).")
 
     def __post_init__(self) -> None:
         self._check_ranges()

@@ -51,7 +51,7 @@ class RunDir:
             self.path.mkdir(parents=True, exist_ok=True)
         # The manifest is signed (HMAC-SHA-256) with the run's state key, made here (mode 0600) unless
         # one is there: a checkpoint rewritten and re-hashed without it is refused (docs/run-directory.md).
-        self.parts.key = ckpt.state_key(self.path, create=True)
+        self.parts.key = ckpt.state_key(self.path, self.config.state_key or None, create=True)
         self.write_config(self.config)
         for name in (ckpt.PROGRESS, ckpt.EVENTS):
             with ckpt.writing(self.path, self.path / name, None):
@@ -81,8 +81,9 @@ class RunDir:
                 raise ValueError(f"the state's policy has n = {alg.plan(state).n}, the task {task.n}")
             return state
 
+        key = ckpt.state_key(self.path, cfg.state_key) if cfg.state_key else ckpt.FROM_RUN_DIR
         loaded = ckpt.read_checkpoint(self.path, run=run, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
-                                      b=float(task.cost_bound), fallback=True, check=rebuild)
+                                      b=float(task.cost_bound), fallback=True, check=rebuild, key=key)
         manifest = loaded.manifest
         if manifest["finished"]:
             raise ValueError(f"--resume {self.path}: this run already finished (see {ckpt.FINAL}); start a new run instead")

@@ -63,9 +63,11 @@ Display = Annotated[bool, typer.Option(
 TensorBoard = Annotated[Optional[Path], typer.Option(
     "--tensorboard", metavar="DIR", help="Write TensorBoard event files to DIR/<run id>: the progress as scalars "
     "(cost, bounds, collisions, mu, sigma, rollouts/s) and trajectory figures; needs pip install 'props-zenoh[tensorboard]'.")]
-FiguresEvery = Annotated[int, typer.Option(
+StateKey = Annotated[Optional[str], run_setting("state_key", metavar="FILE")]
+FiguresEvery = Annotated[Optional[int], typer.Option(
     "--tensorboard-figures-every", min=0, metavar="K", help="With --tensorboard: the policy's rollouts as an image "
-    "every K iterations and at the last one (0: never); tasks with positions only, drawn by a low-priority process.")]
+    "every K iterations and at the last one (0: never; default 10); tasks with positions only, drawn by a low-priority "
+    "process. Kept with --tensorboard in the run directory: --resume goes on with both.")]
 
 # ---- run directories: certify, plot, export
 RunDir = Annotated[Path, typer.Argument(metavar="RUN_DIR", help="A run directory written by props-coord start (props-coord ls lists them).")]

@@ -19,7 +19,8 @@ from .common import (
 # The options of `start` that are RunConfig settings, by the name of both.
 START_SETTINGS = ("task", "algorithm", "M", "batch_seconds", "L", "delta", "seed", "bound_threshold", "collision_threshold",
                   "max_iterations", "pipeline_depth", "certify_samples", "run_id", "run_dir", "listen", "connect", "zenoh_config",
-                  "worker_zenoh_config", "local_workers", "coordinator_threads")
+                  "worker_zenoh_config", "local_workers", "coordinator_threads", "tensorboard", "tensorboard_figures_every",
+                  "state_key")
 CERTIFY_SETTINGS = ("listen", "connect", "zenoh_config", "worker_zenoh_config", "local_workers", "certify_samples")
 
 
@@ -32,7 +33,8 @@ def start(
     run_dir: o.RunDirOpt = None, listen: o.Listen = None, connect: o.Connect = None, zenoh_config: o.ZenohConfig = None,
     worker_zenoh_config: o.WorkerZenohConfig = None, local_workers: o.LocalWorkers = None,
     coordinator_threads: o.CoordinatorThreads = None, config: o.ConfigFile = None, resume: o.Resume = None,
-    display: o.Display = True, tensorboard: o.TensorBoard = None, tensorboard_figures_every: o.FiguresEvery = 10,
+    display: o.Display = True, tensorboard: o.TensorBoard = None, tensorboard_figures_every: o.FiguresEvery = None,
+    state_key: o.StateKey = None,
 ) -> None:
     """Run policy search to its stopping rule: PAC bound <= --bound-threshold, or --max-iterations.
 
@@ -42,8 +44,12 @@ def start(
     """
     say = console if display else err_console
     need_tensorboard(tensorboard)
+    if tensorboard is not None:
+        tensorboard = str(tensorboard.resolve())  # absolute: --resume from another folder writes to the same place
     cfg = run_config(given(locals(), *START_SETTINGS), config, resume, say)
-    board = tensorboard_log(tensorboard, tensorboard_figures_every, lambda run: Path(cfg.run_dir))
+    board_dir = Path(cfg.tensorboard) if cfg.tensorboard else None  # a resumed run's own, from its config.json
+    need_tensorboard(board_dir)
+    board = tensorboard_log(board_dir, cfg.tensorboard_figures_every, lambda run: Path(cfg.run_dir))
     result = run(cfg, resume is not None, display, say, also=board)
     if result.get("interrupted"):
         say.print("[yellow]interrupted[/] before the run began; nothing was written" if result.get("nothing_written") else

@@ -1,0 +1,51 @@
+"""A resume that forgets nothing: a run started with --tensorboard DIR and continued with the hint it
+prints (`props-coord start --resume RUN_DIR`, nothing else) goes on writing TensorBoard events for
+its later iterations and its certificate (before, iterations after the resume never arrived)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from helpers import free_port
+
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
+ITERATIONS = 12
+
+
+def test_a_resumed_run_keeps_writing_tensorboard_with_only_the_printed_hint(tmp_path):
+    pytest.importorskip("tensorboard", reason="the extra: pip install 'props-zenoh[tensorboard]'")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir, board = tmp_path / "run", tmp_path / "tb"
+    start = [sys.executable, "-m", "coordinator.cli", "start", "--task", "quadratic", "-M", "16", "-L", "2",
+             "--max-iterations", str(ITERATIONS), "--bound-threshold", "1e-9", "--certify-samples", "32",
+             "--local-workers", "1", "--listen", f"tcp/127.0.0.1:{free_port()}", "--run-id", "tbresume",
+             "--run-dir", str(run_dir), "--no-display", "--tensorboard", str(board), "--tensorboard-figures-every", "0"]
+    first = subprocess.Popen(start, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        for _ in range(3):
+            json.loads(first.stdout.readline())  # three iterations in: interrupt it
+        first.send_signal(signal.SIGINT)
+        _, err = first.communicate(timeout=60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert first.returncode == 130, err[-2000:]
+    hint = err[err.index("continue with: ") + len("continue with: "):].split()
+    assert hint == ["props-coord", "start", "--resume", str(run_dir)], hint  # nothing else to remember
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()  # resumed from another folder: the board's path was kept absolute
+    second = subprocess.run([sys.executable, "-m", "coordinator.cli", *hint[1:], "--listen", f"tcp/127.0.0.1:{free_port()}",
+                             "--no-display"], capture_output=True, text=True, timeout=180, cwd=elsewhere,
+                            env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert second.returncode == 0, second.stderr[-3000:]
+    events = EventAccumulator(str(board / "tbresume"))
+    events.Reload()
+    steps = sorted({e.step for e in events.Scalars("cost/mean")})
+    assert steps == list(range(ITERATIONS)), steps  # every iteration, those after the resume included
+    assert any(tag.startswith("certificate/") for tag in events.Tags()["scalars"])
