@@ -390,11 +390,13 @@ def _run_bytes(run: str) -> np.ndarray:
 
 
 def samples_arrays(run: str, number: int, claims: list[dict]) -> dict:
-    """The samples file: <target>_<field> (Samples.FIELDS) per target, `run` (its id as UTF-8 bytes)
-    and `claim` (its number), so a file from another run or claim is refused by what it says."""
+    """The samples file: <target>_<field> (Samples.FIELDS) per target, and <target>_run (the run id
+    as UTF-8 bytes) and <target>_claim (its number), so a file from another run or claim is refused
+    by what it says (every array is a target's: readers split names at the last underscore)."""
     arrays = {f"{c['target']}_{k}": v for c in claims for k, v in c["_samples"].arrays().items()}
-    arrays["run"] = _run_bytes(run)
-    arrays["claim"] = np.array([number], dtype=np.int64)
+    for c in claims:
+        arrays[f"{c['target']}_run"] = _run_bytes(run)
+        arrays[f"{c['target']}_claim"] = np.array([number], dtype=np.int64)
     return arrays
 
 
@@ -424,7 +426,7 @@ def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry,
                        "blocks": [before.iteration(b) for b in entry_blocks(claims, before)]},
             "batch_iteration": targets_out[0]["iteration"] if targets_out else None,
             "samples": {"file": npz_name, "sha256": digest, "format": "npz of plain arrays: <target>_{" +
-                        ",".join(Samples.FIELDS) + "}, run (UTF-8 bytes), claim"},
+                        ",".join(Samples.FIELDS) + ",run (UTF-8 bytes),claim}"},
             "targets": targets_out}
     raw = records.encode_record(records.CERTIFICATE, run, final_iteration, body)
     record = records.decode_record(raw, records.CERTIFICATE)

@@ -112,11 +112,13 @@ def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Repo
     except ckpt.CheckpointError as e:
         fail(str(e))
         return
-    if bytes(arrays.get("run", np.zeros(0, np.uint8)).tobytes()).decode(errors="replace") != run:
-        fail(f"samples file {spath.name} is of run {bytes(arrays.get('run', b'').tobytes()).decode(errors='replace')!r}, "
-             f"not {run!r}")
-    if int(arrays.get("claim", [-1])[0]) != number:
-        fail(f"samples file {spath.name} is of claim {int(arrays.get('claim', [-1])[0])}, not {number}")
+    for t in cert["targets"]:
+        name = t["target"]
+        said = bytes(arrays.get(f"{name}_run", np.zeros(0, np.uint8)).tobytes()).decode(errors="replace")
+        if said != run:
+            fail(f"samples file {spath.name}: {name} is of run {said!r}, not {run!r}")
+        if int(arrays.get(f"{name}_claim", [-1])[0]) != number:
+            fail(f"samples file {spath.name}: {name} is of claim {int(arrays.get(f'{name}_claim', [-1])[0])}, not {number}")
     # The levels: the budget, the rule and the number.
     if cert.get("rule") != ledger.RULE:
         fail(f"rule {cert.get('rule')!r} is not {ledger.RULE!r}")
