@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 from rich.console import Console, Group
 from rich.live import Live
@@ -66,6 +67,15 @@ def progress_table(rows: list[dict], title: str = "") -> Table:
     return t
 
 
+def starting_line(elapsed: float, tokens: int) -> str:
+    """What a run that has no result yet is doing, with the time it has taken: on a host whose numba
+    cache is empty the workers compile their task's kernels first (measured: 12 s on a quiet 2-core
+    machine, minutes on a loaded one), and a silent terminal read as a hang."""
+    who = f"{tokens} worker(s) on the bus" if tokens else "no worker on the bus yet"
+    return (f"starting, {elapsed:.0f} s: waiting for the first results ({who}); a first run on a host compiles its "
+            f"kernels first (10-20 s, cached after; props-worker --warm-cache does it ahead)")
+
+
 class RunDisplay:
     """Renders progress records as they come and polls the coordinator for the batch in flight."""
 
@@ -75,6 +85,7 @@ class RunDisplay:
         self.coordinator = None
         self._live: Live | None = None
         self._stop = threading.Event()
+        self._t0 = time.monotonic()
 
     def on_progress(self, record: dict) -> None:
         self.rows.append(record)
@@ -82,8 +93,8 @@ class RunDisplay:
 
     def _batch_line(self) -> Text:
         c = self.coordinator
-        if c is None or c.phase == "starting":
-            return Text("waiting for workers...", style="dim")
+        if c is None or c.phase == "starting" or (not self.rows and not c.current.book.n_filled):
+            return Text(starting_line(time.monotonic() - self._t0, len(c.workers) if c else 0), style="dim")
         cur = c.current
         if c.phase == "finished":
             return Text("run finished", style="green")

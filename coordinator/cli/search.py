@@ -4,6 +4,7 @@ from __future__ import annotations
 import gc
 import json
 import threading
+import time
 from pathlib import Path
 
 import typer
@@ -94,8 +95,11 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
 
     stop = threading.Event()
     view = RunDisplay(console) if display else None
+    first = threading.Event()  # the first progress record (or the run's end): the starting notices stop
+    coordinators = []
 
     def on_progress(record):
+        first.set()
         if view is not None:
             view.on_progress(record)
         else:
@@ -104,6 +108,7 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
             also(record)
 
     def attach(coordinator):
+        coordinators.append(coordinator)
         if view is not None:
             view.coordinator = coordinator
         # This process is the run's: the modules, the task and its kernels, built by now, live as
@@ -111,18 +116,31 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
         # tens of ms (measured in the workers: 35 ms, every ~75 batches).
         gc.freeze()
 
+    def notices():  # without the live view: a line on stderr after 1 s, then every 5 s, until results come
+        t0, wait = time.monotonic(), 1.0
+        while not first.wait(wait):
+            from ..display import starting_line
+
+            tokens = len(coordinators[0].workers) if coordinators else 0
+            err_console.print(f"[dim]{starting_line(time.monotonic() - t0, tokens)}[/]", soft_wrap=True, highlight=False)
+            wait = 5.0
+
     with refusals(), stop_on_sigterm(stop):
         if view is not None:
             view.__enter__()
+        elif certify_only is None:
+            threading.Thread(target=notices, name="props-starting-notices", daemon=True).start()
         try:
             return runner.start(cfg, resume=resume, on_progress=on_progress, stop=stop, attach=attach,
                                 on_wait=lambda message: say.print(f"[yellow]{message}[/]", soft_wrap=True),
                                 certify_only=certify_only)
         except KeyboardInterrupt:
             stop.set()
+            first.set()
             # Ctrl-C may come before the coordinator wrote its directory (waiting for a router).
             return {"interrupted": True, "nothing_written": not (Path(cfg.run_dir) / "config.json").is_file()}
         finally:
+            first.set()
             if view is not None:
                 view.__exit__(None, None, None)
     raise AssertionError("unreachable")

@@ -1,6 +1,7 @@
-"""A resume that forgets nothing: a run started with --tensorboard DIR and continued with the hint it
-prints (`props-coord start --resume RUN_DIR`, nothing else) goes on writing TensorBoard events for
-its later iterations and its certificate (before, iterations after the resume never arrived)."""
+"""The first hour: a run that says what it waits for while a fresh host compiles its kernels, and a
+resume that forgets nothing (a run started with --tensorboard DIR and continued with the hint it
+prints, `props-coord start --resume RUN_DIR` and nothing else, goes on writing TensorBoard events
+for its later iterations and its certificate; before, iterations after the resume never arrived)."""
 from __future__ import annotations
 
 import json
@@ -49,3 +50,20 @@ def test_a_resumed_run_keeps_writing_tensorboard_with_only_the_printed_hint(tmp_
     steps = sorted({e.step for e in events.Scalars("cost/mean")})
     assert steps == list(range(ITERATIONS)), steps  # every iteration, those after the resume included
     assert any(tag.startswith("certificate/") for tag in events.Tags()["scalars"])
+
+
+def test_a_first_run_says_what_it_waits_for_before_any_result(tmp_path):
+    """A fresh host (empty numba cache): the terminal is not blank while the workers compile; the
+    first line says it is starting, what it waits for, and that a first run compiles its kernels."""
+    p = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "start", "--task", "car", "-M", "30", "--max-iterations", "2",
+                          "--certify-samples", "0", "--local-workers", "1", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                          "--run-dir", str(tmp_path / "run"), "--no-display"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache")})
+    try:
+        line = p.stderr.readline()
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)
+    assert line.startswith("starting, ") and "waiting for the first results" in line and "compiles its kernels" in line, line
+    assert not list((tmp_path / "run").glob("progress.jsonl")) or not (tmp_path / "run" / "progress.jsonl").read_text()
