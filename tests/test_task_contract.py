@@ -1,5 +1,8 @@
-"""The task contract (rollout_worker/tasks/base.py) held for every registered task: specs that round-trip
-and are refused when wrong, bounded costs, shapes, and bit-identical results whatever the grouping."""
+"""The task contract (rollout_worker/tasks/base.py) held for every task this project ships: specs that
+round-trip and are refused when wrong, bounded costs, shapes, and bit-identical results whatever the
+grouping. A plugin installed beside the project is checked by `props-coord check-task NAME` (its
+author's tool, rollout_worker/tasks/conformance.py), not by this suite: the suite stays green
+whatever else is installed (before, a plugin whose optional prepare was the default failed it)."""
 from __future__ import annotations
 
 import json
@@ -7,12 +10,13 @@ import json
 import numpy as np
 import pytest
 
-from rollout_worker.tasks import Task, TaskSpecError, default_task, make_task, task_names
+from rollout_worker.tasks import Task, TaskSpecError, default_task, make_task, registry, task_names
 
 B = 6
+OURS = sorted(name for name, entry in registry().items() if entry.distribution == "props-zenoh")
 
 
-@pytest.fixture(params=task_names())
+@pytest.fixture(params=OURS)
 def task(request) -> Task:
     return default_task(request.param)
 
@@ -25,7 +29,7 @@ def sample(task: Task, b: int = B, seed: int = 0):
 
 def test_registry_knows_every_built_in_task():
     assert {"car", "quadrotor", "quadratic", "cartpole"} <= set(task_names())
-    for name in task_names():
+    for name in OURS:
         assert default_task(name).name == name
 
 
@@ -98,5 +102,5 @@ def test_prepared_simulation_equals_the_plain_one_bit_for_bit(task):
     plain = task.simulate(gains, seeds)
     prepared = task.simulate(gains, seeds, prepared=task.prepare(seeds))
     assert np.array_equal(plain.costs, prepared.costs) and np.array_equal(plain.collided, prepared.collided)
-    if task.name != "quadratic":  # the quadratic has nothing to prepare
+    if type(task).prepare is not Task.prepare and task.name != "quadratic":  # prepare is optional; the quadratic has nothing to prepare
         assert task.prepare(seeds) is not None

@@ -151,3 +151,24 @@ def test_props_worker_lists_the_tasks_it_can_run(tmp_path):
     assert {"car", "quadrotor", "quadratic", "cartpole", "coin"} <= set(lines)
     assert "coin-tasks 1.2.0" in lines["coin"] and "version 3" in lines["coin"] and "a coin for the plugin tests" in lines["coin"]
     assert "props-zenoh 0.1.0" in lines["car"]
+
+
+def test_the_suite_stays_green_with_a_users_plugin_installed_beside_it(tmp_path):
+    """A user's own task (prepare left to the default, as docs/tasks.md allows) installed beside the
+    project: the task-contract tests still pass (before: `assert task.prepare(seeds) is not None`
+    failed for it), for they check the tasks this project ships; check-task checks the plugin."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "coin_plugin_user.py").write_text(PLUGIN.format(name="usercoin", threshold="0.5"))
+    info = site / "user_coins-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: user-coins\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[props.tasks]\nusercoin = coin_plugin_user:CoinTask\n")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), *sys.path])}
+    found = subprocess.run([sys.executable, "-c", "from rollout_worker import tasks; print(tasks.task_names())"],
+                           capture_output=True, text=True, env=env, cwd=root)
+    assert "usercoin" in found.stdout, found.stderr  # the plugin is really installed for the suite below
+    got = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_task_contract.py"],
+                         capture_output=True, text=True, env=env, cwd=root, timeout=300)
+    assert got.returncode == 0, got.stdout[-3000:]
