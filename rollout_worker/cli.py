@@ -48,7 +48,8 @@ def serve(
     connect: Annotated[Optional[list[str]], typer.Option("--connect", "-c", metavar="EP", help="Router endpoint(s) to join, e.g. tcp/10.0.0.5:7447 (repeatable); default: the --zenoh-config file's, else tcp/127.0.0.1:7447.")] = None,
     run: Annotated[str, typer.Option("--run", metavar="ID", help="Run id to serve, waiting for its coordinator whatever happens (it may be resumed); default: the runs found on the bus, one after another (a run that finished, or whose coordinator is gone, is left for the next).")] = "",
     procs: Annotated[int, typer.Option("--procs", "-p", min=1, metavar="N", help="Simulation processes on this machine (each a fresh interpreter; one core each).")] = 1,
-    worker_id: Annotated[str, typer.Option("--id", metavar="ID", help="Worker id prefix (unique on the bus); default host-pid-random.")] = "",
+    worker_id: Annotated[str, typer.Option("--id", metavar="ID", help="Worker id prefix (unique on the bus); default: the CN of the --zenoh-config's certificate (the secure "
+                                                                   "profile binds ids to it), else host-pid-random.")] = "",
     zenoh_config: Annotated[Optional[str], typer.Option("--zenoh-config", metavar="FILE", help="Zenoh config file of this worker's sessions: TLS, credentials (profiles in deploy/zenoh/, e.g. worker-secure.json5).")] = None,
     exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes (or its coordinator is gone) instead of waiting for it to come back; for an evaluation's many runs use props-coord follow.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False,

@@ -13,7 +13,7 @@ from .report import REPORT_EVERY_S
 class WorkerConfig:
     connect: tuple[str, ...] = ()  # routers (or the coordinator's embedded one); () : the zenoh config's, else tcp/127.0.0.1:7447
     run: str = ""  # run id to serve; '' : the runs found on the bus, one after another (see Worker.run)
-    worker_id: str = ""  # '' : host-pid-random (must be unique on the bus)
+    worker_id: str = ""  # '' : the CN of zenoh_config's certificate (secure profile), else host-pid-random (unique on the bus)
     zenoh_config: str = ""  # a zenoh config file (TLS credentials, see deploy/)
     exit_when_done: bool = False  # exit when the run finishes (local workers) instead of waiting for the next
     request_timeout_s: float = 5.0
@@ -31,6 +31,16 @@ class WorkerConfig:
     report_s: float = REPORT_EVERY_S  # seconds between two INFO lines of what the worker did (leases, rollouts/s); 0: none
 
 
-def default_worker_id() -> str:
+def default_worker_id(zenoh_config: str = "") -> str:
+    """The common name of the client certificate `zenoh_config` presents: on the secure profile the
+    router binds a worker's id to it (deploy/make-secure.py). Else (or a CN that is no worker id,
+    or a file that cannot be read: opening the session will say why) host-pid-random."""
+    if zenoh_config:
+        from protocol import bus, identity, keys
+
+        try:
+            return keys.check_id(identity.certificate_name(bus.make_config("client", config_file=zenoh_config)) or "", "worker id")
+        except (OSError, ValueError):
+            pass
     host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:24] or "host"
     return f"{host}-{os.getpid()}-{uuid.uuid4().hex[:6]}"

@@ -170,6 +170,6 @@ def config_from_json(text: str) -> tuple[WorkerConfig, int]:
 
 def start_processes(config: WorkerConfig, procs: int, log_level: int = logging.INFO) -> list[WorkerProcess]:
     """Start `procs` worker processes (WorkerProcess); ids get a -p<k> suffix to stay unique."""
-    base = config.worker_id or default_worker_id()
+    base = config.worker_id or default_worker_id(config.zenoh_config)
     return [WorkerProcess(WorkerConfig(**{**config.__dict__, "worker_id": f"{base}-p{p}" if procs > 1 else base}), log_level)
             for p in range(procs)]

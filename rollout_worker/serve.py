@@ -132,7 +132,8 @@ class RunServer:
         if not self.held and self._denied():
             log.error("worker %s: access to run %s denied: its coordinator is on the bus and answers policy queries, but "
                       "no lease request of this worker gets through the router's access control; give this worker a "
-                      "worker's certificate (deploy/README.md: identities); asking again", self.w.worker_id, self.run)
+                      "worker's certificate (deploy/README.md: identities), and no --id but its certificate's CN (the "
+                      "router binds ids to it); asking again", self.w.worker_id, self.run)
         else:
             log.info("coordinator of run %s is not answering; asking again (every 2 s at most)", self.run)
 

@@ -57,7 +57,7 @@ class Worker:
         bus, not yet open (default: a WorkerEndpoint of the config's routers, zenoh config and timeouts)."""
         self.config = config
         self.own_process = own_process
-        self.worker_id = keys.check_id(config.worker_id or default_worker_id(), "worker id")
+        self.worker_id = keys.check_id(config.worker_id or default_worker_id(config.zenoh_config), "worker id")
         self.stop = stop or threading.Event()
         self.endpoint = endpoint
         self.trust = Trust()  # the policy believed in the run being served (reset for each run)

@@ -2,7 +2,8 @@
 
 Certificates are made by deploy/certs/make-certs.sh into a temporary directory; the router is a
 zenoh session opened from deploy/zenoh/router-secure.json5 itself (only the certificate directory
-and the port are changed), and every client is built by protocol.bus.make_config from the
+and the port are changed), or, for several worker identities, from the router-secure.json5 that
+deploy/make-secure.py writes for them; every client is built by protocol.bus.make_config from the
 deploy/ client profiles, as props-coord and props-worker build theirs.
 """
 from __future__ import annotations
@@ -23,13 +24,14 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from protocol import LeaseRequest, RunKeys, Wait, bus, decode
+from protocol import Ack, Lease, LeaseRequest, Reject, RunKeys, Wait, bus, decode
 
 pytestmark = pytest.mark.timeout(30)
 
 ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 MAKE_CERTS = ROOT / "deploy" / "certs" / "make-certs.sh"
+MAKE_SECURE = ROOT / "deploy" / "make-secure.py"
 CERT_DIR_IN_FILES = "/etc/props/certs"  # where the deploy/ profiles expect the certificates
 QUIET_S = 0.5  # how long a denied message is given to (not) arrive after an allowed one did
 
@@ -48,13 +50,22 @@ def make_certs(out: Path, *args: str) -> Path:
     return out
 
 
-def profile(name: str, certs: Path, tmp: Path) -> Path:
-    """deploy/zenoh/<name> with its certificate directory moved to `certs` (the file is otherwise as shipped)."""
-    text = (ZENOH_DIR / name).read_text()
+def profile(name: str, certs: Path, tmp: Path, source: Path = ZENOH_DIR) -> Path:
+    """deploy/zenoh/<name> (or source/<name>) with its certificate directory moved to `certs` (the
+    file is otherwise as shipped)."""
+    text = (source / name).read_text()
     if CERT_DIR_IN_FILES not in text:
         raise AssertionError(f"{name} does not name its certificates under {CERT_DIR_IN_FILES}")
-    path = tmp / f"{certs.name}-{name}"
+    path = tmp / f"{certs.name}-{source.name}-{name}"
     path.write_text(text.replace(CERT_DIR_IN_FILES, str(certs)))
+    return path
+
+
+def as_identity(cn: str, certs: Path, tmp: Path) -> Path:
+    """worker-secure.json5 as a host of worker CN `cn` installs it: its own certificate as worker.pem."""
+    text = profile("worker-secure.json5", certs, tmp).read_text()
+    path = tmp / f"{certs.name}-as-{cn}.json5"
+    path.write_text(text.replace(f"{certs}/worker.pem", f"{certs}/{cn}.pem").replace(f"{certs}/worker-key.pem", f"{certs}/{cn}-key.pem"))
     return path
 
 
@@ -71,20 +82,37 @@ def strict_client(endpoint: str, **tls: str) -> zenoh.Config:
 
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory):
-    """Our CA with router, coordinator, worker, observer and an unlisted "intruder" identity; and a rogue CA."""
+    """Our CA with router, coordinator, the workers "worker" (the one deploy/ ships), worker-1 and
+    worker-2, observer, operator and an unlisted "intruder" identity; and a rogue CA."""
     root = tmp_path_factory.mktemp("pki")
-    certs = make_certs(root / "certs", "--observer", "--worker", "worker", "--worker", "intruder")
+    certs = make_certs(root / "certs", "--observer", "--operator", "--worker", "worker", "--worker", "intruder", "--workers", "2")
     rogue = make_certs(root / "rogue")  # same file names and CNs, signed by another CA
-    return {"certs": certs, "rogue": rogue, "tmp": root}
+    # The router's rules for workers worker-1 and worker-2, as a site with two worker hosts writes them.
+    fleet = root / "fleet"
+    subprocess.run([sys.executable, str(MAKE_SECURE), "--workers", "2", "--out", str(fleet)], check=True, capture_output=True, timeout=30)
+    return {"certs": certs, "rogue": rogue, "tmp": root, "fleet": fleet / "zenoh"}
+
+
+def open_router(path: Path):
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    conf = zenoh.Config.from_file(str(path))
+    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf), endpoint
 
 
 @pytest.fixture(scope="module")
 def secure_router(pki):
     """The router of router-secure.json5 on a free loopback port: (session, tls endpoint)."""
-    endpoint = f"tls/127.0.0.1:{free_port()}"
-    conf = zenoh.Config.from_file(str(profile("router-secure.json5", pki["certs"], pki["tmp"])))
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    with zenoh.open(conf) as router:
+    router, endpoint = open_router(profile("router-secure.json5", pki["certs"], pki["tmp"]))
+    with router:
+        yield router, endpoint
+
+
+@pytest.fixture(scope="module")
+def fleet_router(pki):
+    """The router of the router-secure.json5 that deploy/make-secure.py --workers 2 writes."""
+    router, endpoint = open_router(profile("router-secure.json5", pki["certs"], pki["tmp"], source=pki["fleet"]))
+    with router:
         yield router, endpoint
 
 
@@ -96,20 +124,26 @@ def held(open_as):
     entities.clear()  # before open_as closes the sessions
 
 
+IDENTITY_PROFILES = {"coordinator": "coordinator-secure.json5", "worker": "worker-secure.json5", "observer": "observer-secure.json5",
+                     "operator": "operator-secure.json5"}
+
+
+def identity_profile(identity: str, pki) -> Path:
+    """The client profile of `identity`: its own for coordinator, worker, observer and operator; for
+    any other CN (worker-1, worker-2, intruder) worker-secure.json5 with that CN's certificate."""
+    if identity in IDENTITY_PROFILES:
+        return profile(IDENTITY_PROFILES[identity], pki["certs"], pki["tmp"])
+    return as_identity(identity, pki["certs"], pki["tmp"])
+
+
 @pytest.fixture
 def open_as(pki, secure_router):
-    """open_as("coordinator" | "worker" | "observer" | "intruder"): a session of that identity, closed after."""
-    _, endpoint = secure_router
-    tmp = pki["tmp"]
-    files = {"coordinator": "coordinator-secure.json5", "worker": "worker-secure.json5", "observer": "observer-secure.json5"}
+    """open_as("coordinator" | "worker" | "observer" | "operator" | "intruder" | "worker-1" | ...,
+    endpoint=the shipped router's): a session of that identity, closed after."""
     with ExitStack() as stack:
 
-        def open_as(identity: str) -> zenoh.Session:
-            path = profile(files.get(identity, "worker-secure.json5"), pki["certs"], tmp)
-            conf = bus.make_config("client", connect=[endpoint], config_file=path)
-            if identity not in files:  # a certificate of our CA whose CN no policy names
-                conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(pki["certs"] / f"{identity}.pem")))
-                conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(pki["certs"] / f"{identity}-key.pem")))
+        def open_as(identity: str, endpoint: str | None = None) -> zenoh.Session:
+            conf = bus.make_config("client", connect=[endpoint or secure_router[1]], config_file=identity_profile(identity, pki))
             return stack.enter_context(bus.open_session(conf))
 
         yield open_as
@@ -127,11 +161,12 @@ def collect(held: list, session: zenoh.Session, key: str) -> list[bytes]:
 
 
 def serve(session: zenoh.Session, key: str, answer: bytes, asked: list | None = None):
+    """A queryable answering `answer`, on the key asked when `key` has wildcards (as bus.serve does)."""
     def on_query(query):
         with query:
             if asked is not None:
                 asked.append(query.payload.to_bytes() if query.payload is not None else b"")
-            query.reply(key, answer)
+            query.reply(str(query.key_expr) if "*" in key else key, answer)
 
     return session.declare_queryable(key, on_query, complete=True)
 
@@ -215,18 +250,22 @@ def test_authenticated_worker_queries_the_coordinator_and_declares_its_token(ope
     k = run_keys()
     coord, worker = open_as("coordinator"), open_as("worker")
     asked: list[bytes] = []
-    held.append(serve(coord, k.lease, b"lease", asked))
+    held.append(serve(coord, k.leases, b"lease", asked))
     held.append(serve(coord, k.policy, b"policy"))
     held.append(coord.liveliness().declare_token(k.alive_coordinator))
     joined: list[str] = []
     held.append(coord.liveliness().declare_subscriber(k.alive_workers, lambda s: joined.append(str(s.key_expr)), history=True))
     assert wait_for(lambda: tokens(worker, "props/*/alive/coordinator") == [k.alive_coordinator])
 
-    assert replies(worker, k.lease) == [b"lease"] and asked == [b"q"]
+    # Its own keys: its CN, and <CN>-p<k> for each of its processes (props-worker --procs N).
+    assert replies(worker, k.lease_of("worker")) == [b"lease"] and asked == [b"q"]
+    assert replies(worker, k.lease_of("worker-p3")) == [b"lease"]
     assert replies(worker, k.policy) == [b"policy"]
-    held.append(worker.liveliness().declare_token(k.alive_worker("w1")))
-    assert wait_for(lambda: joined == [k.alive_worker("w1")])
-    assert tokens(router, f"props/{k.run}/alive/**") == sorted([k.alive_coordinator, k.alive_worker("w1")])
+    held.append(worker.liveliness().declare_token(k.alive_worker("worker-p0")))
+    assert wait_for(lambda: joined == [k.alive_worker("worker-p0")])
+    assert tokens(router, f"props/{k.run}/alive/**") == sorted([k.alive_coordinator, k.alive_worker("worker-p0")])
+    # Not the unkeyed key (any id) nor another id's.
+    assert replies(worker, k.lease) == [] and replies(worker, k.lease_of("w1")) == [] and len(asked) == 2
 
 
 # ---- (c) a worker cannot publish ------------------------------------------------------------------
@@ -270,15 +309,16 @@ def test_authenticated_worker_cannot_answer_submissions(open_as, secure_router, 
     k = run_keys()
     coord, evil, honest = open_as("coordinator"), open_as("worker"), open_as("worker")
     stolen: list[bytes] = []
-    held.append(serve(evil, k.submit, b"forged ack", stolen))
-    held.append(serve(evil, k.lease, b"forged lease", stolen))
+    for key in (k.submit, k.lease, k.submits, k.leases):
+        held.append(serve(evil, key, b"forged", stolen))
     time.sleep(0.3)
     # With no coordinator serving, nobody answers: the worker's queryables are unreachable.
-    assert replies(honest, k.submit) == [] and replies(honest, k.lease) == []
-    assert replies(router, k.submit) == []  # not even the router itself can reach them
-    held.append(serve(coord, k.submit, b"ack"))
-    assert wait_for(lambda: replies(honest, k.submit, timeout=0.5) == [b"ack"])
-    assert replies(honest, k.submit) == [b"ack"]
+    mine = k.submit_of("worker")
+    assert replies(honest, mine) == [] and replies(honest, k.lease_of("worker")) == []
+    assert replies(router, k.submit) == [] and replies(router, mine) == []  # not even the router itself can reach them
+    held.append(serve(coord, k.submits, b"ack"))
+    assert wait_for(lambda: replies(honest, mine, timeout=0.5) == [b"ack"])
+    assert replies(honest, mine) == [b"ack"]
     assert stolen == []
 
 
@@ -287,8 +327,8 @@ def test_worker_cannot_pose_as_the_coordinator(open_as, secure_router, held):
     k = run_keys()
     worker, observer = open_as("worker"), open_as("observer")
     held.append(worker.liveliness().declare_token(k.alive_coordinator))
-    held.append(worker.liveliness().declare_token(k.alive_worker("w1")))
-    assert wait_for(lambda: tokens(observer, f"props/{k.run}/alive/**") == [k.alive_worker("w1")])
+    held.append(worker.liveliness().declare_token(k.alive_worker("worker")))
+    assert wait_for(lambda: tokens(observer, f"props/{k.run}/alive/**") == [k.alive_worker("worker")])
     assert tokens(router, k.alive_coordinator) == []
 
 
@@ -299,7 +339,7 @@ def test_certificate_with_an_unlisted_cn_is_denied_everything(open_as, secure_ro
     router, _ = secure_router
     k = run_keys()
     coord, intruder, observer = open_as("coordinator"), open_as("intruder"), open_as("observer")
-    held.append(serve(coord, k.lease, b"lease"))
+    held.append(serve(coord, k.leases, b"lease"))
     held.append(serve(coord, k.status, b"status"))
     held.append(coord.liveliness().declare_token(k.alive_coordinator))
     at_observer = collect(held, observer, k.policy)
@@ -312,7 +352,7 @@ def test_certificate_with_an_unlisted_cn_is_denied_everything(open_as, secure_ro
     time.sleep(QUIET_S)
     assert set(at_observer) == {b"policy"}
     assert b"policy" not in at_intruder  # its own put comes back to it locally, nothing from the router
-    assert replies(intruder, k.lease) == [] and replies(intruder, k.status) == []
+    assert replies(intruder, k.lease_of("intruder")) == [] and replies(intruder, k.status) == []
     assert k.alive_coordinator not in tokens(intruder, f"props/{k.run}/alive/**")
     assert tokens(router, f"props/{k.run}/alive/**") == [k.alive_coordinator]
 
@@ -324,14 +364,14 @@ def test_observer_reads_progress_and_status_but_cannot_ask_for_work(open_as, sec
     at_router = collect(held, router, k.progress)
     held.append(serve(coord, k.status, b"status"))
     asked: list[bytes] = []
-    held.append(serve(coord, k.lease, b"lease", asked))
+    held.append(serve(coord, k.leases, b"lease", asked))
     progress = collect(held, observer, k.progress)
     time.sleep(0.3)
     put_blocking(coord, k.progress, b"progress")
     assert wait_for(lambda: progress)
     assert replies(observer, k.status) == [b"status"]
     assert b"status" in replies(observer, "props/*/status")  # how `props-coord status` finds every run
-    assert replies(observer, k.lease) == [] and asked == []
+    assert replies(observer, k.lease_of("observer")) == [] and asked == []
     put_blocking(observer, k.progress, b"forged")
     time.sleep(QUIET_S)
     assert set(at_router) == {b"progress"}  # (its own subscriber hears the observer's put locally)
@@ -341,7 +381,8 @@ def test_observer_reads_progress_and_status_but_cannot_ask_for_work(open_as, sec
 
 
 def test_props_worker_serves_a_run_through_the_secure_router(open_as, pki, secure_router, held):
-    """rollout_worker.Worker with worker-secure.json5: finds the run, holds its token, asks for a lease."""
+    """rollout_worker.Worker with worker-secure.json5: takes its certificate's CN as its id, finds the
+    run, holds its token, asks for a lease on its own key."""
     from rollout_worker.worker import Worker, WorkerConfig
 
     _, endpoint = secure_router
@@ -349,7 +390,7 @@ def test_props_worker_serves_a_run_through_the_secure_router(open_as, pki, secur
     coord = open_as("coordinator")
     requests: list[bytes] = []
     finished = Wait(run=k.run, it=0, retry_s=0.1, reason="run finished", finished=True).encode()
-    held.append(serve(coord, k.lease, finished, requests))
+    held.append(serve(coord, k.leases, finished, requests))
     held.append(coord.liveliness().declare_token(k.alive_coordinator))
     joined: list[tuple[str, str]] = []
     held.append(coord.liveliness().declare_subscriber(
@@ -357,8 +398,7 @@ def test_props_worker_serves_a_run_through_the_secure_router(open_as, pki, secur
     ))
 
     config = WorkerConfig(
-        connect=(endpoint,), run=k.run, worker_id="secure-w1", exit_when_done=True,
-        zenoh_config=str(profile("worker-secure.json5", pki["certs"], pki["tmp"])),
+        connect=(endpoint,), run=k.run, exit_when_done=True, zenoh_config=str(profile("worker-secure.json5", pki["certs"], pki["tmp"])),
     )
     worker = Worker(config)
     result: list[int] = []
@@ -370,11 +410,11 @@ def test_props_worker_serves_a_run_through_the_secure_router(open_as, pki, secur
         thread.join(10)
         pytest.fail("the worker did not finish through the secure router")
     assert result == [0]
-    token = k.alive_worker("secure-w1")
+    token = k.alive_worker("worker")  # the CN of worker.pem
     assert wait_for(lambda: len(joined) == 2)  # the worker held its token, and took it away on leaving
     assert joined == [(str(zenoh.SampleKind.PUT), token), (str(zenoh.SampleKind.DELETE), token)]
     request = decode(requests[0], LeaseRequest)
-    assert (request.run, request.worker) == (k.run, "secure-w1")
+    assert (request.run, request.worker) == (k.run, "worker")
 
 
 @pytest.mark.slow
@@ -398,8 +438,9 @@ def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_
          *where, "--local-workers", "0", "--no-display"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+    # Two processes of the one worker identity: ids worker-p0 and worker-p1, both its certificate's.
     worker = subprocess.Popen(
-        [sys.executable, "-m", "rollout_worker.cli", "--connect", endpoint, "--run", run_id, "--procs", "1",
+        [sys.executable, "-m", "rollout_worker.cli", "--connect", endpoint, "--run", run_id, "--procs", "2",
          "--exit-when-done", "--zenoh-config", str(profile("worker-secure.json5", pki["certs"], tmp))],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
@@ -419,3 +460,117 @@ def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_
     assert [r["iteration"] for r in lines] == [0, 1]
     assert all(r["workers"] >= 1 for r in lines)
     assert all(not r["rejected"] for r in lines)
+    joined = {json.loads(x)["detail"]["worker"] for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()
+              if json.loads(x)["event"] == "worker_joined"}
+    assert joined == {"worker-p0", "worker-p1"}
+
+
+# ---- a worker's id is its certificate's ------------------------------------------------------------
+
+
+def secure_run(pki, endpoint: str, tmp: Path, **kw):
+    """A RunConfig of a real coordinator joining `endpoint` with the coordinator's certificate."""
+    from coordinator.config import LeasePolicy, RunConfig
+
+    base = dict(task="quadratic", M=8, L=2, max_iterations=2, bound_threshold=1e-9, certify_samples=0, audit_fraction=0.0,
+                run_id="sec-" + uuid.uuid4().hex[:8], run_dir=str(tmp / "run"), connect=(endpoint,), local_workers=0,
+                zenoh_config=str(profile("coordinator-secure.json5", pki["certs"], pki["tmp"])),
+                lease=LeasePolicy(first_size=4, max_size=4, min_deadline_s=10.0), link_lease_ms=1000)
+    return RunConfig(**{**base, **kw})
+
+
+@pytest.mark.timeout(90)
+def test_a_worker_cannot_take_a_lease_or_submit_under_another_certificates_id(open_as, pki, fleet_router, run_in_thread, tmp_path):
+    """The router of `make-secure.py --workers 2`, a real coordinator: the holder of worker-1's
+    certificate gets no lease and lands no submission as worker-2, by any key (worker-2's, its own
+    naming worker-2, the unkeyed one, a wildcard), even holding worker-2's lease and its key; it cannot
+    show worker-2's token either. As itself it is served, and so is worker-2: the run completes."""
+    from test_worker_keys import RawWorker
+
+    router, endpoint = fleet_router
+    cfg = secure_run(pki, endpoint, tmp_path)
+    run = run_in_thread(cfg)
+    k = RunKeys(cfg.run_id)
+    honest = RawWorker(open_as("worker-2", endpoint), cfg.run_id, "worker-2")
+    evil = RawWorker(open_as("worker-1", endpoint), cfg.run_id, "worker-1")
+    forged_token = evil.session.liveliness().declare_token(k.alive_worker("worker-2-p0"))  # noqa: F841
+    mine = honest.first_lease(k.lease_of("worker-2"))
+    # Leases under worker-2's id: the router drops the query, or the coordinator refuses the claim.
+    assert evil.lease(k.lease_of("worker-2"), worker="worker-2", timeout=1.5) is None
+    assert evil.lease(k.lease, worker="worker-2", timeout=1.5) is None
+    assert evil.lease(f"props/{cfg.run_id}/lease/*", worker="worker-2", timeout=1.5) is None
+    assert evil.lease(f"props/{cfg.run_id}/lease/worker-$*", worker="worker-2", timeout=1.5) is None
+    claim = evil.lease(k.lease_of("worker-1"), worker="worker-2")
+    assert isinstance(claim, Reject) and claim.code == "id_mismatch"
+    # worker-2's results, with its lease and key in hand (the worst case): never taken from worker-1.
+    stolen = honest.submission(mine)
+    assert evil.submit(k.submit_of("worker-2"), stolen, timeout=1.5) is None
+    assert evil.submit(k.submit, stolen, timeout=1.5) is None
+    assert evil.submit(f"props/{cfg.run_id}/submit/*", stolen, timeout=1.5) is None
+    assert evil.submit(k.submit_of("worker-1"), stolen).code == "id_mismatch"
+    assert run.coordinator.current.book.n_filled == 0
+    # Each as itself: worker-2's results count, and worker-1 is given work of its own.
+    ack = honest.submit(k.submit_of("worker-2"), stolen)
+    assert isinstance(ack, Ack) and ack.accepted == mine.stop - mine.start
+    own = evil.first_lease(k.lease_of("worker-1"))
+    assert isinstance(own, Lease) and own.it == mine.it
+    assert evil.submit(k.submit_of("worker-1"), evil.submission(own)).accepted == own.stop - own.start
+    # Only the certificates' own ids were ever on the bus.
+    seen = json.loads(bus.request(honest.session, k.status, b"", 5.0)[1])["workers"]
+    assert set(seen) == {"worker-1", "worker-2"}
+    for worker in (honest, evil):  # the rest of the run: both serve it
+        threading.Thread(target=serve_raw, args=(worker,), daemon=True).start()
+    final = run.join(60)
+    assert final["iteration"] == 1
+    assert run.records[-1]["rejected"].get("id_mismatch") == 2
+    forged_token.undeclare()
+
+
+def serve_raw(worker) -> None:
+    """A raw worker serving the run on its own keys until it finishes."""
+    k = worker.keys
+    while True:
+        got = worker.lease(k.lease_of(worker.worker), timeout=5)
+        if isinstance(got, Wait) and got.finished or got is None or isinstance(got, Reject):
+            return
+        if isinstance(got, Lease):
+            worker.submit(k.submit_of(worker.worker), worker.submission(got))
+        else:
+            time.sleep(0.05)
+
+
+# ---- stopping a run: the operator only ---------------------------------------------------------------
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_only_the_operator_may_stop_a_run(open_as, pki, secure_router, run_in_thread, tmp_path):
+    """stop_run through router-secure.json5: the observer's and a worker's requests never reach the
+    coordinator (StopRefused, and the run goes on); the operator's ends it at an iteration boundary."""
+    from coordinator.control import StopRefused, stop_run
+    from rollout_worker.worker import Worker, WorkerConfig
+
+    _, endpoint = secure_router
+    cfg = secure_run(pki, endpoint, tmp_path, max_iterations=10_000, certify_samples=32, audit_fraction=0.02)
+    run = run_in_thread(cfg)
+    worker = Worker(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000,
+                                 zenoh_config=str(profile("worker-secure.json5", pki["certs"], pki["tmp"]))))
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    try:
+        assert wait_for(lambda: len(run.records) >= 2, 60), "the run did not start"
+        for identity in ("observer", "worker"):
+            with pytest.raises(StopRefused, match="did not answer a stop request"):
+                stop_run(open_as(identity), cfg.run_id, by=identity, timeout=1.5)
+        seen = len(run.records)
+        assert wait_for(lambda: len(run.records) >= seen + 2, 30)  # it goes on
+        assert run.coordinator.state.stop_requested is None
+        status = stop_run(open_as("operator"), cfg.run_id, by="operator", reason="enough")
+        assert status["stop_requested"] == {"by": "operator", "reason": "enough"}
+        final = run.join(60)
+    finally:
+        worker.stop.set()
+        thread.join(15)
+    assert final["stopped_by"]["stop_requested"] is True and final["iteration"] == run.records[-1]["iteration"]
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert [e["detail"]["by"] for e in events if e["event"] == "stop_requested"] == ["operator"]

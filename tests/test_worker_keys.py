@@ -39,8 +39,8 @@ class RawWorker:
         """(ok, payload) of the first reply, or None when nobody answered."""
         return bus.request(self.session, key, payload, timeout)
 
-    def lease(self, key: str, worker: str | None = None):
-        got = self.ask(key, LeaseRequest(run=self.run, it=0, worker=worker or self.worker, rate=1e6).encode())
+    def lease(self, key: str, worker: str | None = None, timeout: float = 10.0):
+        got = self.ask(key, LeaseRequest(run=self.run, it=0, worker=worker or self.worker, rate=1e6).encode(), timeout)
         if got is None:
             return None
         return decode(got[1], Lease, Wait) if got[0] else decode(got[1], Reject)
@@ -58,8 +58,8 @@ class RawWorker:
         return Submit(run=self.run, it=lease.it, lease=lease.lease, worker=worker or self.worker, start=lease.start, stop=lease.stop,
                       xi=xi, costs=np.full(n, 1.0), collided=np.zeros(n, bool), sim_s=0.01, key=lease.key)
 
-    def submit(self, key: str, sub: Submit):
-        got = self.ask(key, sub.encode())
+    def submit(self, key: str, sub: Submit, timeout: float = 10.0):
+        got = self.ask(key, sub.encode(), timeout)
         if got is None:
             return None
         return decode(got[1], Ack) if got[0] else decode(got[1], Reject)
@@ -106,3 +106,38 @@ def test_the_coordinator_refuses_a_message_naming_another_id_than_its_key_and_se
     final = run.join(30)
     assert final["iteration"] == 1
     assert run.records[-1]["rejected"].get("id_mismatch") == 3
+
+
+def test_a_worker_with_a_certificate_takes_its_cn_as_its_id_and_asks_on_its_own_keys(tmp_path):
+    """The secure profile binds a worker's id to its certificate's CN: props-worker takes that CN as
+    its default id (its processes <CN>-p<k>), and asks on props/<run>/lease/<id>; without a
+    certificate, host-pid-random and the run's keys, as before."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    from protocol.endpoints.worker import WorkerEndpoint
+    from protocol.identity import CertificateError, common_name
+    from rollout_worker.config import WorkerConfig, default_worker_id
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed: cannot make the certificates")
+    root = Path(__file__).resolve().parents[1]
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", str(root / "deploy" / "certs" / "make-certs.sh"), "--workers", "2", str(certs)], check=True,
+                   capture_output=True, timeout=60)
+    assert common_name((certs / "worker-2.pem").read_bytes()) == "worker-2"
+    assert common_name((certs / "ca.pem").read_bytes()) == "PROPS CA"
+    with pytest.raises(CertificateError):
+        common_name(b"no certificate here")
+    profile = tmp_path / "worker-2.json5"
+    profile.write_text((root / "deploy" / "zenoh" / "worker-secure.json5").read_text()
+                       .replace("/etc/props/certs/worker.pem", str(certs / "worker-2.pem"))
+                       .replace("/etc/props/certs/worker-key.pem", str(certs / "worker-2-key.pem"))
+                       .replace("/etc/props/certs", str(certs)))
+    assert default_worker_id(str(profile)) == "worker-2"
+    assert WorkerConfig(zenoh_config=str(profile)).worker_id == ""  # resolved when the worker starts, not in the config
+    plain = default_worker_id(str(root / "deploy" / "zenoh" / "worker.json5"))
+    assert plain != "worker-2" and plain.count("-") >= 2  # host-pid-random
+    assert WorkerEndpoint(config_file=str(profile)).own_keys is True
+    assert WorkerEndpoint(config_file=str(root / "deploy" / "zenoh" / "worker.json5")).own_keys is False

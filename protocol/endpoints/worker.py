@@ -13,7 +13,7 @@ from __future__ import annotations
 import threading
 from typing import Callable, Iterator
 
-from .. import bus
+from .. import bus, identity
 from ..keys import RunKeys
 
 Replies = Iterator[tuple[bool, bytes]]
@@ -34,6 +34,9 @@ class WorkerEndpoint:
         self._conf = bus.make_config("client", connect=list(connect), config_file=config_file or None, link_lease_ms=link_lease_ms)
         self.routers: list[str] = bus.endpoints(self._conf, "connect")  # where it connects
         self.timeout_s = timeout_s  # of every query
+        # A worker that presents a certificate asks and submits on its own keys, which the secure
+        # profile's router admits for that certificate only; without one, on the run's keys (any id).
+        self.own_keys = identity.presents_certificate(self._conf)
         self._session = None
 
     def open(self, stop: threading.Event | None = None, on_wait: Callable[[str], None] | None = None) -> bool:
@@ -70,7 +73,7 @@ class RunLink:
 
     def __init__(self, endpoint: WorkerEndpoint, run: str, worker_id: str, on_policy: Callable[[bytes], None]) -> None:
         self.run = run
-        self._endpoint, self._keys = endpoint, RunKeys(run)
+        self._endpoint, self._keys, self._worker = endpoint, RunKeys(run), worker_id
         session = endpoint._session
         self._token = bus.token(session, self._keys.alive_worker(worker_id))
         try:
@@ -81,12 +84,15 @@ class RunLink:
             raise
 
     def ask_lease(self, payload: bytes) -> Replies:
-        """A LeaseRequest's answers: Lease, Wait or Reject."""
-        return self._endpoint._ask(self._keys.lease, payload)
+        """A LeaseRequest's answers: Lease, Wait or Reject. With a certificate, asked on this worker's
+        own key (the secure profile's router lets only the certificate of that id use it)."""
+        key = self._keys.lease_of(self._worker) if self._endpoint.own_keys else self._keys.lease
+        return self._endpoint._ask(key, payload)
 
     def ask_submit(self, payload: bytes) -> Replies:
-        """A Submit's answers: Ack or Reject."""
-        return self._endpoint._ask(self._keys.submit, payload)
+        """A Submit's answers: Ack or Reject (with a certificate, on this worker's own key, as ask_lease)."""
+        key = self._keys.submit_of(self._worker) if self._endpoint.own_keys else self._keys.submit
+        return self._endpoint._ask(key, payload)
 
     def ask_policy(self) -> Replies:
         """The current policy, from the coordinator's queryable."""
