@@ -58,14 +58,14 @@ def watch(
     line per iteration, the held-out certificate, and a line when a run finishes."""
     import queue
 
-    from protocol import keys, records
+    from protocol import bus, keys, records
     from protocol.records import decode_record
 
     k = keys.RunKeys(run) if run else None
     q: queue.SimpleQueue = queue.SimpleQueue()
     seen = 0
     with client(connect, zenoh_config) as session:
-        subs = [session.declare_subscriber(key, lambda s: q.put(s.payload.to_bytes()))
+        subs = [bus.subscribe(session, key, lambda _key, payload: q.put(payload))
                 for key in ((k.progress, k.events) if k else (keys.ALL_PROGRESS, keys.ALL_EVENTS))]
         try:
             while count == 0 or seen < count:
@@ -88,8 +88,7 @@ def watch(
         except KeyboardInterrupt:
             pass
         finally:
-            for sub in subs:
-                sub.undeclare()
+            bus.undeclare(subs)
 
 
 def show_event(rec: dict, as_json: bool) -> bool:
