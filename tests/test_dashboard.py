@@ -983,3 +983,56 @@ def test_the_stop_endpoint_refuses_a_bad_body_and_a_run_that_is_not_live(tmp_pat
     finally:
         stop.set()
         thread.join(15)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed: cannot make the certificates")
+def test_on_the_secure_profile_the_observers_stop_is_refused_and_the_operators_ends_the_run(procs, tmp_path):
+    """Two dashboards on one secure run (the coordinator is the router of router-secure.json5): the
+    observer's stop button says the stop was refused, the page and the run go on; the operator's
+    ends the run at an iteration boundary."""
+    require_extra()
+    require_chromium()
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", str(ROOT / "deploy" / "certs" / "make-certs.sh"), "--observer", "--operator", str(certs)],
+                   check=True, capture_output=True, timeout=60)
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    run_id = "dash-sec-stop-" + uuid.uuid4().hex[:6]
+    as_observer = start_named_dashboard(procs, "observer", "--connect", endpoint, "--zenoh-config",
+                                        str(secure_profile("observer-secure.json5", certs, tmp_path)))
+    as_operator = start_named_dashboard(procs, "operator", "--connect", endpoint, "--zenoh-config",
+                                        str(secure_profile("operator-secure.json5", certs, tmp_path)))
+    coord = procs.start("coordinator", coordinator_argv(run_id, tmp_path / "run", "--listen", endpoint, "--zenoh-config",
+                                                        str(secure_profile("router-secure.json5", certs, tmp_path)), iterations=500,
+                                                        workers=0, config=slow_quadratic(tmp_path)))
+    procs.start("worker", worker_argv(run_id, "--connect", endpoint, "--zenoh-config", str(secure_profile("worker-secure.json5", certs, tmp_path))))
+    browser = Browser(tmp_path / "chromium-profile", width=1400, height=1000)
+    try:
+        pages = {}
+        for name, url in (("observer", as_observer), ("operator", as_operator)):
+            pages[name] = open_page(browser, f"{url}runs/{run_id}", "run")
+            wait_for(f"the live run on the {name}'s dashboard", lambda p=pages[name]: stop_ui(browser, p)["shown"], 90)
+        # The observer asks: the router drops its request, the page says so and keeps going.
+        press_stop(browser, pages["observer"], confirm=True)
+        ui = wait_for("the refusal on the observer's page", lambda: (u := stop_ui(browser, pages["observer"]))["note_state"] == "refused" and u, 30)
+        assert ui["note"].startswith(f"stop refused: access denied: run '{run_id}' is on the bus (its status answers) but no stop "
+                                     "request of this identity reaches it; the router's access control lets only the operator identity stop runs")
+        assert not ui["disabled"] and ui["label"] == "stop run" and ui["state"] == "running"
+        browser.screenshot(pages["observer"], tmp_path / "dashboard-stop-refused.png")
+        seen = len(jsonl(tmp_path / "run" / "progress.jsonl"))
+        wait_for("the run going on", lambda: len(jsonl(tmp_path / "run" / "progress.jsonl")) >= seen + 2, 60)
+        assert coord.poll() is None
+        assert get_json(f"{as_observer}api/runs")["runs"][0]["state"] == "running"  # the observer's dashboard still serves
+        assert get_json(f"{as_operator}api/runs/{run_id}")["summary"]["stop_requested"] is None
+        # The operator asks: the run ends at its next iteration boundary.
+        press_stop(browser, pages["operator"], confirm=True)
+        wait_for("the stop on the operator's page", lambda: stop_ui(browser, pages["operator"])["note_state"] == "requested", 30)
+        assert coord.wait(90) == 0, procs.text("coordinator")
+    finally:
+        browser.close()
+    final = json.loads((tmp_path / "run" / "final_policy.json").read_text())
+    assert final["stopped_by"]["stop_requested"] is True and final["iteration"] < 499
+    assert final["iteration"] == jsonl(tmp_path / "run" / "progress.jsonl")[-1]["iteration"]
+    events = jsonl(tmp_path / "run" / "events.jsonl")
+    assert [e["detail"]["by"] for e in events if e["event"] == "stop_requested"] == ["dashboard"]

@@ -547,7 +547,7 @@ def serve_raw(worker) -> None:
 def test_only_the_operator_may_stop_a_run(open_as, pki, secure_router, run_in_thread, tmp_path):
     """stop_run through router-secure.json5: the observer's and a worker's requests never reach the
     coordinator (StopRefused, and the run goes on); the operator's ends it at an iteration boundary."""
-    from coordinator.control import StopRefused, stop_run
+    from coordinator.control import StopRefused, request_stop, stop_run
     from rollout_worker.worker import Worker, WorkerConfig
 
     _, endpoint = secure_router
@@ -560,12 +560,16 @@ def test_only_the_operator_may_stop_a_run(open_as, pki, secure_router, run_in_th
     try:
         assert wait_for(lambda: len(run.records) >= 2, 60), "the run did not start"
         for identity in ("observer", "worker"):
+            session = open_as(identity)
             with pytest.raises(StopRefused, match="did not answer a stop request"):
-                stop_run(open_as(identity), cfg.run_id, by=identity, timeout=1.5)
+                stop_run(session, cfg.run_id, by=identity, timeout=1.5)
+            # What props-coord stop and the dashboard say: the run is there, the request was dropped.
+            with pytest.raises(StopRefused, match=rf"^access denied: run '{cfg.run_id}' is on the bus .* only the operator identity"):
+                request_stop(session, cfg.run_id, by=identity, timeout=1.5)
         seen = len(run.records)
         assert wait_for(lambda: len(run.records) >= seen + 2, 30)  # it goes on
         assert run.coordinator.state.stop_requested is None
-        status = stop_run(open_as("operator"), cfg.run_id, by="operator", reason="enough")
+        status = request_stop(open_as("operator"), cfg.run_id, by="operator", reason="enough")
         assert status["stop_requested"] == {"by": "operator", "reason": "enough"}
         final = run.join(60)
     finally:

@@ -73,12 +73,12 @@ class BusFeed:
         record once it took the request. StopRefused when it refused, nobody answered (the run is
         gone, or on the secure profile this dashboard's identity is not the operator's: the router
         drops the request), or the dashboard reaches no bus."""
-        from ..control import StopRefused, stop_run
+        from ..control import StopRefused, request_stop
 
         session = self.session
         if session is None or not bus.has_router(session):
             raise StopRefused(f"the dashboard reaches no bus now ({self.board.bus['text']}): cannot ask run {run!r} to stop")
-        status = stop_run(session, run, by=self.stop_by, reason=reason, timeout=STOP_TIMEOUT_S)
+        status = request_stop(session, run, by=self.stop_by, reason=reason, timeout=STOP_TIMEOUT_S)
         self.board.add_status(json.dumps(status).encode())  # its stop_requested shows at once
         return status
 
