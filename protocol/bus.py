@@ -15,12 +15,6 @@ import zenoh
 
 from . import keys
 
-# What a coordinator's handlers receive, named here so that no module outside protocol/ imports zenoh.
-Session = zenoh.Session
-Query = zenoh.Query
-Sample = zenoh.Sample
-
-
 def appeared(sample: zenoh.Sample) -> bool:
     """A liveliness sample announces a token (PUT), not its end (DELETE)."""
     return sample.kind == zenoh.SampleKind.PUT
