@@ -7,9 +7,10 @@ The controller is PROPS's final mean gains of the car evaluation's trial 0 (docs
 results.json; its certificate: 13.7% of 3000 held-out rollouts collided). Each stream is one
 certification's samples (the certification streams of its own seed root), simulated here block by
 block with the task itself. Both rules use the claim code's own bounds (certification.bounds) at the
-level the run's first claim gives one target (delta_1 / 2, audit share included), on samples audited
-with p = 0.25 like a run's (honest workers: no lie found, the lie bound widens the bounds) and with
-p = 1 (every sample re-simulated, no widening):
+level the run's first claim gives one target (delta_1 / 2, audit share included), with bets fixed from
+a 300-rollout pilot as a run fixes them from its last training batch, on samples audited with p = 0.25
+like a run's (honest workers: no lie found, the lie bound widens the bounds) and with p = 1 (every
+sample re-simulated, no widening):
 
   sequential   the first block end at which the anytime-valid bound (props.confseq) is <= the target,
                at most K_max;
@@ -34,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine  # noqa: E402
 from coordinator import certification, ledger  # noqa: E402
 from coordinator.certification import Samples  # noqa: E402
+from props.certificate import prior_variance  # noqa: E402
 from props.sampling import context_seeds  # noqa: E402
 from rollout_worker.tasks import default_task  # noqa: E402
 
@@ -54,7 +56,7 @@ def stream(task, gains, seed: int, k_max: int, block: int, p: float, rng):
         r = task.simulate(np.repeat(gains[None], n, 0), seeds)
         audited = rng.random(n) < p if p < 1 else np.ones(n, bool)
         parts.append(Samples(np.repeat(gains[None], n, 0), seeds, r.costs, r.collided, np.full(n, 10 + k), np.arange(n),
-                             audited, audited.copy()))
+                             np.zeros(n, bool), audited))
         yield Samples.concat(parts)
 
 
@@ -68,6 +70,10 @@ def main() -> None:
     print(machine())
     task, gains = default_task("car"), controller()
     b = float(task.cost_bound)
+    # The bets' variances, fixed before any certification sample as a run fixes them from its last
+    # training batch: here from 300 rollouts of the controller on training contexts.
+    pilot = task.simulate(np.repeat(gains[None], 300, 0), context_seeds(1, 10**6, np.arange(300), "train"))
+    bets = {"cost": prior_variance(pilot.costs / b), "collision": prior_variance(pilot.collided.astype(float))}
     print(f"car controller {np.round(gains, 4).tolist()}, K_max {args.k_max}, blocks of {args.block}, {args.streams} streams")
     print("| audit p | target | sequential: median [min, max] | fixed K (oracle): median [min, max] | fixed K, 90% | "
           "sequential / fixed 90% | collision rate at K_max |")
@@ -83,11 +89,11 @@ def main() -> None:
             for s in stream(task, gains, 1000 + r, args.k_max, args.block, p, rng):
                 for t in args.targets:
                     if len(seq[t]) <= r:
-                        got = certification.bounds(s, b, share, p, 0, (args.k_max, args.block))
+                        got = certification.bounds(s, b, share, p, 0, (args.k_max, args.block), bets)
                         if got["collision_bound"] <= t or s.K == args.k_max:
                             seq[t].append(s.K if got["collision_bound"] <= t else np.inf)
                     if len(fixed[t]) <= r:
-                        got = certification.bounds(s, b, share, p, 0, None)
+                        got = certification.bounds(s, b, share, p, 0, None, bets)
                         if got["collision_bound"] <= t or s.K == args.k_max:
                             fixed[t].append(s.K if got["collision_bound"] <= t else np.inf)
                 if all(len(seq[t]) > r and len(fixed[t]) > r for t in args.targets):

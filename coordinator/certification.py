@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from props.certificate import COLLISION_METHOD, DEFAULT_METHOD, betting_upper, collision_upper, lies_upper
+from props.certificate import COLLISION_METHOD, DEFAULT_METHOD, betting_upper, collision_upper, lies_upper, prior_variance
 from props.confseq import cost_cs_upper, designs, rate_cs_upper
 from props.sampling import PURPOSES, FixedGains, SamplingPlan
 from protocol import records
@@ -264,8 +264,13 @@ def describe(task, spec: dict, config, final_iteration: int) -> dict:
 @dataclass(frozen=True)
 class Samples:
     """One target's held-out samples in the order drawn (block by block): gains (K, n), seeds,
-    costs, collided, iteration (the block's batch), index (within its block), audited (its audit
-    coin came up), recomputed (its result is the coordinator's own simulation), all (K,)."""
+    costs, collided, iteration (the block's batch), index (within its block), recomputed (the
+    coordinator simulated it again after a lie was found: a caught lie, or a caught worker's other
+    samples), audited (its audit coin came up), all (K,).
+
+    The claim depends on the audit only through the lies it caught: with none caught, the same
+    samples give the same certificate whatever the coins (so a resumed or recomputed run certifies
+    byte for byte as before); `audited` is kept beside the claim (certificates/NNNN.audit.npz)."""
 
     gains: np.ndarray
     seeds: np.ndarray
@@ -273,44 +278,61 @@ class Samples:
     collided: np.ndarray
     iteration: np.ndarray
     index: np.ndarray
-    audited: np.ndarray
     recomputed: np.ndarray
+    audited: np.ndarray
 
-    FIELDS = ("gains", "seeds", "costs", "collided", "iteration", "index", "audited", "recomputed")
+    FIELDS = ("gains", "seeds", "costs", "collided", "iteration", "index", "recomputed", "audited")
+    STORED = FIELDS[:-1]  # the samples file (hashed into the certificate); audited goes to the audit file
 
     @property
     def K(self) -> int:
         return int(self.costs.shape[0])
 
     def arrays(self) -> dict:
-        return {f: getattr(self, f) for f in self.FIELDS}
+        return {f: getattr(self, f) for f in self.STORED}
 
     @classmethod
     def concat(cls, parts: list["Samples"]) -> "Samples":
         return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.FIELDS))
 
 
+def bet_variances(run_dir: Path, b: float) -> dict:
+    """The variances the bets are fixed with, before any certification sample: of the run's last
+    training batch (final_batch.npz, written when the stopping rule fired), costs / b and collision
+    flags (props.certificate.prior_variance); 1/4 each without it. {cost, collision, source, sha256}."""
+    path = Path(run_dir) / ckpt.FINAL_BATCH
+    if not path.is_file():
+        return {"cost": 0.25, "collision": 0.25, "source": "none (1/4, the most a variance in [0, 1] can be)", "sha256": None}
+    data = path.read_bytes()
+    z = ckpt.read_npz(path, data)
+    return {"cost": prior_variance(np.clip(z["costs"] / b, 0.0, 1.0)), "collision": prior_variance(z["collided"].astype(float)),
+            "source": f"{ckpt.FINAL_BATCH}: the run's last training batch, fixed before any certification sample",
+            "sha256": ckpt.sha256(data)}
+
+
 def bounds(s: Samples, b: float, share: dict, audit_probability: float, detected: int,
-           sequential: tuple[int, int] | None = None) -> dict:
+           sequential: tuple[int, int] | None = None, variances: dict | None = None) -> dict:
     """Every bound of one target from its samples: the lies its audit may have missed
     (props.certificate.lies_upper on the lies its coins caught), then the cost and collision bounds
-    that hold for the true costs whatever those lies were. sequential: (K_max, first look) for the
-    anytime-valid bounds of props.confseq; None for the fixed-K ones. The same function verify.py
-    compares a certificate with (it recomputes each bound on its own, from the library)."""
+    that hold for the true costs whatever those lies were, on any sample the coordinator did not
+    simulate again itself. sequential: (K_max, first look) for the anytime-valid bounds of
+    props.confseq; None for the fixed-K ones. variances: {cost, collision} the bets are fixed with
+    (bet_variances; default 1/4). verify.py recomputes each bound on its own, from the library."""
     lies = lies_upper(int(detected), audit_probability, share["lies"]) if share["lies"] > 0 else 0
-    unverified = ~(s.audited | s.recomputed)
-    robust = {"verified": s.audited, "unverified": unverified, "lies": lies}
+    v = variances or {"cost": 0.25, "collision": 0.25}
+    unverified = ~s.recomputed
     K, k = s.K, int(np.count_nonzero(s.collided))
-    # The undetected lies that could hide collisions sit on unverified samples reported collision-free.
+    # The undetected lies that could hide collisions sit on samples reported collision-free.
     hidden = min(lies, int(np.count_nonzero(unverified & ~s.collided)))
     if sequential is None:
-        cost = betting_upper(s.costs, b, share["cost"], **robust)
+        cost = betting_upper(s.costs, b, share["cost"], unverified=unverified, lies=lies, variance=v["cost"])
         coll = collision_upper(k + hidden, K, share["collision"])
         methods = (DEFAULT_METHOD, COLLISION_METHOD)
     else:
         horizon, first = sequential
-        cost = cost_cs_upper(s.costs, b, share["cost"], horizon, first, **robust)
-        coll = rate_cs_upper(s.collided, share["collision"], horizon, first, **robust)
+        cost = cost_cs_upper(s.costs, b, share["cost"], horizon, first, unverified=unverified, lies=lies, variance=v["cost"])
+        coll = rate_cs_upper(s.collided, share["collision"], horizon, first, unverified=unverified, lies=lies,
+                             variance=v["collision"])
         methods = (SEQUENTIAL_METHOD, SEQUENTIAL_METHOD)
     mean = min(b, float(s.costs.mean()))
     return {"K": K, "cost_mean": mean, "cost_bound": max(mean, cost), "cost_method": methods[0], "cost_vacuous": cost >= b,
@@ -319,20 +341,25 @@ def bounds(s: Samples, b: float, share: dict, audit_probability: float, detected
 
 
 def claim(name: str, plan, s: Samples, b: float, share: dict, gain_names: list[str], audit_probability: float,
-          detected: int, caught: list[str], until: Until | None = None, K_max: int | None = None) -> dict:
+          detected: int, caught: list[str], until: Until | None = None, K_max: int | None = None,
+          variances: dict | None = None) -> dict:
     """One target's claim from its held-out samples (text is set by save(), which knows the claim's number)."""
     seq = None if until is None else (int(K_max), until.block_size(int(K_max)))
-    bnd = bounds(s, b, share, audit_probability, detected, seq)
+    variances = variances or {"cost": 0.25, "collision": 0.25, "source": "none (1/4)", "sha256": None}
+    bnd = bounds(s, b, share, audit_probability, detected, seq, variances)
     its = [int(i) for i in dict.fromkeys(s.iteration.tolist())]
     body = {"target": name, "job": job_of(plan), "iteration": its[0], "gain_names": list(gain_names), **what(plan),
             "blocks": [{"iteration": it, "K": int(np.count_nonzero(s.iteration == it))} for it in its],
             "b": float(b), "delta": share["target"], "deltas": {k: v for k, v in share.items() if k != "target"},
             **{k: v for k, v in bnd.items() if k not in ("lies_bound", "lies_hiding_collisions")},
+            "bets": {"variance_cost": float(variances["cost"]), "variance_collision": float(variances["collision"]),
+                     "source": variances["source"], "sha256": variances["sha256"]},
             "audit": {"method": "an independent coin per sample, drawn from the OS's entropy once the block is in; "
-                                "audited samples are re-simulated and corrected, a liar's other samples recomputed",
-                      "probability": float(audit_probability), "audited": int(np.count_nonzero(s.audited)),
-                      "detected": int(detected), "recomputed": int(np.count_nonzero(s.recomputed & ~s.audited)),
-                      "caught": sorted(caught), "lies_bound": bnd["lies_bound"], "lies_method": LIES_METHOD,
+                                "audited samples are re-simulated and corrected, a liar's other samples recomputed "
+                                "(which samples were audited: the audit file beside the certificate)",
+                      "probability": float(audit_probability), "detected": int(detected),
+                      "recomputed": int(np.count_nonzero(s.recomputed)), "caught": sorted(caught),
+                      "lies_bound": bnd["lies_bound"], "lies_method": LIES_METHOD,
                       "lies_hiding_collisions": bnd["lies_hiding_collisions"]}}
     if until is not None:
         body["sequential"] = {"until": until.to_dict(), "K_max": int(K_max), "block": until.block_size(int(K_max)),
@@ -409,8 +436,10 @@ def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry,
     number = entry.number
     data = ckpt.npz_bytes(samples_arrays(run, number, claims))
     npz_name, json_name = ledger_mod.file_of(number, "npz"), ledger_mod.file_of(number, "json")
+    audit_name = ledger_mod.file_of(number, "audit.npz")
     with ckpt.writing(run_dir, run_dir / npz_name):
         ckpt.atomic_write(run_dir / npz_name, data)
+    ckpt.save_arrays(run_dir / audit_name, **{f"{c['target']}_audited": c["_samples"].audited for c in claims})
     digest = ckpt.sha256(data)
     before = ledger_mod.read(run_dir)
     numbers = sorted({e.number for e in before.claimed} | {number})
@@ -426,7 +455,7 @@ def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry,
                        "blocks": [before.iteration(b) for b in entry_blocks(claims, before)]},
             "batch_iteration": targets_out[0]["iteration"] if targets_out else None,
             "samples": {"file": npz_name, "sha256": digest, "format": "npz of plain arrays: <target>_{" +
-                        ",".join(Samples.FIELDS) + ",run (UTF-8 bytes),claim}"},
+                        ",".join(Samples.STORED) + ",run (UTF-8 bytes),claim}", "audit_file": audit_name},
             "targets": targets_out}
     raw = records.encode_record(records.CERTIFICATE, run, final_iteration, body)
     record = records.decode_record(raw, records.CERTIFICATE)
@@ -442,6 +471,15 @@ def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry,
         ckpt.atomic_write(run_dir / CERTIFICATE_BATCH, data)
     ckpt.write_json(run_dir / CERTIFICATE, record)
     return record
+
+
+def made(run_dir: Path, entry: ledger_mod.Entry) -> dict:
+    """The certificate of a claim already made (its file, checked against the ledger's hash)."""
+    path = Path(run_dir) / entry.file
+    data = path.read_bytes()
+    if ckpt.sha256(data) != entry.sha256:
+        raise ledger_mod.LedgerError(path, f"is not the file the ledger recorded for claim {entry.number} (SHA-256 differs)")
+    return records.decode_record(data, records.CERTIFICATE)
 
 
 def entry_blocks(claims: list[dict], ledger: ledger_mod.Ledger) -> list[int]:

@@ -57,11 +57,15 @@ def audit_block(task, seed: int, it: int, book, p: float, rng: np.random.Generat
         costs[idx], collided[idx] = truth.costs, truth.collided
         detected = int(np.count_nonzero(wrong))
         liars = {names[source[j]] for j in idx[wrong] if source[j] >= 0}
+        caught_here = idx[wrong]
         for w, n in zip(*np.unique(source[idx[~wrong]], return_counts=True)):
             if w >= 0 and names[w] not in liars:
                 right[names[w]] = int(n)
+    recomputed = np.zeros(K, dtype=bool)
+    if detected:
+        recomputed[caught_here] = True  # corrected: the coordinator's own result
     samples = Samples(xi, seeds, costs, collided, np.full(K, it, dtype=np.int64), np.arange(K, dtype=np.int64),
-                      audited, audited.copy())
+                      recomputed, audited)
     block = Block(samples, source, names, detected, liars, right)
     recompute(task, block, liars)
     return block
@@ -87,7 +91,8 @@ def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: di
             verified: Callable[[dict[str, int]], None] | None = None) -> dict | None:
     """Claim the next number of the run's ledger for `tgts` and return the certificate record saved
     (certification.save), or None when the run was stopped meanwhile (the reservation stays: the
-    same request later draws the same samples).
+    same request later draws the same samples). A request already claimed gets its certificate
+    back, as it was made: nothing is drawn.
 
     batch(it, plan, job, M) publishes a certification batch and returns its complete LeaseBook (None
     when stopped). quarantine(worker, mismatches) quarantines a liar; emit(kind, it=..., **detail)
@@ -102,8 +107,11 @@ def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: di
     req = certification.request(tgts, K, p)
     led, entry = ledger_mod.reserve(run_dir, run, float(config.delta), certification.first_iteration(final_iteration),
                                     req, len(tgts) * per)
+    if entry.status == ledger_mod.CLAIMED:
+        return certification.made(run_dir, entry)
     share = certification.shares(entry.delta, len(tgts), p)
     b = float(task.cost_bound)
+    variances = certification.bet_variances(run_dir, b)  # fixed before any certification sample
     blocks: list[list[Block]] = []
     caught: set[str] = set()
     for t, target in enumerate(tgts):
@@ -122,7 +130,7 @@ def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: di
             mine.append(block)
             if until is not None and k + 1 < per:
                 s = Samples.concat([m.samples for m in mine])
-                got = certification.bounds(s, b, share, p, sum(m.detected for m in mine), (K, size))
+                got = certification.bounds(s, b, share, p, sum(m.detected for m in mine), (K, size), variances)
                 if all(until.proven(got["collision_bound"], got["cost_bound"]).values()):
                     break
         blocks.append(mine)
@@ -136,7 +144,7 @@ def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: di
                      samples=n, changed=changed)
     claims = [certification.claim(target.name, target.plan, Samples.concat([m.samples for m in mine]), b, share,
                                   list(task.gain_names), p, sum(m.detected for m in mine),
-                                  sorted(set().union(*(m.liars for m in mine))), until, K)
+                                  sorted(set().union(*(m.liars for m in mine))), until, K, variances)
               for target, mine in zip(tgts, blocks)]
     header = certification.describe(task, spec, config, final_iteration)
     return certification.save(run_dir, run, final_iteration, entry, header, claims)

@@ -27,8 +27,9 @@ On disk, in the run directory (docs/run-directory.md):
 
 A reservation is made before any sample is drawn. One that was never claimed (the coordinator was
 stopped) is taken up again by a certification of the very same request (its `fingerprint`), which
-draws the same samples and so can only reach the same result: resuming cannot be used to shop. Any
-other request gets the next number and fresh blocks; the abandoned number stays spent.
+draws the same samples and so can only reach the same result: resuming cannot be used to shop; a
+request already claimed gets that claim's certificate back, and nothing is drawn. Any other request
+gets the next number and fresh blocks; an abandoned number stays spent.
 """
 from __future__ import annotations
 
@@ -123,13 +124,14 @@ class Ledger:
         return self.first_iteration + block
 
     def reserve(self, fp: str, blocks: int) -> tuple["Ledger", Entry]:
-        """The entry a certification of request `fp` drawing up to `blocks` blocks uses: its pending
-        reservation if it has one (the same blocks: the same samples), else the next number with the
-        next `blocks` unused blocks."""
+        """The entry a certification of request `fp` drawing up to `blocks` blocks uses: the claim
+        already made for that very request (nothing is drawn: the same request gets the same
+        certificate, so asking again cannot shop), else its pending reservation (the same blocks: the
+        same samples), else the next number with the next `blocks` unused blocks."""
         if blocks < 1:
             raise ValueError(f"a certification draws at least one block, got {blocks}")
         for e in self.entries:
-            if e.status == RESERVED and e.fingerprint == fp and e.blocks[1] - e.blocks[0] == blocks:
+            if e.fingerprint == fp and e.blocks[1] - e.blocks[0] == blocks:
                 return self, e
         number = len(self.entries) + 1
         e = Entry(number, RESERVED, fp, (self.next_block, self.next_block + blocks), delta_of(number, self.delta))

@@ -469,7 +469,6 @@ class Coordinator:
                                      self.run_dir, self.keys.run, quarantine, self.events.emit, verified=verified)
         if cert is None:
             return False
-        self.audited += sum(t["audit"]["audited"] + t["audit"]["recomputed"] for t in cert["targets"])
         self.endpoint.publish_certificate(records.to_json(cert))
         self.events.emit("certified", it=final["iteration"], certificate=cert)
         # Without the publication time: final_policy.json is a pure function of the run's settings.

@@ -154,10 +154,35 @@ def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Repo
     T = len(cert["targets"])
     blocks_seen: set[int] = set()
     total_resim = 0
+    # Which samples the audit's coins picked (not part of the claim: the bounds do not depend on it).
+    audit_path = run_dir / cert["samples"].get("audit_file", "") if cert["samples"].get("audit_file") else None
+    audit = {}
+    if audit_path is not None and audit_path.is_file():
+        try:
+            audit = ckpt.read_npz(audit_path, audit_path.read_bytes())
+        except ckpt.CheckpointError as e:
+            fail(str(e))
+    # The bets' variances: stated, and those of the run's last training batch where it is at hand.
+    final_batch = run_dir / ckpt.FINAL_BATCH
+    for t in cert["targets"]:
+        bets = t["bets"]
+        if bets["sha256"] is None:
+            if bets["variance_cost"] != 0.25 or bets["variance_collision"] != 0.25:
+                fail(f"{t['target']}: bets fixed with variances {bets['variance_cost']}, {bets['variance_collision']} "
+                     "from no stated source (1/4 without one)")
+        elif final_batch.is_file() and ckpt.sha256(final_batch.read_bytes()) == bets["sha256"]:
+            again = certification.bet_variances(run_dir, b)
+            if not (_close(again["cost"], bets["variance_cost"]) and _close(again["collision"], bets["variance_collision"])):
+                fail(f"{t['target']}: bets fixed with variances {bets['variance_cost']}, {bets['variance_collision']}; "
+                     f"{ckpt.FINAL_BATCH} gives {again['cost']}, {again['collision']}")
+        elif final_batch.is_file():
+            fail(f"{t['target']}: its bets name a last training batch (SHA-256 {bets['sha256'][:16]}...) that is not "
+                 f"{final_batch}")
     for t in cert["targets"]:
         name = t["target"]
         try:
-            s = certification.Samples(*(arrays[f"{name}_{f}"] for f in certification.Samples.FIELDS))
+            s = certification.Samples(*(arrays[f"{name}_{f}"] for f in certification.Samples.STORED),
+                                      audit.get(f"{name}_audited", np.zeros(arrays[f"{name}_costs"].shape, bool)))
         except KeyError as e:
             fail(f"{name}: the samples file lacks {e.args[0]}")
             continue
@@ -211,21 +236,23 @@ def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Repo
         lies = lies_upper(detected, p, share["lies"]) if share["lies"] > 0 else 0
         if int(t["audit"]["lies_bound"]) != lies:
             fail(f"{name}: lie bound {t['audit']['lies_bound']} stated, {lies} recomputed")
-        if int(t["audit"]["audited"]) != int(np.count_nonzero(s.audited)):
-            fail(f"{name}: {t['audit']['audited']} audited stated, {int(np.count_nonzero(s.audited))} in the samples")
-        unverified = ~(s.audited | s.recomputed)
+        if int(t["audit"]["recomputed"]) != int(np.count_nonzero(s.recomputed)):
+            fail(f"{name}: {t['audit']['recomputed']} recomputed stated, {int(np.count_nonzero(s.recomputed))} in the samples")
+        unverified = ~s.recomputed
         hidden = min(lies, int(np.count_nonzero(unverified & ~s.collided)))
-        robust = {"verified": s.audited, "unverified": unverified, "lies": lies}
+        robust = {"unverified": unverified, "lies": lies}
+        v_cost, v_coll = float(t["bets"]["variance_cost"]), float(t["bets"]["variance_collision"])
         seq = t.get("sequential")
         if seq is None:
             if t["cost_method"] != "betting" or t["collision_method"] != "clopper-pearson":
                 fail(f"{name}: methods {t['cost_method']}, {t['collision_method']} are not the fixed-K ones")
-            cost = max(min(b, s.costs.mean()), betting_upper(s.costs, b, share["cost"], **robust))
+            cost = max(min(b, s.costs.mean()), betting_upper(s.costs, b, share["cost"], variance=v_cost, **robust))
             coll = max(k / K, _cp_upper(min(K, k + hidden), K, share["collision"]))
         else:
             horizon, first_look = int(seq["K_max"]), int(seq["block"])
-            cost = max(min(b, s.costs.mean()), cost_cs_upper(s.costs, b, share["cost"], horizon, first_look, **robust))
-            coll = max(k / K, rate_cs_upper(s.collided, share["collision"], horizon, first_look, **robust))
+            cost = max(min(b, s.costs.mean()), cost_cs_upper(s.costs, b, share["cost"], horizon, first_look,
+                                                             variance=v_cost, **robust))
+            coll = max(k / K, rate_cs_upper(s.collided, share["collision"], horizon, first_look, variance=v_coll, **robust))
             until = certification.Until(**seq["until"])
             if seq["proven"] != until.proven(coll, cost):
                 fail(f"{name}: proven {seq['proven']} stated, {until.proven(coll, cost)} recomputed")
@@ -249,7 +276,7 @@ def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Repo
                 fail(f"{name}: {int((bad & mine).sum())} of {int(mine.sum())} re-simulated samples the coordinator "
                      f"computed itself differ (sample {j} of block {int(s.iteration[j])}: cost {s.costs[j]} stated, "
                      f"{truth.costs[np.flatnonzero(pick == j)[0]]} simulated)")
-            m, n_u, N_u = int((bad & ~mine).sum()), int((~mine).sum()), int(np.count_nonzero(unverified))
+            m, n_u, N_u = int((bad & ~mine).sum()), int((~mine).sum()), int(np.count_nonzero(~(s.audited | s.recomputed)))
             if m:
                 from scipy.stats import hypergeom
 

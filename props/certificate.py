@@ -224,8 +224,25 @@ def _check_lies(lies) -> int:
     return int(lies)
 
 
+def _check_variance(variance) -> float:
+    v = float(variance)
+    if not (math.isfinite(v) and 0.0 < v <= 0.25):
+        raise ValueError(f"variance (of x = J / b in [0, 1]) must be in (0, 1/4], got {variance!r}")
+    return v
+
+
+def prior_variance(x) -> float:
+    """A variance for bets fixed before the samples they bet on, from earlier samples x in [0, 1]
+    (e.g. a run's last training batch): Waudby-Smith & Ramdas's regularised estimate,
+    (1/4 + sum (x - mean)^2) / (n + 1), at most 1/4; 1/4 without samples."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    if x.size == 0:
+        return 0.25
+    return float(min(0.25, (0.25 + np.sum((x - x.mean()) ** 2)) / (x.size + 1.0)))
+
+
 def betting_upper(costs, b: float, delta: float, c: float = BET_TRUNCATION, *, verified=None, unverified=None,
-                  lies: int = 0) -> float:
+                  lies: int = 0, variance: float | None = None) -> float:
     """One-sided betting upper bound (Waudby-Smith & Ramdas 2024) on E[J] for J in [0, b].
 
     On x = J / b: U = inf{m >= mean : max_{t<=n} K_t(m) >= 1/delta} (1 if no m < 1 qualifies), K_t
@@ -244,6 +261,11 @@ def betting_upper(costs, b: float, delta: float, c: float = BET_TRUNCATION, *, v
     bound on how many of the positions marked `unverified` (n,) bool (default: all) differ from the
     truth. The bound then holds for the true costs: it is the smallest m at which the capital of
     every sequence within `lies` changes of those positions reaches 1/delta (_log_wealth).
+
+    variance: bets fixed before any sample, lambda = sqrt(2 log(1/delta) / (n variance)) for every
+    t (variance of x = J / b, e.g. prior_variance of earlier samples): they depend on no value of
+    these samples, so no liar can steer them, and the bound depends on nothing but the samples and
+    the lies allowed (not on which samples an audit's coins picked).
     """
     b, delta = _check_b(b), _check_delta(delta)
     if not (0.0 < c < 1.0):
@@ -255,7 +277,10 @@ def betting_upper(costs, b: float, delta: float, c: float = BET_TRUNCATION, *, v
     if verified is not None and np.asarray(verified).shape != (n,):
         raise ValueError(f"verified must have shape ({n},), got {np.asarray(verified).shape}")
     cand = _candidates(n, lies, unverified)
-    lam = _predictable_bets(x, delta, verified)
+    if variance is None:
+        lam = _predictable_bets(x, delta, verified)
+    else:
+        lam = np.full(n, math.sqrt(2.0 * math.log(1.0 / delta) / (n * _check_variance(variance))))
     target = math.log(1.0 / delta)
     f = lambda m: _log_wealth(m, x, lam, c, cand, lies) - target  # noqa: E731
     floor = float(costs.mean())  # b * mean(x) may differ from it in the last bit

@@ -30,8 +30,8 @@ import math
 
 import numpy as np
 
-from .certificate import (BET_TRUNCATION, _candidates, _check_b, _check_costs, _check_delta, _check_lies, _invert,
-                          _running_estimates)
+from .certificate import (BET_TRUNCATION, _candidates, _check_b, _check_costs, _check_delta, _check_lies, _check_variance,
+                          _invert, _running_estimates)
 
 
 def designs(horizon: int, first: int) -> np.ndarray:
@@ -59,10 +59,11 @@ def _mixed_log_wealth(m: float, x: np.ndarray, lams: np.ndarray, c: float, cand,
 
 
 def cs_upper(x, delta: float, horizon: int, first: int, *, verified=None, unverified=None, lies: int = 0,
-             c: float = BET_TRUNCATION) -> float:
+             c: float = BET_TRUNCATION, variance: float | None = None) -> float:
     """U_t at t = len(x) of the (1 - delta) upper confidence sequence for E[x], x: (t,) in [0, 1] in
     the order drawn, with bets tuned to the schedule (horizon: the most samples it may take; first:
-    its first look). 1 means vacuous."""
+    its first look). variance: each design's bet fixed before any sample from this variance of x
+    (props.certificate.betting_upper), instead of the running estimate. 1 means vacuous."""
     delta = _check_delta(delta)
     lies = _check_lies(lies)
     x = np.asarray(x, dtype=np.float64)
@@ -74,7 +75,9 @@ def cs_upper(x, delta: float, horizon: int, first: int, *, verified=None, unveri
     if verified is not None and np.asarray(verified).shape != (n,):
         raise ValueError(f"verified must have shape ({n},), got {np.asarray(verified).shape}")
     sizes = designs(horizon, first)
-    lams = np.sqrt(2.0 * math.log(sizes.size / delta) / (sizes[:, None] * _running_estimates(x, verified)[None, :]))
+    sigma2 = (_running_estimates(x, verified) if variance is None
+              else np.full(n, _check_variance(variance)))
+    lams = np.sqrt(2.0 * math.log(sizes.size / delta) / (sizes[:, None] * sigma2[None, :]))
     cand = _candidates(n, lies, unverified)
     target = math.log(1.0 / delta)
     f = lambda m: _mixed_log_wealth(m, x, lams, c, cand, lies) - target  # noqa: E731

@@ -20,7 +20,7 @@ from coordinator import certification, ledger, verify
 from coordinator.cli import app
 from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
-from props.certificate import betting_upper, lies_upper
+from props.certificate import betting_upper, lies_upper, prior_variance
 from props.sampling import SamplingPlan, context_seeds, gains_from_draws, standard_draws
 from rollout_worker.tasks import make_task
 from rollout_worker.worker import WorkerConfig, start_processes
@@ -46,8 +46,9 @@ def verified(path) -> tuple[int, str]:
     return code, out.getvalue()
 
 
-def samples_of(arrays, name) -> certification.Samples:
-    return certification.Samples(*(arrays[f"{name}_{f}"] for f in SAMPLE_FIELDS))
+def samples_of(arrays, name, audit=None) -> certification.Samples:
+    audited = audit[f"{name}_audited"] if audit is not None else np.zeros(arrays[f"{name}_costs"].shape, bool)
+    return certification.Samples(*(arrays[f"{name}_{f}"] for f in certification.Samples.STORED), audited)
 
 
 @pytest.mark.slow
@@ -58,6 +59,8 @@ def test_start_certifies_the_car_policy_and_its_mean_gains_on_held_out_samples(t
          "--no-display"], capture_output=True, text=True, timeout=200)
     assert r.returncode == 0, r.stderr[-3000:]
     cert, final, arrays = load(tmp_path / "run")
+    with np.load(tmp_path / "run" / cert["samples"]["audit_file"], allow_pickle=False) as z:
+        audit = {k: z[k] for k in z.files}
     assert cert["schema"] == "props.certificate/1" and cert["held_out"] is True
     assert [t["target"] for t in cert["targets"]] == ["policy", "controller"]
     config = json.loads((tmp_path / "run" / "config.json").read_text())
@@ -76,7 +79,7 @@ def test_start_certifies_the_car_policy_and_its_mean_gains_on_held_out_samples(t
     assert cert["seeds"]["root"] == 4 and cert["seeds"]["purpose"] == "certify" and cert["seeds"]["first_iteration"] == final["iteration"] + 2
     for t in cert["targets"]:
         name, K, it = t["target"], t["K"], t["iteration"]
-        s = samples_of(arrays, name)
+        s = samples_of(arrays, name, audit)
         assert K == 600 and s.gains.shape == (600, 4) and it == final["iteration"] + 2 + (name == "controller")
         # Drawn from the certification streams of (seed, it), which no training batch uses.
         idx = np.arange(K)
@@ -100,16 +103,20 @@ def test_start_certifies_the_car_policy_and_its_mean_gains_on_held_out_samples(t
         lies = lies_upper(0, 0.25, d_t * certification.LIES_SHARE)
         assert t["audit"]["lies_bound"] == lies and 15 <= lies <= 30
         k = int(s.collided.sum())
-        unverified = ~(s.audited | s.recomputed)
-        assert 0.15 * K < s.audited.sum() < 0.35 * K  # the coins, p = 0.25
+        unverified = ~s.recomputed
+        assert 0.15 * K < s.audited.sum() < 0.35 * K and not s.recomputed.any()  # the coins, p = 0.25; no lie
         hidden = min(lies, int((unverified & ~s.collided).sum()))
+        # The bets are fixed from the last training batch, before any certification sample.
+        with np.load(tmp_path / "run" / "final_batch.npz") as z:
+            assert t["bets"]["variance_cost"] == pytest.approx(prior_variance(z["costs"] / b), rel=1e-12)
         assert t["collisions"] == k and t["collision_rate"] == k / K
         assert t["collision_bound"] == pytest.approx(stats.beta.ppf(1 - d_each, k + hidden + 1, K - k - hidden), rel=1e-12)
         assert t["cost_mean"] == pytest.approx(s.costs.mean(), rel=1e-12)
-        assert t["cost_bound"] == pytest.approx(betting_upper(s.costs, b, d_each, verified=s.audited, unverified=unverified,
-                                                              lies=lies), rel=1e-12)
+        v = t["bets"]["variance_cost"]
+        assert t["cost_bound"] == pytest.approx(betting_upper(s.costs, b, d_each, unverified=unverified, lies=lies, variance=v),
+                                                rel=1e-12)
         # Widened by the lies that could have escaped: above the bound with none.
-        assert t["cost_bound"] > betting_upper(s.costs, b, d_each) and s.costs.mean() <= t["cost_bound"] <= b
+        assert t["cost_bound"] > betting_upper(s.costs, b, d_each, variance=v) and s.costs.mean() <= t["cost_bound"] <= b
         assert t["text"] in r.stderr and t["text"].startswith("claim 1, held-out, 600 rollouts")
     assert cert["joint"] in r.stderr.replace("\n", " ") or "claim 1" in r.stderr
     assert final["certificate"] == {k: v for k, v in cert.items() if k != "time"}
@@ -137,8 +144,15 @@ def test_certify_later_is_a_new_claim_on_fresh_seeds_that_overwrites_nothing_and
     run = tmp_path / "a"
     first, final, arrays = load(run)
     one = (run / "certificates" / "0001.json").read_bytes(), (run / "certificates" / "0001.npz").read_bytes()
-    # Later, on the same bus and with a fresh worker, the same K and gains: claim 2, on seeds no claim drew.
+    # Later, on the same bus and with a fresh worker, the same K and gains: the same request, already
+    # claimed: its certificate back, nothing drawn, nothing spent.
     r = runner.invoke(app, ["certify", str(run), "--listen", endpoint, "--local-workers", "1"])
+    assert r.exit_code == 0, r.output
+    again, _, _ = load(run)
+    assert {k: v for k, v in again.items() if k != "time"} == {k: v for k, v in first.items() if k != "time"}
+    assert [e.number for e in ledger.read(run).entries] == [1]
+    # Another K: claim 2, on seeds no claim drew.
+    r = runner.invoke(app, ["certify", str(run), "--samples", "200", "--listen", endpoint, "--local-workers", "1"])
     assert r.exit_code == 0, r.output
     second, _, arrays2 = load(run)
     assert second["claim"] == 2 and [t["iteration"] for t in second["targets"]] == [final["iteration"] + 4, final["iteration"] + 5]
@@ -146,7 +160,7 @@ def test_certify_later_is_a_new_claim_on_fresh_seeds_that_overwrites_nothing_and
     level = 1 - ledger.spent([1, 2], 0.05)
     assert second["ledger"]["joint_level_so_far"] == pytest.approx(level) and f"{100 * level:.4g}%" in second["joint"]
     for t in second["targets"]:
-        assert t["text"] in r.output.replace("\n", "")
+        assert t["K"] == 200 and t["text"] in r.output.replace("\n", "")
     # Explicit gains certify that controller: claim 3, fresh seeds again.
     r = runner.invoke(app, ["certify", str(run), "--samples", "100", "--gains", "x0=1,x1=1,x2=1,x3=1.5",
                             "--listen", endpoint, "--local-workers", "1"])
@@ -196,20 +210,16 @@ def test_certify_of_an_unfinished_run_says_how_to_continue_it(tmp_path):
 
 
 def assert_same_claim(got_dir, ref_dir) -> None:
-    """The same claim of the same run settings: the same samples, blocks, numbers and collision bound;
-    the cost bound within 1% (its bets come from the audited samples, picked by fresh coins each time,
-    which must stay unpredictable: docs/algorithms.md, "Lies that escaped the audit")."""
+    """The same claim of the same run settings, byte for byte but the run id: the same samples and
+    the same certificate, whatever the audit's coins picked (with no lie caught the claim does not
+    depend on them: docs/algorithms.md, "Lies that escaped the audit")."""
     got, _, a = load(got_dir)
     ref, _, b = load(ref_dir)
     assert got["claim"] == ref["claim"] == 1
-    for key in ("gains", "seeds", "costs", "collided", "iteration", "index"):
+    for key in certification.Samples.STORED:
         for t in ("policy", "controller"):
             np.testing.assert_array_equal(a[f"{t}_{key}"], b[f"{t}_{key}"])
-    for x, y in zip(got["targets"], ref["targets"]):
-        for key in ("iteration", "blocks", "K", "delta", "deltas", "cost_mean", "collisions"):
-            assert x[key] == y[key], key
-        assert x["cost_bound"] == pytest.approx(y["cost_bound"], rel=1e-2)
-        assert x["collision_bound"] == pytest.approx(y["collision_bound"], rel=5e-2)
+    assert got["targets"] == ref["targets"]
 
 
 @pytest.mark.slow

@@ -204,11 +204,12 @@ def test_the_certified_samples_are_held_out_distinct_and_the_tasks_own(certified
         # The published claim is the coordinator's function of all K at its share of claim 1's delta
         # (coordinator/ledger.py), widened for the lies its audit may have missed.
         share = certification.shares(ledger.delta_of(1, DELTA), 2, claim["audit"]["probability"])
-        s = certification.Samples(*(certified["arrays"][f"{name}_{f}"] for f in certification.Samples.FIELDS))
-        whole = certification.bounds(s, b, share, claim["audit"]["probability"], claim["audit"]["detected"])
+        s = certification.Samples(*(certified["arrays"][f"{name}_{f}"] for f in certification.Samples.STORED), np.zeros(K, bool))
+        bets = {"cost": claim["bets"]["variance_cost"], "collision": claim["bets"]["variance_collision"]}
+        whole = certification.bounds(s, b, share, claim["audit"]["probability"], claim["audit"]["detected"], None, bets)
         assert claim["cost_bound"] == whole["cost_bound"] and claim["collision_bound"] == whole["collision_bound"]
         assert claim["delta"] == share["target"] and claim["collisions"] == whole["collisions"] == int(collided.sum())
-        assert claim["audit"]["detected"] == 0 and claim["audit"]["audited"] == int(s.audited.sum()) > 0.2 * K
+        assert claim["audit"]["detected"] == 0 and claim["audit"]["recomputed"] == 0
     assert np.intersect1d(*seen).size == 0
 
 

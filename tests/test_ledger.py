@@ -36,10 +36,13 @@ def test_each_reservation_gets_the_next_number_and_fresh_blocks_unless_it_is_the
     led, b = led.reserve("B", 3)
     assert (b.number, b.blocks) == (2, (2, 5))
     led = led.claim(1, [0, 1], "certificates/0001.json", "0" * 64, "x")
-    # Claimed: the same request again is a new claim with new seeds.
-    led, a3 = led.reserve("A", 2)
-    assert (a3.number, a3.blocks) == (3, (5, 7))
-    assert led.iteration(a3.blocks[0]) == 17
+    # Claimed: the same request again gets that claim back (nothing drawn, nothing spent); another
+    # request is a new claim on new seeds.
+    again, a3 = led.reserve("A", 2)
+    assert again is led and (a3.number, a3.status) == (1, ledger.CLAIMED)
+    led, c = led.reserve("C", 2)
+    assert (c.number, c.blocks) == (3, (5, 7))
+    assert led.iteration(c.blocks[0]) == 17
     assert led.joint_level() == pytest.approx(1 - ledger.delta_of(1, 0.05))
     with pytest.raises(ValueError, match="made already"):
         led.claim(1, [0], "f", "0" * 64, "")

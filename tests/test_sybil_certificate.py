@@ -42,6 +42,20 @@ MU, SIGMA = [1.55, 1.55, 1.55, 1.55], 0.4
 DELTA, P_AUDIT, K, LEASE = 0.05, 0.25, 400, 4
 
 
+def _pilot_bets() -> dict:
+    """The bets' variances fixed before any certification sample, as a run fixes them from its last
+    training batch: 300 rollouts of the policy on training contexts."""
+    from props.certificate import prior_variance
+
+    task = make_task({"name": "quadratic", "version": 2, "params": PARAMS})
+    plan = SamplingPlan(np.array(MU), np.full(4, SIGMA))
+    r = task.simulate(draw_gains(plan, 1, 0, np.arange(300)), context_seeds(1, 0, np.arange(300)))
+    return {"cost": prior_variance(r.costs / PARAMS["bound"]), "collision": prior_variance(r.collided.astype(float))}
+
+
+BETS = _pilot_bets()
+
+
 def _book(task, plan, seed: int, it: int, lie) -> LeaseBook:
     """A complete certification LeaseBook of K samples as leases of LEASE samples from fresh ids
     would fill it; lie(costs, collided) -> (costs, collided, lied) alters one lease's results."""
@@ -98,8 +112,8 @@ def _attacked_claim(task, plan, seed: int, r: int, strategy: str, rng) -> tuple[
     s = certification.Samples.concat([b.samples for b in blocks])
     detected = sum(b.detected for b in blocks)
     seq = (2 * K, K) if strategy == "adaptive" else None
-    got = certification.bounds(s, float(task.cost_bound), share, P_AUDIT, detected, seq)
-    no_widening = certification.bounds(s, float(task.cost_bound), {**share, "lies": 0.0}, P_AUDIT, detected, seq)
+    got = certification.bounds(s, float(task.cost_bound), share, P_AUDIT, detected, seq, BETS)
+    no_widening = certification.bounds(s, float(task.cost_bound), {**share, "lies": 0.0}, P_AUDIT, detected, seq, BETS)
     return got, no_widening
 
 
@@ -224,6 +238,8 @@ def test_a_sybil_liar_on_the_bus_leaves_the_certificate_above_the_truth_and_the_
     task = make_task(cert["task"])
     with np.load(attacked_dir / "certificate_batch.npz", allow_pickle=False) as z:
         arrays = {k: z[k] for k in z.files}
+    with np.load(attacked_dir / cert["samples"]["audit_file"], allow_pickle=False) as z:
+        arrays.update({k: z[k] for k in z.files})
     escaped = 0
     for t, h in zip(cert["targets"], fair["targets"]):
         cost, p_coll = quadratic_truth(MU, SIGMA if t["target"] == "policy" else None, PARAMS)
