@@ -66,7 +66,9 @@ class LeaseRecord:
     deadline: float
     due: float = 0.0  # when it should be in at the worker's measured rate; a backup only after that
     backup_of: int | None = None  # the lease this one duplicates (tail of a batch)
-    has_backup: bool = False
+    has_backup: bool = False  # a backup by a proven worker is out: no other
+    weak_backup: bool = False  # a backup by an id on probation is out: one by a proven worker may still come
+    weak: bool = False  # this lease is a backup given to an id on probation
     open: bool = True
     key: str = ""  # 128 random bits (hex), known only to the holder: its results must carry them
 
@@ -182,8 +184,9 @@ class LeaseBook:
         typical peer's rate as the coordinator measured it (0: none yet), which bounds how long a
         lease may take whatever rate is claimed (PEER_SLACK); cap: at most this many samples in a
         new lease (0: a backup or nothing; None: no cap), the budget of unproven workers; backups:
-        whether it may be given a backup copy (not to unproven ids: a lease has one backup, and
-        new ids backing up each other's hoarded leases kept honest workers from finishing them)."""
+        False for an id on probation, whose backup copy is "weak": it does not keep a proven worker
+        from backing up the same lease (a lease has one backup, and new ids backing up each other's
+        hoarded leases kept honest workers from finishing them)."""
         if sum(1 for r in self.leases.values() if r.open and r.worker == worker and r.backup_of is None) >= self.MAX_OPEN:
             return None
         if ref_rate > 0:
@@ -205,8 +208,6 @@ class LeaseBook:
             open_ = free & (self._owner < 0)
             start, stop = _first_run(open_ if open_.any() else free, k, self.policy.max_size if cap is None else k)
             return self._issue(worker, start, stop, rate_for_time, now)
-        if not backups:
-            return None
         # Backups only of stragglers: a copy of a lease that is on time just burns a core that the next
         # batch could use (measured: most early backups lost the race and were thrown away).
         for rec in sorted(self.leases.values(), key=lambda r: r.issued):
@@ -214,12 +215,18 @@ class LeaseBook:
             # rate, before any rate was measured, is not waited for beyond PEER_SLACK peers' time).
             due = rec.due if ref_rate <= 0 else min(rec.due, rec.issued + self.policy.backup_factor * (rec.stop - rec.start)
                                                        * self.PEER_SLACK / ref_rate)
-            if rec.open and rec.backup_of is None and not rec.has_backup and rec.worker != worker and now >= due:
+            taken = rec.has_backup or (not backups and rec.weak_backup)
+            if rec.open and rec.backup_of is None and not taken and rec.worker != worker and now >= due:
                 todo = np.flatnonzero(~self.filled[rec.start : rec.stop])
                 if todo.size:
-                    rec.has_backup = True
-                    return self._issue(worker, rec.start + int(todo[0]), rec.start + int(todo[-1]) + 1, rate_for_time, now,
+                    if backups:
+                        rec.has_backup = True
+                    else:
+                        rec.weak_backup = True
+                    copy = self._issue(worker, rec.start + int(todo[0]), rec.start + int(todo[-1]) + 1, rate_for_time, now,
                                        backup_of=rec.lease)
+                    copy.weak = not backups
+                    return copy
         return None
 
     def _issue(self, worker, start, stop, rate, now, backup_of=None) -> LeaseRecord:
@@ -240,7 +247,10 @@ class LeaseBook:
             rec.open = False
             self.cover[rec.start : rec.stop] -= 1
             if rec.backup_of is not None:  # a lost backup may be replaced by another
-                self.leases[rec.backup_of].has_backup = False
+                if rec.weak:
+                    self.leases[rec.backup_of].weak_backup = False
+                else:
+                    self.leases[rec.backup_of].has_backup = False
 
     def known(self, lease: int) -> LeaseRecord | None:
         return self.leases.get(lease)
