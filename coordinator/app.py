@@ -76,7 +76,8 @@ def local_worker_config(config: RunConfig, conf) -> WorkerConfig:
 
     return WorkerConfig(
         connect=local_worker_targets(config.connect, bus.endpoints(conf, "listen"), config.worker_zenoh_config),
-        run=config.run_id, worker_id=f"local-{config.run_id}",
+        # With a worker profile (a certificate) the id is its certificate's CN: the secure router binds ids to it.
+        run=config.run_id, worker_id="" if config.worker_zenoh_config else f"local-{config.run_id}",
         zenoh_config=config.worker_zenoh_config, exit_when_done=True, link_lease_ms=config.link_lease_ms,
         warm_up=config.task,
     )

@@ -53,9 +53,10 @@ def test_a_worker_with_its_own_certificate_is_never_told_it_is_denied(open_as, p
     k = run_keys()
     coord = open_as("coordinator")
     held.append(bus.token(coord, k.alive_coordinator))
-    held.append(serve(coord, k.lease, Wait(run=k.run, it=0, retry_s=0.1, reason="run finished", finished=True).encode()))
+    # On the secure profile a worker asks on its own key (props/<run>/lease/<its certificate's CN>).
+    held.append(serve(coord, k.leases, Wait(run=k.run, it=0, retry_s=0.1, reason="run finished", finished=True).encode()))
     held.append(serve(coord, k.policy, b"policy"))
-    config = WorkerConfig(connect=(endpoint,), run=k.run, worker_id="right-identity", exit_when_done=True, link_lease_ms=1000,
+    config = WorkerConfig(connect=(endpoint,), run=k.run, exit_when_done=True, link_lease_ms=1000,
                           zenoh_config=str(profile("worker-secure.json5", pki["certs"], pki["tmp"])))
     with caplog.at_level(logging.INFO, logger="props.worker"):
         code = Worker(config).run()

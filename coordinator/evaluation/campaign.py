@@ -123,7 +123,8 @@ class BusConfig:
         """The config of the campaign's local workers: the routers it joins, else the one it
         embeds (listening on `listening`), with the workers' own profile."""
         return WorkerConfig(connect=local_worker_targets(self.connect, listening, self.worker_zenoh_config),
-                            worker_id=f"local-{prefix}", zenoh_config=self.worker_zenoh_config, link_lease_ms=self.link_lease_ms)
+                            worker_id="" if self.worker_zenoh_config else f"local-{prefix}",  # secure: the CN
+                            zenoh_config=self.worker_zenoh_config, link_lease_ms=self.link_lease_ms)
 
 
 class Campaign:
