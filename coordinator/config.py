@@ -74,7 +74,8 @@ class RunConfig:
     pipeline_depth: int = _doc(0, "0: the paper's loop (batch k's policy from batches <= k - 1); 1: from batches <= k - 2, so workers draw batch k while the coordinator updates (PROPS only; docs/algorithms.md).")
     audit_fraction: float = _doc(0.02, "Share of each worker's samples in every batch the coordinator re-simulates (at least one); a mismatch quarantines the worker.")
     certify_audit_fraction: float = _doc(0.25, "The same share for the held-out certification samples, the certificate's own data.")
-    certify_samples: int = _doc(-1, "Held-out rollouts that certify the final policy and its mean gains after the stopping rule (default: 10 M; 0: none).")
+    certify_samples: int = _doc(-1, "Held-out rollouts that certify the final policy and its mean gains after the stopping rule (default: 10 times M; 0: none); with certify_until, the most drawn.")
+    certify_until: str = _doc("", "Certify sequentially: draw blocks until the anytime-valid bounds prove the target, e.g. collision=0.05 or collision=0.05,cost=4.5[,block=500], or certify_samples are in ('not proven'); '' for a fixed K.")
     run_id: str = _doc("", "Run id, the key chunk of every message of the run (default: <task>-<random>).")
     run_dir: str = _doc("", "Run directory for config, progress, checkpoints and the final policy (default: runs/<run id>).")
     listen: tuple[str, ...] = _doc((), "Endpoint(s) of the embedded router (default: the --zenoh-config file's, else tcp/127.0.0.1:7447; tcp/0.0.0.0:7447 for other hosts).")
@@ -109,6 +110,14 @@ class RunConfig:
         """The settings checked without importing anything: a bad number is refused at once."""
         def bad(name, why):
             raise ConfigError(f"setting '{name}': {why}")
+
+        if self.certify_until:
+            from .certification import parse_until  # light: numpy and props.sampling
+
+            try:
+                parse_until(self.certify_until)
+            except ValueError as e:
+                bad("certify_until", str(e))
 
         if not 2 <= self.M <= MAX_SAMPLES:
             bad("M", f"must be an integer in [2, {MAX_SAMPLES}] (the protocol's MAX_SAMPLES), got {self.M!r}")

@@ -148,3 +148,20 @@ def test_each_failure_is_one_line_and_the_exit_code_says_it(copy):
     lines = out.getvalue().splitlines()
     assert lines and all(line.startswith("FAILED ") for line in lines) and any("delta_claim 0.05" in x for x in lines), lines
     assert verify.main(copy / "nothing-here", 0, out=io.StringIO()) == verify.EXIT_FAILED
+
+
+@pytest.mark.slow
+def test_props_coord_verify_exits_0_on_a_genuine_certificate_and_1_on_an_edited_one(copy):
+    """The command an auditor types: no bus, no coordinator; exit status as verify.main's."""
+    from typer.testing import CliRunner
+
+    from coordinator.cli import app
+
+    good = CliRunner().invoke(app, ["verify", str(copy), "--resimulate", "5"])
+    assert good.exit_code == 0, good.output
+    cert = copy / "certificate.json"
+    body = json.loads(cert.read_text())
+    body["targets"][0]["cost_bound"] = body["targets"][0]["cost_bound"] * 0.5
+    cert.write_text(json.dumps(body))
+    bad = CliRunner().invoke(app, ["verify", str(cert), "--resimulate", "0"])
+    assert bad.exit_code == 1 and "Traceback" not in bad.output, bad.output

@@ -156,3 +156,23 @@ def stop(
         except (StopRefused, ValueError) as e:
             fail(str(e), 1)
     console.print(f"run {escape(run)} stops after iteration {rec['iteration']} (asked by {escape(by)})", highlight=False)
+
+
+@app.command()
+def router(listen: o.Listen = None, zenoh_config: o.ZenohConfig = None) -> None:
+    """A standalone Zenoh router from this Python package (no zenohd needed), any profile, the secure
+    one included (--zenoh-config deploy/zenoh/router-secure.json5). Coordinators (--connect) and
+    workers join it; a coordinator can then be killed and resumed while the workers stay connected.
+    Runs until Ctrl-C or SIGTERM."""
+    import threading
+
+    from ..router import serve_router
+
+    stop = threading.Event()
+    with stop_on_sigterm(stop):
+        try:
+            serve_router(tuple(listen or ()), zenoh_config, stop=stop, on_ready=lambda text: console.print(text, highlight=False))
+        except KeyboardInterrupt:
+            pass
+        except (ValueError, FileNotFoundError, ConnectionError) as e:
+            fail(str(e))

@@ -64,6 +64,7 @@ TensorBoard = Annotated[Optional[Path], typer.Option(
     "--tensorboard", metavar="DIR", help="Write TensorBoard event files to DIR/<run id>: the progress as scalars "
     "(cost, bounds, collisions, mu, sigma, rollouts/s) and trajectory figures; needs pip install 'props-zenoh[tensorboard]'.")]
 StateKey = Annotated[Optional[str], run_setting("state_key", metavar="FILE")]
+CertifyUntil = Annotated[Optional[str], run_setting("certify_until", metavar="TARGET")]
 FiguresEvery = Annotated[Optional[int], typer.Option(
     "--tensorboard-figures-every", min=0, metavar="K", help="With --tensorboard: the policy's rollouts as an image "
     "every K iterations and at the last one (0: never; default 10); tasks with positions only, drawn by a low-priority "

@@ -6,6 +6,7 @@ import json
 import threading
 import time
 from pathlib import Path
+from typing import Annotated
 
 import typer
 from rich.console import Console
@@ -21,8 +22,9 @@ from .common import (
 START_SETTINGS = ("task", "algorithm", "M", "batch_seconds", "L", "delta", "seed", "bound_threshold", "collision_threshold",
                   "max_iterations", "pipeline_depth", "certify_samples", "run_id", "run_dir", "listen", "connect", "zenoh_config",
                   "worker_zenoh_config", "local_workers", "coordinator_threads", "tensorboard", "tensorboard_figures_every",
-                  "state_key")
-CERTIFY_SETTINGS = ("listen", "connect", "zenoh_config", "worker_zenoh_config", "local_workers", "certify_samples")
+                  "state_key", "certify_until")
+CERTIFY_SETTINGS = ("listen", "connect", "zenoh_config", "worker_zenoh_config", "local_workers", "certify_samples",
+                    "certify_until")
 
 
 @app.command()
@@ -35,7 +37,7 @@ def start(
     worker_zenoh_config: o.WorkerZenohConfig = None, local_workers: o.LocalWorkers = None,
     coordinator_threads: o.CoordinatorThreads = None, config: o.ConfigFile = None, resume: o.Resume = None,
     display: o.Display = True, tensorboard: o.TensorBoard = None, tensorboard_figures_every: o.FiguresEvery = None,
-    state_key: o.StateKey = None,
+    state_key: o.StateKey = None, certify_until: o.CertifyUntil = None,
 ) -> None:
     """Run policy search to its stopping rule: PAC bound <= --bound-threshold, or --max-iterations.
 
@@ -170,23 +172,42 @@ def closing_text(result: dict) -> str:
 def certify(
     run_dir: o.RunDir, certify_samples: o.CertifySamples = None, gains: o.Gains = "mean", listen: o.Listen = None,
     connect: o.Connect = None, zenoh_config: o.ZenohConfig = None, worker_zenoh_config: o.WorkerZenohConfig = None,
-    local_workers: o.LocalWorkers = None,
+    local_workers: o.LocalWorkers = None, certify_until: o.CertifyUntil = None,
 ) -> None:
     """Certify a finished run on held-out rollouts: its final Gaussian policy, and one gain vector
-    (the controller a robot runs), each on K samples drawn after they were fixed, from seed streams no
-    training batch uses. Writes certificate.json and certificate_batch.npz and publishes the
-    certificate; the same K and gains give the same certificate as the run's own (K: the run's
-    --certify-samples, else 10 M)."""
-    from .. import certification
-
+    (the controller a robot runs), each on K samples drawn after they were fixed, from seed blocks no
+    training batch and no earlier claim used. Each call is the run's next claim in its ledger
+    (certificates/NNNN.json, certificate.json the latest), and every claim ever made for the run holds
+    jointly at the level printed; the same request again returns its earlier claim (K: the run's
+    --certify-samples, else 10 times M)."""
     cfg, job = certification_job(run_dir, given(locals(), *CERTIFY_SETTINGS), gains)
     result = run(cfg, False, False, console, certify_only=job)
     if result.get("interrupted"):
-        console.print("[yellow]interrupted[/]; nothing is certified until all K samples are in: run the same command again", soft_wrap=True)
+        console.print("[yellow]interrupted[/]; nothing is certified until its samples are in: run the same command "
+                      "again (it takes up the same reservation)", soft_wrap=True)
         raise typer.Exit(130)
-    for t in result["certificate"]["targets"]:
+    cert = result["certificate"]
+    for t in cert["targets"]:
         console.print(f"[bold]certificate[/] ({t['target']}): {t['text']}", soft_wrap=True)
-    console.print(f"wrote {run_dir / certification.CERTIFICATE} and {run_dir / certification.CERTIFICATE_BATCH}", soft_wrap=True)
+    if cert.get("joint"):
+        console.print(cert["joint"], soft_wrap=True)
+    claim = cert.get("claim")
+    console.print(f"wrote {run_dir / 'certificates' / f'{claim:04d}.json'} (claim {claim})" if isinstance(claim, int)
+                  else f"wrote {run_dir / 'certificate.json'}", soft_wrap=True)
+
+
+@app.command()
+def verify(
+    path: Annotated[Path, typer.Argument(metavar="CERTIFICATE", help="A certificate file (certificates/NNNN.json, certificate.json) or a run directory.")],
+    resimulate: Annotated[int, typer.Option(min=0, metavar="N", help="Random samples re-simulated here with the named task version.")] = 100,
+) -> None:
+    """Check a certificate offline, with no bus and no coordinator: every bound recomputed from its
+    samples file, the file's SHA-256, N samples re-simulated with the named task version, and the
+    seeds the stated certification blocks (disjoint from training). Exit 0 only when all holds;
+    one line per failure otherwise."""
+    from .. import verify as check
+
+    raise typer.Exit(check.main(path, resimulate))
 
 
 def certification_job(run_dir: Path, options: dict, gains: str) -> tuple[RunConfig, tuple[dict, list]]:
@@ -202,7 +223,8 @@ def certification_job(run_dir: Path, options: dict, gains: str) -> tuple[RunConf
         if not final_path.is_file():
             raise ConfigError(f"{run_dir} has not finished (no final_policy.json); continue it with props-coord start --resume {run_dir}")
         final = json.loads(final_path.read_text())
-        targets = certification.targets(final, certification.parse_gains(gains, final["gain_names"], final["mu"]))
+        targets = certification.targets(final, certification.parse_gains(gains, final["gain_names"], final["mu"]),
+                                        until=certification.parse_until(cfg.certify_until))
         if cfg.certify_samples == 0:
             raise ConfigError("--certify-samples 0 certifies nothing; give K >= 1")
     except (ConfigError, certification.GainsError, ValueError) as e:
