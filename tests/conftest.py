@@ -90,3 +90,24 @@ def two_hosts():
     finally:
         for ns in made:
             _ip("netns", "del", ns, check=False)
+
+
+# `pytest -m "not slow"` is the fast part a developer runs while working (the README's command and CI
+# run everything). Slow: every test that opens a bus endpoint or starts a run, a worker, a router or
+# a browser, found by the fixtures it asks for and, for the modules that start those themselves
+# (subprocesses of props-coord or props-worker), by module; plus the tests marked slow by hand.
+SLOW_FIXTURES = {"endpoint", "run_in_thread", "two_hosts", "client", "live", "reference", "interrupted", "car_run",
+                 "undisturbed", "overshoot", "dashboard", "browser"}
+SLOW_MODULES = {"test_api", "test_batch_seconds", "test_certification", "test_certification_coverage", "test_checkpoint",
+                "test_cli", "test_cli_output", "test_conformance", "test_dashboard", "test_deploy", "test_evaluate",
+                "test_faults", "test_first_hour", "test_gymnasium_task", "test_inrun_bound_interface", "test_lifecycle",
+                "test_multihost", "test_pipeline", "test_plugin_mujoco", "test_resume_damaged", "test_router",
+                "test_runtime", "test_secure_bus", "test_stop", "test_sybil_certificate", "test_tensorboard_export",
+                "test_worker_hostile", "test_worker_keys", "test_worker_reports", "test_worker_start"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        if module in SLOW_MODULES or SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

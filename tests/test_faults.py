@@ -105,7 +105,7 @@ def test_workers_sigkilled_at_random_moments_and_replaced(tmp_path, endpoint, re
         while run.thread.is_alive() and len(kills) < KILLS and time.monotonic() < deadline:
             time.sleep(rng.uniform(0.1, 0.8))  # a random moment...
             c = run.coordinator
-            cur = getattr(c, "current", None) if c else None
+            cur = c.current if c and c.published else None
             if cur is None or kills.count(cur.it) >= 2:  # spread the kills over the run
                 continue
             # ... and a victim that holds work right now, so that the kill loses a lease in flight.

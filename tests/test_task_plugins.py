@@ -153,6 +153,7 @@ def test_props_worker_lists_the_tasks_it_can_run(tmp_path):
     assert "props-zenoh 0.1.0" in lines["car"]
 
 
+@pytest.mark.slow
 def test_the_suite_stays_green_with_a_users_plugin_installed_beside_it(tmp_path):
     """A user's own task (prepare left to the default, as docs/tasks.md allows) installed beside the
     project: the task-contract tests still pass (before: `assert task.prepare(seeds) is not None`
