@@ -379,7 +379,7 @@ def text(target: dict, number: int) -> str:
     """One target of claim j as a person reads it, e.g. "claim 1, held-out, 3000 rollouts: the
     controller with gains (0.71, 0.8, 6.9, 8) collides in <= 7.9% of random contexts and its
     expected cost is <= 3.1 (see the joint level of claim 1)"."""
-    from .display import bound_text
+    from .display import bound_claim
 
     whom = (f"the controller with gains ({', '.join(f'{g:.3g}' for g in target['gains'])})" if "gains" in target
             else "the final policy (gains drawn from it)")
@@ -394,8 +394,9 @@ def text(target: dict, number: int) -> str:
                 f"; {asked}: not proven in {seq['K_max']} rollouts ({', '.join(k for k, v in seq['proven'].items() if not v)})")
     if target.get("audit", {}).get("probability", 1.0) <= 0.0:
         tail += "; no sample was audited: this holds only if every worker reported its rollouts truly"
-    return (f"claim {number}, held-out, {target['K']} rollouts: {whom} {coll_text} and its expected cost is <= "
-            f"{bound_text(target['cost_bound'], target['b'])}{tail}")
+    cost = bound_claim(target["cost_bound"], target["b"])
+    cost_text = f"its expected cost is {cost}" if cost.startswith("<=") else f"its cost bound is {cost}"
+    return f"claim {number}, held-out, {target['K']} rollouts: {whom} {coll_text} and {cost_text}{tail}"
 
 
 def joint_text(number: int, names: list[str], delta_claim: float, so_far: float, numbers: list[int], budget: float) -> str:

@@ -68,7 +68,7 @@ class RunConfig:
     L: int = _doc(20, "Batches kept in the replay, the window the bound is computed on (paper: 20).")
     delta: float = _doc(0.05, "The cost and collision bounds hold jointly with probability >= 1 - delta (paper: 0.05).")
     seed: int = _doc(0, "Seed root: sample j of iteration i depends on (seed, i, j) alone, whatever the workers.")
-    bound_threshold: float | None = _doc(None, "Stop once the PAC bound on cost is at or below this (default: the task's; car 4.5, quadrotor 6.0, quadratic 2.0; none: run to --max-iterations).")
+    bound_threshold: float | None = _doc(None, "Stop once the in-run bound on cost is at or below this (default: the task's; car 4.5, quadrotor 6.0, quadratic 2.0; none, stored as 0: no threshold, run to --max-iterations).")
     collision_threshold: float | None = _doc(None, "Also stop once the PAC bound on P(collision) is at or below this (default: no such rule).")
     max_iterations: int = _doc(DEFAULT_MAX_ITERATIONS, "Stop after this many batches.")
     pipeline_depth: int = _doc(0, "0: the paper's loop (batch k's policy from batches <= k - 1); 1: from batches <= k - 2, so workers draw batch k while the coordinator updates (PROPS only; docs/algorithms.md).")
@@ -143,8 +143,10 @@ class RunConfig:
             bad("pipeline_depth", f"pipelining needs an update that uses each batch's own sampling policy (props), not {self.algorithm!r}")
         for name in ("bound_threshold", "collision_threshold"):
             value = getattr(self, name)
+            if name == "bound_threshold" and value == 0:
+                continue  # none: no threshold
             if value is not None and not (math.isfinite(value) and value > 0):
-                bad(name, f"must be a number > 0, got {value!r}")
+                bad(name, f"must be a number > 0{' or none' if name == 'bound_threshold' else ''}, got {value!r}")
         for name in ("audit_fraction", "certify_audit_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 bad(name, f"must be in [0, 1], got {getattr(self, name)!r}")

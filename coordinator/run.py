@@ -214,7 +214,7 @@ class Coordinator:
             record = self.report(done)
             c = self.config
             reasons = check_termination(self.iteration + 1, record["bound"]["cost"], TerminationConfig(
-                bound_threshold=c.bound_threshold, collision_threshold=c.collision_threshold,
+                bound_threshold=c.bound_threshold or None, collision_threshold=c.collision_threshold,  # 0: none
                 max_iterations=c.max_iterations), record["bound"]["collision"])
             if self.state.stop_requested is not None:  # props-coord stop: at this iteration boundary
                 reasons["stop_requested"] = True

@@ -46,7 +46,19 @@ BatchSeconds = Annotated[Optional[float], run_setting("batch_seconds", metavar="
 L = Annotated[Optional[int], run_setting("L", "-L", metavar="N")]
 Delta = Annotated[Optional[float], run_setting("delta", metavar="P")]
 Seed = Annotated[Optional[int], run_setting("seed", metavar="N")]
-BoundThreshold = Annotated[Optional[float], run_setting("bound_threshold", metavar="X")]
+def _threshold(text: str | None) -> float | None:
+    """--bound-threshold X, or `none` (no threshold: run to --max-iterations), stored as 0."""
+    if text is None:
+        return None
+    if text.strip().lower() == "none":
+        return 0.0
+    try:
+        return float(text)
+    except ValueError:
+        raise typer.BadParameter(f"{text!r} is neither a number nor 'none'") from None
+
+
+BoundThreshold = Annotated[Optional[float], run_setting("bound_threshold", metavar="X|none", parser=_threshold)]
 CollisionThreshold = Annotated[Optional[float], run_setting("collision_threshold", metavar="P")]
 MaxIterations = Annotated[Optional[int], run_setting("max_iterations", metavar="N")]
 PipelineDepth = Annotated[Optional[int], run_setting("pipeline_depth", metavar="D")]
