@@ -46,9 +46,11 @@ SEED, M, L, ITERATIONS = 29, 24, 3, 7
 STOP_AFTER = 3  # the interrupted runs stop while collecting iteration STOP_AFTER + 1 (or, on a
 # loaded machine, the next one: the batch may be in before the worker is frozen)
 PAGE = 4096
-# Busy-loop iterations per simulate call (about 0.1 s): a batch is still being collected when the
-# previous iteration has been reported.
-WORK = 100_000
+# Busy-loop iterations per simulate call: enough that a batch is still being collected when the
+# previous iteration has been reported (the interrupted runs also freeze their worker, SIGSTOP). At
+# 100_000 a fresh run's first batch, audited in full while its workers are on probation, took the
+# fixtures past their 180 s on a quiet CI machine.
+WORK = 10_000
 # The held-out certification after the stopping rule (most of a run's time here) is not what these
 # tests check.
 NO_CERTIFICATE = {"certify_samples": 0} if "certify_samples" in RunConfig.__dataclass_fields__ else {}

@@ -437,10 +437,11 @@ def test_wildcard_query_reaches_every_queryable_and_each_answers(live):
         got = ask(live.session, key, b"\xc1garbage")
         oks = [decode_record(p) if p[:1] == b"{" else decode(p, Policy) for ok, p in got if ok]
         errs = [decode(p, Reject) for ok, p in got if not ok]
-        assert sorted(e.code for e in errs) == ["malformed", "malformed"]  # lease and submit refuse it
+        # Lease, submit and stop refuse it (and the per-worker lease and submit keys, under **).
+        assert len(errs) >= 3 and {e.code for e in errs} == {"malformed"}, [e.code for e in errs]
         assert len(oks) == 2  # policy and status answer
-        assert live.coordinator.state.rejected["malformed"] == before + 2
-        live.refused["malformed"] += 2
+        assert live.coordinator.state.rejected["malformed"] == before + len(errs)
+        live.refused["malformed"] += len(errs)
 
 
 def test_liveliness_churn_under_the_worker_key_changes_nothing_but_the_roster(live):

@@ -386,7 +386,7 @@ def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_h
     from helpers import stop_all
     from rollout_worker.worker import WorkerConfig, start_processes
 
-    cfg = quick(tmp_path, endpoint, M=64, L=2, max_iterations=10_000, task_params={"work": 500},
+    cfg = quick(tmp_path, endpoint, M=64, L=2, max_iterations=10_000, task_params={"work": 3000},
                 lease=LeasePolicy(first_size=4, max_size=64))
     run = run_in_thread(cfg)
     session, keys = client(), RunKeys(cfg.run_id)

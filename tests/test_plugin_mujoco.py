@@ -252,4 +252,4 @@ def test_a_run_on_the_plugin_ends_with_a_certificate_and_a_worker_without_it_say
     for target in cert["targets"]:
         assert target["K"] == 60 and target["b"] == 1.5 and target["gain_names"] == ["kp", "kd", "krep", "rho"]
         assert 0 <= target["cost_mean"] <= target["cost_bound"] and 0 <= target["collision_rate"] <= target["collision_bound"] <= 1
-    assert "certificate (controller): held-out, 60 rollouts" in read("coord")
+    assert "certificate (controller): claim 1, held-out, 60 rollouts" in read("coord")

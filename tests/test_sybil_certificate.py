@@ -37,7 +37,7 @@ pytestmark = pytest.mark.timeout(300)
 # Near the bounds' edge: the policy N(MU, SIGMA^2 I) collides in 29.9% of its rollouts and costs
 # 2.174 in expectation (closed form), so a few dozen hidden collisions in a block of 400 move an
 # unwidened bound past the truth.
-PARAMS = {"n": 4, "target": 1.0, "noise": 1.0, "bound": 4.0, "collision_radius": 1.5, "work": 0}
+PARAMS = {"n": 4, "target": 1.0, "noise": 1.0, "bound": 4.0, "collision_radius": 1.5, "work": 300}  # slow enough that the attacker meets the certification on a quiet machine
 MU, SIGMA = [1.55, 1.55, 1.55, 1.55], 0.4
 DELTA, P_AUDIT, K, LEASE = 0.05, 0.25, 400, 4
 

@@ -88,7 +88,7 @@ def test_a_worker_says_its_first_lease_and_what_it_did_each_period(router, tmp_p
     assert len(periodic) >= 2, lines
     for m in periodic:
         leases, rollouts, seconds, rate, total_leases, total = (float(x) for x in m.groups())
-        assert seconds >= 0.2 and rate == pytest.approx(rollouts / seconds, abs=0.06)
+        assert seconds >= 0.2 and rate == pytest.approx(rollouts / seconds, rel=0.02, abs=0.06)  # both printed rounded
         assert leases <= total_leases <= worker.stats["leases"] and rollouts <= total <= 80
     totals = [int(m.group(6)) for m in periodic]
     assert totals == sorted(totals) and sum(int(m.group(2)) for m in periodic) == totals[-1]
