@@ -155,8 +155,10 @@ def closing_text(result: dict) -> str:
     undefined and why)."""
     b, trivial = result["bound"], result.get("b", float("inf"))
     reasons = ", ".join(k for k, v in result["stopped_by"].items() if v) or "stopped"
-    certificates = "".join(f"[bold]certificate[/] ({t['target']}): {t['text']}\n"
-                           for t in (result.get("certificate") or {}).get("targets", []))
+    cert = result.get("certificate") or {}
+    certificates = "".join(f"[bold]certificate[/] ({t['target']}): {t['text']}\n" for t in cert.get("targets", []))
+    if cert.get("joint"):
+        certificates += f"{cert['joint']}\n"
     return (
         certificates
         + f"[bold green]done[/] after iteration {result['iteration']} ({reasons}); in-run bound (the paper's eq. 5 on the "
