@@ -86,3 +86,18 @@ def stop_all(procs, timeout=15) -> None:
 
 def _ip(*args, check=True):
     return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
+
+
+def install_plugin(root, dist: str, version: str, module: str, entries: dict[str, str], source: str | None = None) -> None:
+    """What `pip install` of a task plugin leaves on sys.path (root): the module and its dist-info with
+    the `props.tasks` entry points; the task registry is re-read."""
+    from rollout_worker import tasks
+
+    if source is not None:
+        (root / f"{module}.py").write_text(source)
+    info = root / f"{dist.replace('-', '_')}-{version}.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: {version}\n")
+    lines = "".join(f"{name} = {target}\n" for name, target in entries.items())
+    (info / "entry_points.txt").write_text(f"[props.tasks]\n{lines}")
+    tasks.registry_changed()

@@ -56,16 +56,13 @@ class OvershootTask(Task):
 def overshoot(tmp_path, monkeypatch):
     """The broken task installed as a plugin (module and dist-info on sys.path), for this process and
     the worker processes it starts."""
+    from helpers import install_plugin
+
     site = tmp_path / "site"
     site.mkdir()
-    (site / "overshoot_plugin.py").write_text(PLUGIN)
-    info = site / "overshoot_tasks-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: overshoot-tasks\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[props.tasks]\novershoot = overshoot_plugin:OvershootTask\n")
     monkeypatch.syspath_prepend(str(site))
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(site), *sys.path]))
-    tasks.registry_changed()
+    install_plugin(site, "overshoot-tasks", "0.1", "overshoot_plugin", {"overshoot": "overshoot_plugin:OvershootTask"}, PLUGIN)
     yield
     tasks.registry_changed()
     sys.modules.pop("overshoot_plugin", None)

@@ -16,6 +16,7 @@ import pytest
 from coordinator.config import ConfigError, RunConfig
 from rollout_worker import tasks
 from rollout_worker.tasks import TaskSpecError, make_task, published_spec
+from helpers import install_plugin
 
 PLUGIN = '''
 import numpy as np
@@ -56,16 +57,7 @@ class CoinTask(Task):
 '''
 
 
-def install(root, dist: str, version: str, module: str, entries: dict[str, str], source: str | None = None):
-    """What `pip install` leaves on sys.path: the module and its dist-info with the entry points."""
-    if source is not None:
-        (root / f"{module}.py").write_text(source)
-    info = root / f"{dist.replace('-', '_')}-{version}.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: {version}\n")
-    lines = "".join(f"{name} = {target}\n" for name, target in entries.items())
-    (info / "entry_points.txt").write_text(f"[props.tasks]\n{lines}")
-    tasks.registry_changed()
+install = install_plugin  # the name these tests use
 
 
 @pytest.fixture
@@ -160,11 +152,9 @@ def test_the_suite_stays_green_with_a_users_plugin_installed_beside_it(tmp_path)
     failed for it), for they check the tasks this project ships; check-task checks the plugin."""
     site = tmp_path / "site"
     site.mkdir()
-    (site / "coin_plugin_user.py").write_text(PLUGIN.format(name="usercoin", threshold="0.5"))
-    info = site / "user_coins-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: user-coins\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text("[props.tasks]\nusercoin = coin_plugin_user:CoinTask\n")
+    install_plugin(site, "user-coins", "0.1", "coin_plugin_user", {"usercoin": "coin_plugin_user:CoinTask"},
+                   PLUGIN.format(name="usercoin", threshold="0.5"))
+    tasks.registry_changed()  # this process does not see the site: only the suite below does
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), *sys.path])}
     found = subprocess.run([sys.executable, "-c", "from rollout_worker import tasks; print(tasks.task_names())"],
