@@ -154,16 +154,18 @@ class LeaseBook:
     def n_filled(self) -> int:
         return int(self.filled.sum())
 
-    def _size(self, rate: float, workers: int, pool_rate: float) -> int:
+    def _size(self, rate: float, workers: int, pool_rate: float, reserve: int = 0) -> int:
         k = self.policy.first_size if rate <= 0 else max(1, round(rate * self.policy.target_s))
         # Leave work for the others: at most this worker's share of the batch by measured speed (one
         # lease per batch for equal workers: a lease and a submit round trip were a sixth of a car
         # batch's time), so that a fast worker's single lease does not serialize the batch behind a
-        # slow one. Never less than half an even share, whatever rate another worker claims.
-        even = self.M / max(1, workers)
+        # slow one. Never less than half an even share, whatever rate another worker claims. The
+        # `reserve` samples are left for others outside `workers` (ids on probation: their budget).
+        shared = max(1, self.M - reserve)
+        even = shared / max(1, workers)
         share = math.ceil(even / 2)
         if rate > 0 and pool_rate > 0:
-            by_speed = self.M * min(1.0, rate / pool_rate)
+            by_speed = shared * min(1.0, rate / pool_rate)
             # Speeds within EVEN_BAND of each other count as equal: measured rates jitter, and a
             # share that moves with them moves the ranges workers prepared ahead.
             share = max(share, math.ceil(even if abs(by_speed - even) <= self.EVEN_BAND * even else by_speed))
@@ -176,7 +178,7 @@ class LeaseBook:
         return min(self.policy.max_deadline_s, max(self.policy.min_deadline_s, self.policy.deadline_factor * expected))
 
     def grant(self, worker: str, rate: float, workers: int, now: float, pool_rate: float = 0.0,
-              ref_rate: float = 0.0, cap: int | None = None, backups: bool = True) -> LeaseRecord | None:
+              ref_rate: float = 0.0, cap: int | None = None, backups: bool = True, reserve: int = 0) -> LeaseRecord | None:
         """A new lease for `worker`, a backup of the oldest outstanding one, or None (nothing to do).
 
         rate: the worker's samples/s (0: unknown, a small first lease); workers: how many do work;
@@ -186,7 +188,8 @@ class LeaseBook:
         new lease (0: a backup or nothing; None: no cap), the budget of unproven workers; backups:
         False for an id on probation, whose backup copy is "weak": it does not keep a proven worker
         from backing up the same lease (a lease has one backup, and new ids backing up each other's
-        hoarded leases kept honest workers from finishing them)."""
+        hoarded leases kept honest workers from finishing them); reserve: samples left out of the
+        shares of `workers` for the ids on probation, who are not counted among them."""
         if sum(1 for r in self.leases.values() if r.open and r.worker == worker and r.backup_of is None) >= self.MAX_OPEN:
             return None
         if ref_rate > 0:
@@ -195,7 +198,8 @@ class LeaseBook:
             rate_for_time = rate
         free = ~self.filled & (self.cover == 0)
         if free.any() and (cap is None or cap > 0):
-            k = self._size(rate, workers, pool_rate) if cap is None else min(cap, self._size(rate, workers, pool_rate))
+            k = self._size(rate, workers, pool_rate, reserve)
+            k = k if cap is None else min(cap, k)
             pref = self.affinity.get(worker)
             size = pref[1] - pref[0] if pref is not None else 0
             if (pref is not None and free[pref[0] : pref[1]].all() and size <= self.policy.max_size

@@ -87,9 +87,17 @@ class Serving:
             return Wait(run=self.run, it=cur.it, retry_s=1.0, reason=f"{MAX_STRIKES} of your leases expired; no more leases")
         active = s.workers.active(req.worker)
         on_probation = self.probation and not s.workers.proven(req.worker)
-        cap = s.workers.unproven_budget(cur.book, cur.book.policy.first_size) if on_probation else None
+        budget = s.workers.unproven_budget(cur.book, cur.book.policy.first_size) if self.probation else None
+        cap, reserve = (budget, 0) if on_probation else (None, 0)
+        if self.probation and not on_probation:
+            # A proven worker shares the batch with the proven, leaving the ids on probation what their
+            # budget still lets them take: counted as workers, a hoarder's free ids halved the honest
+            # worker's lease, and its batch took three leases where one did (measured: the honest rate
+            # halved under a hoarder that held only its quarter of the batch).
+            unproven = {w for w in active if not s.workers.proven(w)}
+            active, reserve = active - unproven, (budget if unproven else 0)
         rec = cur.book.grant(req.worker, req.rate, len(active), now, s.workers.pool_rate(req.worker, req.rate, active),
-                             s.workers.ref_rate(req.worker), cap=cap, backups=not on_probation)
+                             s.workers.ref_rate(req.worker), cap=cap, backups=not on_probation, reserve=reserve)
         if rec is None:
             why = "batch fully leased" if cap != 0 else "the lease budget of new (unproven) worker ids is in use"
             return Wait(run=self.run, it=cur.it, retry_s=0.1, reason=why)

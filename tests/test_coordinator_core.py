@@ -239,3 +239,29 @@ def test_every_sample_of_an_id_on_probation_is_audited_and_counts_toward_its_pro
     verdict = audit.audit_batch(task, SEED, 0, "train", book.xi, book.costs, book.collided, source, names,
                                 fraction=1e-9, probation={"new"})
     assert verdict.liars == () and verdict.right == {"new": mine["new"], "old": 1}  # all of new's, one of old's
+
+
+def test_ids_on_probation_do_not_shrink_a_proven_workers_lease_beyond_their_budget(room, task):
+    """A hoarder's free ids were counted as workers: the proven worker's lease was half the batch, and
+    with the hoarded quarter backed up its batch took three leases where one would do (the honest
+    rate halved). Now a proven worker leaves the ids on probation their budget, no more: what they
+    hold already, or the budget still free when none holds any yet."""
+    state, _, serving = room
+    cur = publish(state, task)
+    cur.book = LeaseBook(M, task.n, LeasePolicy(first_size=4, max_size=M))
+    for w in ("new", "old"):
+        serving.worker_seen(w, True)
+    state.workers.verified["old"] = state.workers.PROBATION
+    now = time.monotonic()
+    hoarded = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="new", rate=1e6), now)
+    assert isinstance(hoarded, Lease) and hoarded.stop - hoarded.start == 4  # the whole budget: M / 4
+    own = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="old", rate=1e6), now)
+    assert isinstance(own, Lease) and own.stop - own.start == M - 4  # all the rest, in one lease
+
+    cur = publish(state, task, it=1)  # the next batch: the proven worker asks first
+    cur.book = LeaseBook(M, task.n, LeasePolicy(first_size=4, max_size=M))
+    state.workers.asked("new")  # waiting for work, with none yet
+    own = serving.lease_reply(LeaseRequest(run=RUN, it=1, worker="old", rate=1e6), now)
+    assert isinstance(own, Lease) and own.stop - own.start == M - 4  # the budget is left for the newcomer
+    late = serving.lease_reply(LeaseRequest(run=RUN, it=1, worker="new", rate=1e6), now)
+    assert isinstance(late, Lease) and late.stop - late.start == 4

@@ -376,12 +376,17 @@ def test_token_churn_writes_a_bounded_number_of_event_bytes(tmp_path, endpoint, 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_half(tmp_path, endpoint, run_in_thread, client):
+def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_half(tmp_path, endpoint, run_in_thread):
     """Identities are free: before, a hoarder taking a new id per lease request (3742 ids) held a run
     to 2 iterations in 190 s (one per ~6 s honest). Now all new ids together hold at most a quarter
     of a batch, and the honest worker backs up what they hoard: the iteration rate under the attack,
-    measured in this same run, stays above half the rate before it."""
+    measured in this same run, stays above half the rate before it. The hoarder is a process of its
+    own (tests/attackers.py), as an attacker is: a thread here would take the coordinator's
+    interpreter lock, and its Python work would be counted against the defence."""
     import statistics
+    import subprocess
+    import sys
+    from pathlib import Path
 
     from helpers import stop_all
     from rollout_worker.worker import WorkerConfig, start_processes
@@ -389,21 +394,7 @@ def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_h
     cfg = quick(tmp_path, endpoint, M=64, L=2, max_iterations=10_000, task_params={"work": 3000},
                 lease=LeasePolicy(first_size=4, max_size=64))
     run = run_in_thread(cfg)
-    session, keys = client(), RunKeys(cfg.run_id)
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
-    stop, tokens, held = threading.Event(), [], []
-
-    def hoard():
-        n = 0
-        while not stop.is_set():
-            n += 1
-            who = f"sybil-{n}"
-            tokens.append(session.liveliness().declare_token(keys.alive_worker(who)))
-            got = bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=0, worker=who, rate=1e6).encode(), 2.0)
-            msg = decode(got[1]) if got and got[0] else None
-            if isinstance(msg, Lease):
-                held.append(msg)  # and never submitted
-            time.sleep(0.002)
 
     def walls(after: int, count: int, timeout: float = 120) -> list[float]:
         deadline = time.monotonic() + timeout
@@ -412,18 +403,20 @@ def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_h
         assert len(run.records) >= after + count, f"{len(run.records)} iterations, not {after + count}"
         return [r["batch_wall_s"] for r in run.records[after: after + count]]
 
-    thread = threading.Thread(target=hoard, daemon=True)
+    attacker = None
     try:
         honest = statistics.median(walls(3, 6))  # after the first batches (probation, compiles)
         start = len(run.records)
-        thread.start()
-        attacked = statistics.median(walls(start + 1, 6))
+        attacker = subprocess.Popen([sys.executable, str(Path(__file__).with_name("attackers.py")), "hoard", endpoint, cfg.run_id],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        # Measured from the batch after the hoarder's first lease (its start-up is not the attack).
+        assert "first_lease" in json.loads(attacker.stdout.readline())
+        attacked = statistics.median(walls(len(run.records) + 1, 6))
     finally:
-        stop.set()
-        thread.join(5)
+        if attacker is not None:
+            out, _ = attacker.communicate("", timeout=30)  # stdin closes: the hoarder reports and leaves
         run.stop.set()
         stop_all(procs)
-        for t in tokens:
-            t.undeclare()
-    assert len({lease.it for lease in held}) >= 3  # the attack got leases in several batches: it was real
-    assert honest / attacked > 0.5, (honest, attacked, len(tokens))
+    report = json.loads(out.strip().splitlines()[-1])
+    assert len(report["iterations"]) >= 3 and report["iterations"][0] >= start - 1, report  # the attack was real, in these batches
+    assert honest / attacked > 0.5, (honest, attacked, report)

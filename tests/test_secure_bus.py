@@ -459,7 +459,9 @@ def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_
     lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
     assert [r["iteration"] for r in lines] == [0, 1]
     assert all(r["workers"] >= 1 for r in lines)
-    assert all(not r["rejected"] for r in lines)
+    # Nothing refused: no id mismatch, no denied key. "stale" alone may appear: on a loaded machine a
+    # backup copy of the worker's other process may arrive after its batch was complete (CI saw one).
+    assert all(set(r["rejected"]) <= {"stale"} for r in lines), [r["rejected"] for r in lines]
     joined = {json.loads(x)["detail"]["worker"] for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()
               if json.loads(x)["event"] == "worker_joined"}
     assert joined == {"worker-p0", "worker-p1"}
