@@ -20,7 +20,7 @@ class QuadraticParams:
     noise: float = 0.1           # std of the additive Gaussian cost noise (per seed)
     bound: float = 50.0          # b
     collision_radius: float = 1.5  # |xi - target| above this counts as a "collision"
-    work: int = 0                # extra busy-loop iterations per rollout (to emulate slow workers)
+    work: int = 0                # busy-loop iterations per simulate call, whatever its size: a fixed cost per lease (slow workers)
 
     def __post_init__(self):
         if not 1 <= self.n <= 64:
