@@ -43,6 +43,7 @@ from .state import ExpectedDraws, IterationState, Phase, RunState
 from .writer import Writer
 
 log = logging.getLogger("props.coordinator")
+DRAWS_STEP = 4096  # rows of the next batch's draws computed at a time (~1.6 ms holding the interpreter lock)
 
 
 class Coordinator:
@@ -67,6 +68,7 @@ class Coordinator:
         self.window_sources: dict[int, tuple[np.ndarray, list[str]]] = {}
         self.previous_window: Replay | None = None  # the window tell_beside used (recompute_window replaces replay)
         self.audited = 0  # samples re-simulated by audits
+        self.draws_ahead: ExpectedDraws | None = None  # the next training batch's, computed while this one is collected
         self.alpha_hints: tuple = (None, None)  # the last in-run bound's (cost, collision) alphas
         self.history_predicted: float | None = None
         self.elapsed_before = 0.0
@@ -196,7 +198,8 @@ class Coordinator:
         """The search: publish, collect, close, tell (ahead), report, check the stopping rule,
         checkpoint; the final record, or None when stopped. With pipeline_depth 1 the tell of the
         next policy runs beside the collection (tell_beside), on the window without this batch."""
-        self.publish(self.iteration, self.alg.plan(self.alg_state), M=MAX_SAMPLES if self.needs_sizing else None)
+        self.publish(self.iteration, self.alg.plan(self.alg_state), M=MAX_SAMPLES if self.needs_sizing else None,
+                     whole=not self.needs_sizing)
         set_threads(self.config.coordinator_threads)  # a resource, never a result (props/bound_kernel.py: fixed blocks)
         warm_up()  # while the first batch is out: the first update would pay for it
         if self.needs_sizing and not self.size_batch(stop):
@@ -269,20 +272,28 @@ class Coordinator:
             time.sleep(0.05)
 
     # publish: a new lease book and the policy of iteration `it`
-    def publish(self, it: int, plan: SamplingPlan | FixedGains, job: str = "train", M: int | None = None) -> None:
+    def publish(self, it: int, plan: SamplingPlan | FixedGains, job: str = "train", M: int | None = None,
+                whole: bool = True) -> None:
         """A batch of M samples (default the run's M) of `plan`; job "train", or a certification job
-        (protocol.messages.JOBS) whose samples come from the certification streams."""
+        (protocol.messages.JOBS) whose samples come from the certification streams. whole: the
+        expected gains of every index now (False: as submissions arrive, for the sizing batch of
+        MAX_SAMPLES, most of which is never leased)."""
         M = M or self.config.M
         policy = Policy(
             run=self.keys.run, it=it, job=job, task=self.published_spec, algorithm=self.config.algorithm,
             M=M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
             b=float(self.task.cost_bound),
         )
+        draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
+        if self.draws_ahead is not None and self.draws_ahead.key == draws.key:
+            draws = self.draws_ahead
+        self.draws_ahead = None
+        if whole:
+            draws.publish(plan)
         s = self.state
         with s.lock:
             # Workers are offered their previous range again: they prepared its seed-only work.
             book = LeaseBook(M, self.task.n, self.config.lease, s.current.book.first_ranges())
-            draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
             s.current = IterationState(it, plan, policy, book, time.monotonic(), draws)
             s.workers.new_batch()
             s.phase = Phase.COLLECT
@@ -293,10 +304,17 @@ class Coordinator:
     def collect(self, stop: threading.Event) -> bool:
         """Until every sample index is in and the audit of the batch found no liar; False when stopped."""
         cur = self.state.current
+        # The next batch's draws, while the workers simulate this one (off the critical path; a
+        # batch published with other parameters, after a certification or a resize, computes its own).
+        pending = cur.job == "train" and cur.plan is not None
+        if pending:
+            self.draws_ahead = ExpectedDraws(self.config.seed, cur.it + 1, self.config.M, cur.plan.n, cur.plan.antithetic)
         while True:
             if stop.is_set():  # also between batches that fill faster than the wait below
                 return False
-            while not cur.done.wait(0.05):
+            while not cur.done.wait(0.0 if pending else 0.05):
+                if pending:
+                    pending = not self.draws_ahead.advance(DRAWS_STEP)
                 self.events.flush()
                 if stop.is_set():
                     return False

@@ -11,7 +11,6 @@ from typing import Callable
 
 import numpy as np
 
-from props.sampling import gains_from_draws
 from protocol import Ack, Lease, LeaseRequest, ProtocolError, Reject, StopRequest, Submit, Wait, decode
 
 from .events import EventLog
@@ -124,7 +123,7 @@ class Serving:
 
         def gains():
             nonlocal expected
-            expected = gains_from_draws(cur.plan, cur.draws.fill(sub.start, sub.stop))
+            expected = cur.draws.gains(cur.plan, sub.start, sub.stop)
             return expected
 
         refused = check_submit(sub, rec, quarantined=s.workers.quarantined, n=cur.plan.n, expected=gains, b=self.b)

@@ -15,7 +15,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from props.sampling import FixedGains, SamplingPlan, standard_draws
+from props.sampling import FixedGains, SamplingPlan, gains_from_draws, standard_draws
 from protocol import Policy
 
 from .leases import LeaseBook
@@ -32,13 +32,22 @@ class Phase(StrEnum):
 
 class ExpectedDraws:
     """The standard draws z of one iteration's samples (props.sampling.standard_draws), from which the
-    coordinator checks and stores every submitted gain (xi = mu + F z), computed for each range as
-    its first submission arrives (about 0.1 ms for 300 samples) and kept for backup copies."""
+    coordinator checks and stores every submitted gain (xi = mu + F z). They depend on the seed, the
+    iteration and the index alone, not on the policy: the run computes the next batch's whole while
+    this one is collected (`complete`, its main thread idle meanwhile), and at publication the gains
+    of every index are one vectorized product (`publish`), so that checking a submission is a
+    comparison. Before that (the sizing batch) rows are computed as their first submission arrives
+    (about 0.4 us a sample)."""
 
     def __init__(self, seed: int, it: int, M: int, n: int, antithetic: bool, purpose: str = "train") -> None:
         self.seed, self.it, self.n, self.antithetic, self.purpose = seed, it, n, antithetic, purpose
         self.z = np.empty((M, n))
         self.ready = np.zeros(M, dtype=bool)
+        self.xi: np.ndarray | None = None  # the gains of every row, once published with its plan
+
+    @property
+    def key(self) -> tuple:
+        return self.seed, self.it, self.z.shape[0], self.n, self.antithetic, self.purpose
 
     def fill(self, start: int, stop: int) -> np.ndarray:
         """z of samples [start, stop), computing the rows not ready yet (threads may race on a row:
@@ -48,6 +57,31 @@ class ExpectedDraws:
             self.z[missing] = standard_draws(self.seed, self.it, missing, self.n, self.antithetic, self.purpose)
             self.ready[missing] = True
         return self.z[start:stop]
+
+    def complete(self) -> "ExpectedDraws":
+        """Every row, in one vectorized call."""
+        self.fill(0, self.z.shape[0])
+        return self
+
+    def advance(self, rows: int) -> bool:
+        """The next `rows` rows not ready yet; True when every row is. In steps, because the draws
+        hold the interpreter lock (12 ms for 30,000 samples) and lease and submit replies wait meanwhile."""
+        missing = np.flatnonzero(~self.ready)
+        if missing.size:
+            self.fill(int(missing[0]), int(missing[min(rows, missing.size) - 1]) + 1)
+        return missing.size <= rows
+
+    def publish(self, plan) -> "ExpectedDraws":
+        """The batch is published with `plan`: the expected gains of every index, at once (the rows
+        are completed first, so that the gains never depend on which submission came first)."""
+        self.xi = gains_from_draws(plan, self.complete().z)
+        return self
+
+    def gains(self, plan, start: int, stop: int) -> np.ndarray:
+        """The gains samples [start, stop) must carry."""
+        if self.xi is not None:
+            return self.xi[start:stop]
+        return gains_from_draws(plan, self.fill(start, stop))
 
 
 @dataclass

@@ -9,6 +9,8 @@ from collections import Counter
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from coordinator import audit
 from coordinator.events import EventLog
@@ -265,3 +267,25 @@ def test_ids_on_probation_do_not_shrink_a_proven_workers_lease_beyond_their_budg
     assert isinstance(own, Lease) and own.stop - own.start == M - 4  # the budget is left for the newcomer
     late = serving.lease_reply(LeaseRequest(run=RUN, it=1, worker="new", rate=1e6), now)
     assert isinstance(late, Lease) and late.stop - late.start == 4
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**63 - 1), it=st.integers(0, 10_000), M=st.integers(1, 700), n=st.integers(1, 7),
+       antithetic=st.booleans(), full=st.booleans(), step=st.integers(1, 300), data=st.data())
+def test_the_precomputed_expected_gains_equal_the_seed_stream_recomputation_of_every_index(seed, it, M, n, antithetic,
+                                                                                            full, step, data):
+    """A submission is checked against gains computed once per batch (the draws while the batch before
+    is collected, in steps; the gains at publication): bit for bit what the seed streams give for
+    those indices alone, as a worker computes them, whatever range a lease has."""
+    rng = np.random.default_rng(seed % 2**32)
+    factor = np.tril(rng.uniform(0.1, 1.0, (n, n))) if full else rng.uniform(0.1, 1.0, n)
+    plan = SamplingPlan(mu=rng.normal(size=n), factor=factor, antithetic=antithetic)
+    draws = ExpectedDraws(seed, it, M, n, antithetic)
+    while not draws.advance(step):
+        pass
+    draws.publish(plan)
+    start = data.draw(st.integers(0, M - 1))
+    stop = data.draw(st.integers(start + 1, M))
+    np.testing.assert_array_equal(draws.gains(plan, start, stop), draw_gains(plan, seed, it, np.arange(start, stop)))
+    lazy = ExpectedDraws(seed, it, M, n, antithetic)  # the sizing batch's: rows as submissions arrive
+    np.testing.assert_array_equal(lazy.gains(plan, start, stop), draws.gains(plan, start, stop))
