@@ -10,6 +10,9 @@ from rich.table import Table
 from rich.text import Text
 
 MAX_ROWS = 20
+# What the in-run bound is, wherever a person reads it (the full note: coordinator/progress.py INRUN_NOTE).
+INRUN_WHAT = ("the paper's eq. 5 on the data that chose the policy: not a guarantee, and not robust to lies, "
+              "as training samples may hold lies no audit caught")
 
 
 def fmt(value, spec: str = ".4g") -> str:
@@ -39,7 +42,7 @@ def progress_line(r: dict) -> str:
     reason = b.get("undefined_reason")
     line = (
         f"{r['run']} it {r['iteration']}: cost {r['cost']['mean']:.4g}, collisions {100 * r['collision_rate']:.1f}%, "
-        f"in-run bound: cost {bound_claim(b['cost'], trivial, why=False)}, P(collision) {bound_claim(b['collision'], 1.0, why=False)}; "
+        f"in-run bound (not a guarantee, not robust to lies): cost {bound_claim(b['cost'], trivial, why=False)}, P(collision) {bound_claim(b['collision'], 1.0, why=False)}; "
         f"{r['workers']} workers, {fmt(r.get('rollouts_per_s'), '.0f')} rollouts/s"
     )
     return line + (f" (bound undefined: {reason})" if reason and (b["cost"] is None or b["collision"] is None) else "")
@@ -62,8 +65,8 @@ def progress_table(rows: list[dict], title: str = "") -> Table:
             bound_text(b["cost"], trivial, why=False), bound_text(b["collision"], 1.0, why=False),
             bound_text(r.get("predicted_bound"), trivial, why=False), str(r["workers"]), fmt(r.get("rollouts_per_s"), ".0f"),
         )
-    if reason:
-        t.caption = f"undefined: {reason}"
+    # Said under the table, not per row: the columns name the bound, the caption what it is worth.
+    t.caption = f"in-run bound: {INRUN_WHAT}" + (f"; undefined: {reason}" if reason else "")
     return t
 
 

@@ -10,6 +10,15 @@ from .config import RunConfig
 from .state import RunState
 
 
+INRUN = "inrun"  # bound["kind"] of the in-run bound (progress records, final_policy.json)
+# Not robust to lies either: a training sample counts once its worker holds the lease and it passes
+# the task's invariants, and only some are audited, so the window may hold lies no audit caught; each
+# certification sample has its own audit coin, and the certificate's bounds allow for what escaped.
+INRUN_NOTE = ("in-run bound: the paper's eq. (5) on the replay window that chose this policy; it steers the search "
+              "and is not a guarantee (its data chose the policy), nor robust to lies (training samples may hold "
+              "lies no audit caught); the claim is the held-out certificate, each of its samples on its own audit coin")
+
+
 def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundResult, BoundResult],
                     predicted: float | None, policy: SamplingPlan, state: RunState, audited: int, wall: float,
                     elapsed: float) -> dict:
@@ -39,8 +48,10 @@ def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundRe
             "undefined_reason": cost_bound.reason or collision_bound.reason,
             # The paper's eq. (5) on the replay window that chose this policy: it steers the search and
             # the stopping rule, and holds no probability for a policy chosen on that data (the
-            # held-out certificate does). Named so that no reader takes it for the guarantee.
+            # held-out certificate does). Named, with its note in every record (status replies carry
+            # the latest), so that no reader of one record takes it for the guarantee.
             "kind": INRUN,
+            "note": INRUN_NOTE,
         },
         "predicted_bound": predicted,
         "policy": {"mu": policy.mu.tolist(), "factor": policy.factor.tolist(), "gain_names": list(task.gain_names)},
@@ -56,12 +67,6 @@ def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundRe
     }
 
 
-INRUN = "inrun"  # bound["kind"] of the in-run bound (progress records, final_policy.json)
-INRUN_NOTE = ("the in-run bound: the paper's eq. (5) on the replay window that chose this policy; it steers the "
-              "search and the stopping rule and is not a guarantee for this policy (its data chose it): the "
-              "deployable claim is the held-out certificate")
-
-
 def final_record(run: str, it: int, task, config: RunConfig, policy: SamplingPlan, record: dict, reasons: dict) -> dict:
     """final_policy.json: the policy the stopping rule left, with its last progress record's numbers."""
     return {
@@ -72,7 +77,7 @@ def final_record(run: str, it: int, task, config: RunConfig, policy: SamplingPla
         "gain_names": list(task.gain_names),
         "mu": policy.mu.tolist(),
         "factor": policy.factor.tolist(),
-        "bound": {**record["bound"], "note": INRUN_NOTE},
+        "bound": {**record["bound"], "note": INRUN_NOTE},  # a record written before the note had none
         "delta": config.delta,
         "b": record["b"],
         "cost_mean": record["cost"]["mean"],

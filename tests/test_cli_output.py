@@ -58,6 +58,21 @@ def test_a_bound_beyond_the_trivial_one_is_vacuous_and_an_undefined_one_gives_it
     assert "\n" not in line and "36000" not in line and line.startswith("r1 it 4:")
 
 
+def test_the_in_run_bound_is_named_with_what_it_is_not_wherever_it_is_printed():
+    """Closing text, live table and watch line: the paper's eq. 5 on the data that chose the policy,
+    no probability attached, and not robust to lies (training samples are not audited one by one)."""
+    text = closing_text({**record(), "stopped_by": {"max_iterations": True}, "delta": 0.05, "cost_mean": 2.5, "run_dir": "runs/x"})
+    done = text[text.index("done"):]
+    assert ("in-run bound (the paper's eq. 5 on the data that chose the policy: not a guarantee, and not robust to lies, as "
+            "training samples may hold lies no audit caught): cost <= 3, P(collision) <= 0.1") in done
+    assert "probability" not in done
+    console = Console(record=True, width=200)
+    console.print(progress_table([record()]))
+    shown = " ".join(console.export_text().split())
+    assert "in-run bound: the paper's eq. 5 on the data that chose the policy: not a guarantee, and not robust to lies" in shown
+    assert "in-run bound (not a guarantee, not robust to lies): cost <= 3," in progress_line(record())
+
+
 def test_no_display_puts_json_alone_on_stdout_and_restores_the_sigterm_handler(tmp_path, endpoint):
     before = signal.getsignal(signal.SIGTERM)
     r = subprocess.run(
@@ -68,6 +83,11 @@ def test_no_display_puts_json_alone_on_stdout_and_restores_the_sigterm_handler(t
     assert r.returncode == 0, r.stderr[-2000:]
     lines = r.stdout.splitlines()
     assert [json.loads(x)["iteration"] for x in lines] == [0, 1, 2]  # every stdout line is JSON
+    # Each record, and final_policy.json, says what its bound is not: a guarantee, or robust to lies.
+    final = json.loads((tmp_path / "run" / "final_policy.json").read_text())
+    for bound in [json.loads(x)["bound"] for x in lines] + [final["bound"]]:
+        assert bound["kind"] == "inrun" and "is not a guarantee" in bound["note"] and "nor robust to lies" in bound["note"]
+        assert "the claim is the held-out certificate" in bound["note"]
     closing = r.stderr[r.stderr.index("done after iteration 2"):]
     assert str(tmp_path / "run" / "final_policy.json") in closing  # one unbroken line a person can copy from
     # In-process (as a test runner or a host program runs it), the command leaves SIGTERM as it found it.

@@ -665,6 +665,9 @@ def test_the_index_lists_a_finished_run_from_disk_a_killed_one_and_a_live_one_an
         assert cells["source"][0] == ("bus" if run_id == scene.live_id else "dir")
         assert cells["certified"][0] == ("yes" if run_id == scene.done_id else "no")
     done = rows[scene.done_id]["cells"]
+    heads = browser.evaluate(page, "Object.fromEntries([...document.querySelectorAll('#runs-index th')].map(th => [th.dataset.col, th.textContent]))")
+    assert (heads["certified"], heads["best_cost"], heads["best_collision"]) == (
+        "held-out certificate", "best in-run bound: cost", "best in-run bound: P(collision)")
     best = min((r["bound"]["cost"], r["iteration"]) for r in done_records if r["bound"]["cost"] is not None)
     assert json.loads(done["best_cost"][1]) == best[0] and done["best_cost"][0].endswith(f"(it {best[1]})")
     assert done["iterations"][0] == "6 / 6" and rows[scene.done_id]["state"] == "finished"
@@ -805,6 +808,7 @@ def test_every_number_of_the_finished_and_the_live_run_is_their_progress_jsonl(s
         cert = json.loads((scene.dirs[run_id] / "certificate.json").read_text())
         assert [t["cost_bound"] for t in summary["certificate"]["targets"]] == [t["cost_bound"] for t in cert["targets"]]
         assert browser.evaluate(page, "[...document.querySelectorAll('.cert')].map(e => e.textContent)") == [t["text"] for t in cert["targets"]]
+        assert_the_claim_is_the_certificate_and_the_in_run_bound_is_named(browser, page, cert)
         # A link from the run's page back to the index, and one to overlay it with another run.
         assert browser.evaluate(page, "document.querySelector('#crumbs a').getAttribute('href')") == "/"
         other = scene.live_id if run_id == scene.done_id else scene.done_id
@@ -812,6 +816,30 @@ def test_every_number_of_the_finished_and_the_live_run_is_their_progress_jsonl(s
                                             s.dispatchEvent(new Event('change')); }})()""")
         assert browser.evaluate(page, "document.getElementById('compare-go').getAttribute('href')") == f"/compare?runs={run_id},{other}"
     assert get_json(url + "api/runs")["unreadable"] == 0
+
+
+def assert_the_claim_is_the_certificate_and_the_in_run_bound_is_named(browser: Browser, page: str, cert: dict) -> None:
+    """A finished run's page: the held-out certificate first, as the claim, with its joint level; the
+    paper's bound called the in-run bound everywhere, with what it is not (a guarantee, robust to lies)."""
+    shown = browser.evaluate(page, """(() => ({
+        text: document.body.innerText,
+        tiles: [...document.querySelectorAll('.tile')].map(t => [t.dataset.field, t.querySelector('.k').textContent]),
+        side: [...document.querySelectorAll('.side h3')].map(h => h.textContent),
+        joint: [...document.querySelectorAll('.cert-joint')].map(e => e.textContent),
+        note: document.querySelector('.run .note').textContent.replace(/\\s+/g, ' '),
+        legends: Object.fromEntries([...document.querySelectorAll('.chart')].map(c => [c.dataset.chart, JSON.parse(c.dataset.legend)])),
+    }))()""")
+    assert "PAC" not in shown["text"]
+    assert shown["tiles"][0] == ["certificate", "the claim: held-out certificate"]
+    tiles = dict(shown["tiles"])
+    assert tiles["bound_cost"].startswith("in-run bound on cost") and tiles["bound_collision"].startswith("in-run bound on P(collision)")
+    assert shown["side"][0] == (f"The claim: held-out certificate (claim {cert['claim']}), on samples drawn after the policy "
+                                "was fixed, each on its own audit coin")
+    assert shown["joint"] == [cert["joint"]]
+    assert "it is not a guarantee, and not robust to lying workers" in shown["note"] and "The claim is the held-out certificate" in shown["note"]
+    delta = cert["delta"]
+    assert f"in-run bound (eq. 5, delta/2 = {float(f'{delta / 2:.4g}'):g})" in shown["legends"]["cost"]
+    assert "in-run bound on P(collision) (eq. 5, delta/2)" in shown["legends"]["collision"]
 
 
 # ---- the secure profile --------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """The convergence figure tells the truth: bounds clipped at the trivial bound and shown as vacuous,
-undefined bounds as gaps with their reason, the confidence of the jointly claimed bounds."""
+undefined bounds as gaps with their reason, the in-run bound named for what it is (no probability
+claimed for it) and the held-out certificate drawn as the claim."""
 from __future__ import annotations
 
 import json
@@ -72,7 +73,7 @@ def test_bounds_beyond_the_trivial_bound_are_drawn_as_vacuous_at_the_ceiling(spi
 def test_an_undefined_bound_is_a_gap_that_says_why(spiky_run):
     fig = convergence_figure(ckpt.read_progress(spiky_run))
     ax_cost, ax_coll = fig.axes
-    for ax, name in ((ax_cost, "PAC bound on cost"), (ax_coll, "PAC bound on P(collision)")):
+    for ax, name in ((ax_cost, "in-run bound on cost"), (ax_coll, "in-run bound on P(collision)")):
         (bound,) = [line for line in ax.get_lines() if line.get_label().startswith(name)]
         y = np.asarray(bound.get_ydata(), float)
         assert np.isnan(y[UNDEFINED]) and np.isfinite(np.delete(y, UNDEFINED)).all()
@@ -81,13 +82,35 @@ def test_an_undefined_bound_is_a_gap_that_says_why(spiky_run):
         assert any(REASON in t.get_text() for t in ax.get_legend().get_texts())
 
 
-def test_the_bounds_are_labelled_with_their_joint_confidence(spiky_run):
+def test_the_bounds_are_named_in_run_with_no_probability_claimed_for_them(spiky_run):
     fig = convergence_figure(ckpt.read_progress(spiky_run))
     labels = [label for ax in fig.axes for label in ax.get_legend_handles_labels()[1]]
-    assert "PAC bound on cost (at delta/2 = 2.5%)" in labels
-    assert "PAC bound on P(collision) (at delta/2 = 2.5%)" in labels
-    assert not any("95%" in label for label in labels)  # neither bound alone holds at 95%
-    assert "jointly with probability >= 95%" in fig.get_suptitle()
+    assert "in-run bound on cost (eq. 5, at delta/2 = 2.5%)" in labels
+    assert "in-run bound on P(collision) (eq. 5, at delta/2 = 2.5%)" in labels
+    assert not any("PAC" in label or "95%" in label for label in labels)
+    title = fig.get_suptitle()
+    # The policy was chosen on the data the in-run bound is computed on, which may hold lies no audit caught.
+    assert "not a guarantee, not robust to lies" in title and "probability" not in title
+    assert "The claim: none yet" in title
+
+
+def test_the_held_out_certificate_is_drawn_as_the_claim_at_the_last_iteration(spiky_run):
+    cert = {"claim": 2, "delta": 0.05, "delta_claim": 0.0076, "targets": [
+        {"target": "policy", "K": 3000, "b": B, "cost_bound": 6.5, "collision_bound": 0.12},
+        {"target": "controller", "K": 3000, "b": B, "cost_bound": 25.0, "collision_bound": 0.08}]}
+    fig = convergence_figure(ckpt.read_progress(spiky_run), cert)
+    ax_cost, ax_coll = fig.axes
+    last = len(ckpt.read_progress(spiky_run)) - 1
+    for ax, key, ceiling in ((ax_cost, "cost_bound", B), (ax_coll, "collision_bound", 1.0)):
+        drawn = {label: line for label, line in lines_by_label(ax).items() if label.startswith("held-out certificate")}
+        assert sorted(drawn) == sorted(
+            f"held-out certificate, {t['target']} (K = 3000){' vacuous' if t[key] >= ceiling else ''}: the claim" for t in cert["targets"])
+        for t in cert["targets"]:
+            (line,) = [v for k, v in drawn.items() if k.startswith(f"held-out certificate, {t['target']} ")]
+            assert list(line.get_xdata()) == [last] and list(line.get_ydata()) == [min(t[key], ceiling)]
+    title = fig.get_suptitle()
+    assert ("The claim: held-out certificate (claim 2, K = 3000, jointly w.p. >= 99.24%): policy: P(collision) <= 12%, "
+            "E[cost] <= 6.5; controller: P(collision) <= 8%, E[cost] vacuous (>= 20)") in title
 
 
 def test_plot_convergence_writes_the_png_the_plot_command_prints(spiky_run, tmp_path):

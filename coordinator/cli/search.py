@@ -12,7 +12,7 @@ import typer
 from rich.console import Console
 
 from ..config import ConfigError, RunConfig, check_endpoints, load_toml, read_saved_config
-from ..display import bound_claim
+from ..display import INRUN_WHAT, bound_claim
 from . import options as o
 from .common import (
     app, console, err_console, fail, given, need_run_dir, need_tensorboard, note, refusals, stop_on_sigterm, tensorboard_log,
@@ -39,11 +39,12 @@ def start(
     display: o.Display = True, tensorboard: o.TensorBoard = None, tensorboard_figures_every: o.FiguresEvery = None,
     state_key: o.StateKey = None, certify_until: o.CertifyUntil = None,
 ) -> None:
-    """Run policy search to its stopping rule: PAC bound <= --bound-threshold, or --max-iterations.
+    """Run policy search to its stopping rule: in-run bound <= --bound-threshold, or --max-iterations.
 
     Publishes the policy, leases sample indices to workers, keeps the replay of the last L batches,
-    certifies each policy with the PAC bound, writes progress, checkpoints and the final policy to
-    the run directory. Kill it at any time and continue with --resume RUN_DIR.
+    bounds each policy with the paper's in-run bound (eq. 5; it steers the search, it is no
+    guarantee), writes progress, checkpoints and the final policy to the run directory, and
+    certifies the final policy on held-out samples. Kill it at any time and continue with --resume RUN_DIR.
     """
     say = console if display else err_console
     need_tensorboard(tensorboard)
@@ -151,8 +152,8 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
 def closing_text(result: dict) -> str:
     """The run's last words, the deployable claim first: the held-out certificates (each with its
     probability), then why it stopped and the in-run bound, named for what it is (eq. 5 on the data
-    that chose the policy: no probability is claimed for it), as a person should read it (vacuous,
-    undefined and why)."""
+    that chose the policy: no probability is claimed for it, and lies no audit caught may sit in that
+    data), as a person should read it (vacuous, undefined and why)."""
     b, trivial = result["bound"], result.get("b", float("inf"))
     reasons = ", ".join(k for k, v in result["stopped_by"].items() if v) or "stopped"
     cert = result.get("certificate") or {}
@@ -161,8 +162,7 @@ def closing_text(result: dict) -> str:
         certificates += f"{cert['joint']}\n"
     return (
         certificates
-        + f"[bold green]done[/] after iteration {result['iteration']} ({reasons}); in-run bound (the paper's eq. 5 on the "
-        f"replay window that chose the policy: it steers the search and is not a guarantee): cost "
+        + f"[bold green]done[/] after iteration {result['iteration']} ({reasons}); in-run bound ({INRUN_WHAT}): cost "
         f"{bound_claim(b['cost'], trivial, b.get('undefined_reason'))}, P(collision) "
         f"{bound_claim(b['collision'], 1.0, b.get('undefined_reason'))}. "
         f"Empirical cost {result['cost_mean']:.4g}, collisions {100 * result['collision_rate']:.1f}%. "

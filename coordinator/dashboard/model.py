@@ -268,8 +268,8 @@ class RunView:
         return {k: cfg.get(k) for k in ("bound_threshold", "collision_threshold", "max_iterations")}
 
     def best(self) -> dict:
-        """The lowest PAC bound on cost and on P(collision) the run has published, each with its
-        iteration (None while every one is undefined): the paper's in-run bound, not a certificate."""
+        """The lowest in-run bound (eq. 5) on cost and on P(collision) the run has published, each with
+        its iteration (None while every one is undefined): not a certificate, and no claim."""
         if self._best[0] != self.version:
             found = {}
             for key in ("bound_cost", "bound_collision"):

@@ -13,8 +13,8 @@ COLORS = {"props": "tab:red", "rwr": "tab:blue", "reps": "tab:green", "pgpe": "t
 PANELS = (
     ("cost", "Empirical cost", "cost"),
     ("collision_rate", "Probability of collision", "probability"),
-    ("bound_cost", "PAC bound on cost", "cost"),
-    ("bound_collision", "PAC bound on P(collision)", "probability"),
+    ("bound_cost", "In-run bound on cost (eq. 5)", "cost"),
+    ("bound_collision", "In-run bound on P(collision) (eq. 5)", "probability"),
 )
 
 
@@ -75,9 +75,12 @@ def convergence_figure(ec, curves: dict, b: float | None = None):
     for ax in axes[2:]:
         if any(line.get_label().endswith("in some trial") for line in ax.get_lines()):
             ax.legend(fontsize=7)
+    # The in-run bounds are on the data that chose each policy: no probability is claimed for them here
+    # (the held-out certificates of Table III are the claims).
     fig.suptitle(f"{ec.task}: {ec.trials} trials, M = {ec.M}, L = {ec.L}, delta = {ec.delta}; mean, min-max band; "
-                 f"gaps: bound undefined in some trial; bounds above b = {b:g} (or 1) drawn at b (or 1)" if b is not None else
-                 f"{ec.task}: {ec.trials} trials (gaps: bound undefined in some trial)")
+                 f"gaps: bound undefined in some trial; bounds above b = {b:g} (or 1) drawn at b (or 1); in-run bounds: "
+                 f"not a guarantee, not robust to lies" if b is not None else
+                 f"{ec.task}: {ec.trials} trials (gaps: bound undefined in some trial; in-run bounds: not a guarantee)")
     fig.tight_layout()
     return fig
 
@@ -107,13 +110,13 @@ def plot_bound(ec, training: dict, path: Path, b: float | None = None) -> Path |
         kw = dict(linewidth=1.5 if bold else 0.7, alpha=1.0 if bold else 0.3)
         ax.plot(x, c["cost"][t], color="tab:blue", label="empirical cost of the batch" if bold else None, **kw)
         predicted = c["predicted_bound"][t] if b is None else np.minimum(c["predicted_bound"][t], b)
-        ax.plot(x, predicted, color="tab:red", label="95% bound predicted for its policy" if bold else None, **kw)
+        ax.plot(x, predicted, color="tab:red", label="in-run bound predicted for its policy (eq. 5)" if bold else None, **kw)
         over = c["cost"][t] > c["predicted_bound"][t]
         if over.any():
             ax.plot(x[over], c["cost"][t][over], "kx", markersize=6, label=None if marked else "bound exceeded")
             marked = True
         ax2.plot(x, c["collision_rate"][t], color="tab:blue", label="collision rate of the batch" if bold else None, **kw)
-        ax2.plot(x, np.minimum(c["bound_collision"][t], 1.0), color="tab:red", label="PAC bound on P(collision)" if bold else None, **kw)
+        ax2.plot(x, np.minimum(c["bound_collision"][t], 1.0), color="tab:red", label="in-run bound on P(collision) (eq. 5)" if bold else None, **kw)
         for a, values, ceiling in ((ax, c["predicted_bound"][t], b), (ax2, c["bound_collision"][t], 1.0)):
             vacuous = _vacuous(values[None, :], ceiling) if ceiling is not None else np.zeros(x.size, bool)
             if vacuous.any():

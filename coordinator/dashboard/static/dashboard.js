@@ -287,9 +287,9 @@
       { name: "cost", title: `Cost (b = ${g4(b)})`, yLabel: "cost", x, y: { lo: 0, hi: 1.05 * b, top: b },
         series: [
           series("empirical", `empirical (batch mean${mean})`, line(EMPIRICAL), smooth(col("cost_mean"), k)),
-          series("bound", `PAC bound (delta/2 = ${g4(d / 2)})`, line(BOUND, { width: 2 }), clip(col("bound_cost"), b)),
+          series("bound", `in-run bound (eq. 5, delta/2 = ${g4(d / 2)})`, line(BOUND, { width: 2 }), clip(col("bound_cost"), b)),
           series("predicted", `predicted (delta = ${g4(d)})`, line(PREDICTED, { dash: [6, 4] }), clip(col("predicted"), b)),
-          series("bound_vacuous", "PAC bound vacuous (>= b)", marker(BOUND), vacuous(col("bound_cost"), b)),
+          series("bound_vacuous", "in-run bound vacuous (>= b)", marker(BOUND), vacuous(col("bound_cost"), b)),
           series("predicted_vacuous", "predicted vacuous (>= b)", marker(PREDICTED), vacuous(col("predicted"), b)),
           series("threshold", `stopping threshold (${g4(threshold)})`, line(THRESHOLD, { dash: [2, 3], points: { show: false } }), level(threshold)),
         ],
@@ -297,8 +297,8 @@
       { name: "collision", title: "Collisions", yLabel: "probability", x, y: { lo: 0, hi: 1.05, top: 1 },
         series: [
           series("empirical", `rate (batch${mean})`, line(EMPIRICAL), smooth(col("collision_rate"), k)),
-          series("bound", "PAC bound on P(collision) (delta/2)", line(BOUND, { width: 2 }), clip(col("bound_collision"), 1)),
-          series("bound_vacuous", "bound vacuous (>= 1)", marker(BOUND), vacuous(col("bound_collision"), 1)),
+          series("bound", "in-run bound on P(collision) (eq. 5, delta/2)", line(BOUND, { width: 2 }), clip(col("bound_collision"), 1)),
+          series("bound_vacuous", "in-run bound vacuous (>= 1)", marker(BOUND), vacuous(col("bound_collision"), 1)),
           series("threshold", `stopping threshold (${g4(cthreshold)})`, line(THRESHOLD, { dash: [2, 3], points: { show: false } }), level(cthreshold)),
         ],
         hooks: { drawClear: undefinedBands(rows, "bound_collision") }, why: undefinedText(rows, "bound_collision") },
@@ -314,8 +314,8 @@
 
   // ---- the index ----------------------------------------------------------------------------------
   const COLUMNS = [["select", ""], ["run", "run"], ["state", "status"], ["task", "task"], ["algorithm", "algorithm"],
-    ["iterations", "iterations"], ["best_cost", "best PAC bound: cost"], ["best_collision", "best bound: P(collision)"],
-    ["certified", "certificate"], ["source", "from"], ["last", "last iteration"]];
+    ["iterations", "iterations"], ["certified", "held-out certificate"], ["best_cost", "best in-run bound: cost"],
+    ["best_collision", "best in-run bound: P(collision)"], ["source", "from"], ["last", "last iteration"]];
   const STATE_FILTERS = [["all", "all states"], ["running", "running"], ["finished", "finished"], ["gone", "coordinator gone"]];
   const index = { rows: {}, selected: new Set() };
 
@@ -448,11 +448,13 @@
   }
 
   // ---- a run's page -------------------------------------------------------------------------------
+  // The held-out certificate first: it is the claim; the in-run bound's tiles say what they are not.
   const TILES = [
-    ["iterations", "iterations done"], ["cost_mean", "cost (batch mean)"], ["bound_cost", "PAC bound on cost"],
-    ["predicted", "predicted bound"], ["collision_rate", "collision rate"], ["bound_collision", "bound on P(collision)"],
+    ["certificate", "the claim: held-out certificate", true],
+    ["iterations", "iterations done"], ["cost_mean", "cost (batch mean)"], ["bound_cost", "in-run bound on cost"],
+    ["predicted", "predicted in-run bound"], ["collision_rate", "collision rate"], ["bound_collision", "in-run bound on P(collision)"],
     ["workers", "workers (tokens)"], ["rollouts_per_s", "rollouts/s"], ["batch", "batch in flight"],
-    ["eta", "ETA to the stopping rule", true], ["certificate", "held-out certificate", true],
+    ["eta", "ETA to the stopping rule", true],
   ];
   const CHARTS = ["cost", "collision", "throughput", "mu", "sigma"];
 
@@ -597,11 +599,11 @@
       setTile(run, "iterations", `${q.it + 1}` + (th.max_iterations ? ` / ${th.max_iterations}` : ""), q.it + 1);
       setTile(run, "cost_mean", g4(q.cost_mean), q.cost_mean);
       setTile(run, "bound_cost", boundText(q.bound_cost, s.b), q.bound_cost, cls(q.bound_cost, s.b));
-      label(run, "bound_cost", "PAC bound on cost" + (th.bound_threshold != null ? ` (stop <= ${g4(th.bound_threshold)})` : ""));
+      label(run, "bound_cost", "in-run bound on cost" + (th.bound_threshold != null ? ` (stop <= ${g4(th.bound_threshold)})` : ""));
       setTile(run, "predicted", q.predicted === null ? "none" : boundText(q.predicted, s.b), q.predicted, q.predicted === null ? "" : cls(q.predicted, s.b));
       setTile(run, "collision_rate", pct(q.collision_rate), q.collision_rate);
       setTile(run, "bound_collision", boundPct(q.bound_collision), q.bound_collision, cls(q.bound_collision, 1));
-      label(run, "bound_collision", "bound on P(collision)" + (th.collision_threshold != null ? ` (stop <= ${pct(th.collision_threshold)})` : ""));
+      label(run, "bound_collision", "in-run bound on P(collision)" + (th.collision_threshold != null ? ` (stop <= ${pct(th.collision_threshold)})` : ""));
       setTile(run, "rollouts_per_s", q.rollouts_per_s === null ? "undefined" : q.rollouts_per_s.toFixed(0), q.rollouts_per_s);
       // Workers are live only while the coordinator is: a gone run had them at its last iteration.
       if (live) setTile(run, "workers", `${q.workers} (${q.tokens})`, q.workers);
@@ -618,8 +620,9 @@
     else if (live) setTile(run, "eta", s.eta ? s.eta.text : "-", s.eta ? s.eta.by : null);
     else setTile(run, "eta", "none: the coordinator is gone (no ETA without it)", "gone", "gone");
     const c = s.certificate;
-    setTile(run, "certificate", c ? (c.targets || []).map(t => `${t.target}: cost <= ${g4(t.cost_bound)}, P(collision) <= ${pct(t.collision_bound)} (K = ${t.K})`).join("; ")
-      : (s.state === "finished" ? "none" : live ? "after the stopping rule" : "none"), c ? "yes" : null);
+    const claimed = (v, trivial, f) => (v >= trivial ? `vacuous (>= ${f(trivial)})` : `<= ${f(v)}`);
+    setTile(run, "certificate", c ? (c.targets || []).map(t => `${t.target}: cost ${claimed(t.cost_bound, t.b, g4)}, P(collision) ${claimed(t.collision_bound, 1, pct)} (K = ${t.K})`).join("; ")
+      : (s.state === "finished" ? "none: no claim is made for this run" : live ? "after the stopping rule (until then: no claim)" : "none: no claim"), c ? "yes" : null);
     renderSide(run);
     renderStop(run);
   }
@@ -645,8 +648,9 @@
     const c = s.certificate;
     if (c) {
       const box = el("div");
-      box.append(el("h3", {}, `Held-out certificate (delta = ${c.delta}): holds by construction`));
+      box.append(el("h3", {}, `The claim: held-out certificate${c.claim ? ` (claim ${c.claim})` : ""}, on samples drawn after the policy was fixed, each on its own audit coin`));
       for (const t of c.targets || []) box.append(el("div", { class: "cert", "data-target": t.target }, t.text));
+      if (c.joint) box.append(el("div", { class: "cert-joint" }, c.joint));
       side.append(box);
     }
     const two = el("div", { class: "two" });
@@ -679,9 +683,9 @@
   // ---- runs overlaid ------------------------------------------------------------------------------
   const METRICS = [
     { name: "cost", title: "Cost (batch mean)", yLabel: "cost", value: q => q.cost_mean, smooth: true, trivial: "b" },
-    { name: "bound_cost", title: "PAC bound on cost (hollow at b: vacuous)", yLabel: "cost", value: q => q.bound_cost, vacuousAt: s => s.b, trivial: "b" },
+    { name: "bound_cost", title: "In-run bound on cost (eq. 5; hollow at b: vacuous)", yLabel: "cost", value: q => q.bound_cost, vacuousAt: s => s.b, trivial: "b" },
     { name: "collision", title: "Collision rate", yLabel: "probability", value: q => q.collision_rate, smooth: true, trivial: 1 },
-    { name: "bound_collision", title: "PAC bound on P(collision) (hollow at 1: vacuous)", yLabel: "probability", value: q => q.bound_collision, vacuousAt: () => 1, trivial: 1 },
+    { name: "bound_collision", title: "In-run bound on P(collision) (eq. 5; hollow at 1: vacuous)", yLabel: "probability", value: q => q.bound_collision, vacuousAt: () => 1, trivial: 1 },
     { name: "throughput", title: "Throughput", yLabel: "rollouts/s", value: q => q.rollouts_per_s, smooth: true },
   ];
   const compare = { holders: {} };
@@ -760,7 +764,7 @@
       if (s) {
         const best = (s.best || {}).bound_cost;
         what.textContent = `${s.task || "?"} / ${s.algorithm || "?"}, ${STATE_LABEL[s.state] || s.state}, ${s.iterations} it, ` +
-          `best bound ${bestText(best, s.b, g4)[0]}, certificate ${s.certificate ? "yes" : "no"}`;
+          `best in-run bound ${bestText(best, s.b, g4)[0]}, held-out certificate ${s.certificate ? "yes" : "no"}`;
       } else what.textContent = r && r.missing ? "not on the bus or in the run directories (yet)" : "...";
       const drop = el("td");
       const rest = route.runs.filter(x => x !== id);
