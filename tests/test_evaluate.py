@@ -35,6 +35,28 @@ def test_holm_adjusts_known_pvalues_step_down():
     assert adj[0] == pytest.approx(0.04) and np.isnan(adj[1]) and adj[2] == pytest.approx(0.04)
 
 
+def test_table_ii_shows_the_two_way_cluster_robust_interval_and_says_why():
+    """Ten policies on the same 400 contexts, some contexts hard for all: Table II's interval is each
+    row's ci_two_way (wider than the pooled Clopper-Pearson one, which the table no longer shows)."""
+    from coordinator.evaluation.stats import collision_table
+
+    rng = np.random.default_rng(7)
+    hard = rng.random(400) < 0.15  # shared: a hard context is hard for every policy
+    flags = {name: rng.random((10, 400)) < np.where(hard, 0.7, 0.03)[None, :] * scale
+             for name, scale in (("props", 1.0), ("cmaes", 1.3))}
+    rows = collision_table(flags)
+    md = ev.table2_markdown({"reference": "props", "table2": rows})
+    lines = {line.split(" | ")[0]: line for line in md.splitlines() if line.startswith("| PROPS") or line.startswith("| CMAES")}
+    for r in rows:
+        line = lines[f"| {r['algorithm'].upper()}"]
+        two, pooled = r["ci_two_way"], r["ci"]
+        assert two[1] - two[0] > pooled[1] - pooled[0]  # the shared contexts widen it
+        assert f"| [{100 * two[0]:.1f}%, {100 * two[1]:.1f}%] |" in line
+        assert f"[{100 * pooled[0]:.1f}%, {100 * pooled[1]:.1f}%]" not in line
+    assert "95% CI, two-way cluster-robust" in md.splitlines()[0] and "Clopper-Pearson |" not in md.splitlines()[0]
+    assert "all policies of a task meet the same test contexts" in md
+
+
 def test_fixed_algorithm_plans_its_policy_and_never_moves(tmp_path):
     from props.replay import Batch, Replay
 
@@ -116,6 +138,9 @@ def test_reduced_evaluation_runs_on_the_bus_resumes_and_its_statistics_match_sci
     # Report and figures.
     report = (eval_dir / "report.md").read_text()
     assert "Table I" in report and "Table II" in report and "PROPS minus" in report
+    for row in res["table2"]:  # Table II shows the interval that counts the shared test contexts
+        lo, hi = row["ci_two_way"]
+        assert f"| {row['algorithm'].upper()} | {100 * row['rate']:.1f}% ({row['k']}/{row['n']}) | [{100 * lo:.1f}%, {100 * hi:.1f}%] |" in report
     # Table III: every training run's held-out certificate, as its certificate.json says.
     assert "Table III: held-out certificates" in report
     for alg in ec.algorithms:

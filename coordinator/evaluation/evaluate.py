@@ -517,25 +517,35 @@ def table1_markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+TABLE2_NOTE = ("The interval is two-way cluster-robust (policies and test contexts as clusters; "
+               "coordinator/evaluation/stats.py, two_way_ci): all policies of a task meet the same test contexts, so "
+               "the T x K flags are not independent, and the pooled Clopper-Pearson interval, which assumes they are, "
+               "is too narrow.")
+
+
 def table2_markdown(results: dict) -> str:
+    """Table II with each row's two-way cluster-robust interval (ci_two_way), and the note that says why."""
     lines = [
-        "| algorithm | collision prob. (pooled) | 95% Clopper-Pearson | per trial: mean [min, max] | McNemar vs "
+        "| algorithm | collision prob. (pooled) | 95% CI, two-way cluster-robust | per trial: mean [min, max] | McNemar vs "
         f"{results['reference'].upper()}: p (Holm) |",
         "|---|---|---|---|---|",
     ]
     for r in results["table2"]:
         mc = r.get("mcnemar_vs_reference")
+        # A results.json written before ci_two_way has only the pooled interval: shown, and named for what it is.
+        lo, hi = r.get("ci_two_way", r["ci"])
+        naive = "" if "ci_two_way" in r else " (pooled Clopper-Pearson: too narrow)"
         lines.append(
-            f"| {r['algorithm'].upper()} | {_pct(r['rate'])} ({r['k']}/{r['n']}) | [{_pct(r['ci'][0])}, {_pct(r['ci'][1])}] "
+            f"| {r['algorithm'].upper()} | {_pct(r['rate'])} ({r['k']}/{r['n']}) | [{_pct(lo)}, {_pct(hi)}]{naive} "
             f"| {_range([p['rate'] for p in r['per_trial']], pct=True)} | {'' if mc is None else _p(mc.get('p_holm'))} |"
         )
-    return "\n".join(lines)
+    return "\n".join(lines) + "\n\n" + TABLE2_NOTE
 
 
 def algorithms_markdown(results: dict) -> str:
     lines = [
-        "| algorithm | test cost: mean [min, max] over trials | final training batch cost: mean [min, max] | PAC bound on cost, last iteration: median [min, max] "
-        "| PAC bound on P(collision), last iteration: median [min, max] | bound undefined (share of iterations) | certificate on the test batch: cost, median [min, max] | train wall s per run |",
+        "| algorithm | test cost: mean [min, max] over trials | final training batch cost: mean [min, max] | in-run bound on cost, last iteration: median [min, max] "
+        "| in-run bound on P(collision), last iteration: median [min, max] | bound undefined (share of iterations) | certificate on the test batch: cost, median [min, max] | train wall s per run |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for alg, a in results["algorithms"].items():
@@ -578,8 +588,8 @@ def report_markdown(ec: EvalConfig, results: dict) -> str:
     hp = "\n".join(f"- {alg}: `{json.dumps(v, sort_keys=True)}`" for alg, v in ec.hyperparameters.items()) or "- every algorithm at its defaults"
     fig_lines = []
     captions = {
-        "convergence": "Convergence during training (paper Fig. 6): empirical cost, collision probability, PAC bound on cost and on P(collision) per iteration; line: mean over trials, band: min to max; a gap where the bound is undefined in some trial; a bound above b (or 1) is drawn at b (or 1), the trivial bound it is no better than",
-        "bound": f"{ec.reference.upper()}'s bound predicted for each new policy against the empirical cost of the batch it then drew (paper Figs. 3 and 5); trial 0 bold, the others faint",
+        "convergence": "Convergence during training (paper Fig. 6): empirical cost, collision probability, the in-run bound (eq. 5: not a guarantee) on cost and on P(collision) per iteration; line: mean over trials, band: min to max; a gap where the bound is undefined in some trial; a bound above b (or 1) is drawn at b (or 1), the trivial bound it is no better than",
+        "bound": f"{ec.reference.upper()}'s in-run bound predicted for each new policy against the empirical cost of the batch it then drew (paper Figs. 3 and 5); trial 0 bold, the others faint",
         "trajectories_first": f"{ec.reference.upper()}, trial 0: rollouts of the first policy on the static obstacle set (paper Figs. 2 and 4); red: collided",
         "trajectories_last": f"{ec.reference.upper()}, trial 0: rollouts of the final policy",
         "test": "Test costs of the final policies: per-trial mean test cost and collision probability",
@@ -629,8 +639,9 @@ most these. Clopper-Pearson for collisions, a betting confidence bound for cost 
 
 {algorithms_markdown(results)}
 
-The bounds during training are on the replay of the last L batches at delta/2 each (cost and collision
-claimed jointly). A bound on cost at or above b = {results["b"]:g} (every cost is at most b), or on
+The bounds during training are the in-run bound (the paper's eq. 5 on the replay of the last L batches,
+at delta/2 each): computed on the data that chose the policy, they are not a guarantee, and not robust to
+lies (training samples may hold lies no audit caught). A bound on cost at or above b = {results["b"]:g} (every cost is at most b), or on
 P(collision) at or above 1, is vacuous: it is reported, but it certifies nothing. "Certificate on the test batch" is the same bound of the fixed final policy on its
 K test samples alone: the policy was fixed before those samples were drawn, so it holds as stated.
 
