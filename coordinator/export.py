@@ -100,12 +100,12 @@ def gain_names(records: list[dict], n: int) -> list[str]:
 
 
 def _samples(iteration: np.ndarray, xi: list, costs: list, collided: list, names: list[str],
-             lead: dict | None = None, extra: dict | None = None) -> dict:
-    """Columns of samples given as parts (one per batch or target): lead, iteration, index, gains by
-    name, extra, cost, collided."""
+             lead: dict | None = None, extra: dict | None = None, index: np.ndarray | None = None) -> dict:
+    """Columns of samples given as parts (one per batch or target): lead, iteration, index (default:
+    0 .. n - 1 per part), gains by name, extra, cost, collided."""
     cols = dict(lead or {})
     cols["iteration"] = iteration
-    cols["index"] = np.concatenate([np.arange(len(c), dtype=np.int64) for c in costs])
+    cols["index"] = index if index is not None else np.concatenate([np.arange(len(c), dtype=np.int64) for c in costs])
     gains = np.concatenate(xi)
     taken = {*cols, *(extra or {}), "cost", "collided"}
     for j, name in enumerate(names):
@@ -140,42 +140,61 @@ def batches_table(run_dir: Path, records: list[dict]) -> Table | None:
 
 
 class _Target(NamedTuple):
-    """One certified target's held-out samples: gains (K, n), seeds, costs, collided (K,)."""
+    """One certified target's held-out samples in the order drawn: gains (K, n), seeds, costs,
+    collided, iteration (its block's batch), index (within its block), recomputed (K,)."""
 
     target: str
     gains: np.ndarray
     seeds: np.ndarray
     costs: np.ndarray
     collided: np.ndarray
+    iteration: np.ndarray
+    index: np.ndarray
+    recomputed: np.ndarray | None
 
 
 def certificate_table(run_dir: Path, records: list[dict]) -> Table | None:
-    """The held-out samples of the run's certificate, one row per sample of each target; None if
-    the run was not certified."""
+    """The held-out samples of the run's latest claim, one row per sample of each target in the order
+    drawn, with its block: a sequential certification (--certify-until) draws blocks until its bounds
+    prove the target, so the blocks a target used are its stopping time (certificate.json's
+    `sequential` has the rule). None if the run was not certified."""
     path = run_dir / CERTIFICATE_BATCH
     if not path.is_file():
         return None
     arrays = ckpt.read_npz(path, path.read_bytes())
     cert = ckpt.read_json(run_dir / "certificate.json") if (run_dir / "certificate.json").is_file() else {}
     iteration_of = {t["target"]: int(t["iteration"]) for t in cert.get("targets", [])}
+    first = (cert.get("seeds") or {}).get("first_iteration")  # block k of the ledger is batch first + k
     stored = sorted({k.rsplit("_", 1)[0] for k in arrays})
     targets = [t for t in iteration_of if t in stored] + [t for t in stored if t not in iteration_of]  # as certified
     parts = []
     for t in targets:
         try:
-            part = _Target(t, *(arrays[f"{t}_{k}"] for k in ("gains", "seeds", "costs", "collided")))
+            gains, seeds, costs, collided = (arrays[f"{t}_{k}"] for k in ("gains", "seeds", "costs", "collided"))
         except KeyError as e:
             raise ckpt.CheckpointError(path, f"target {t!r} lacks its array {e.args[0]!r}") from None
-        if part.gains.ndim != 2 or not len(part.gains) == len(part.seeds) == len(part.costs) == len(part.collided):
+        K = len(costs)
+        # Samples files since the ledger keep each sample's block and index; an older one was one block.
+        iteration = arrays.get(f"{t}_iteration", np.full(K, iteration_of.get(t, -1), dtype=np.int64))
+        index = arrays.get(f"{t}_index", np.arange(K, dtype=np.int64))
+        part = _Target(t, gains, seeds, costs, collided, iteration.astype(np.int64), index.astype(np.int64),
+                       arrays.get(f"{t}_recomputed"))
+        if part.gains.ndim != 2 or any(len(a) != K for a in (gains, seeds, collided, part.iteration, part.index)) or (
+                part.recomputed is not None and len(part.recomputed) != K):
             raise ckpt.CheckpointError(path, f"target {t!r}: its arrays are not one row per sample")
         parts.append(part)
     if not parts:
         return None
-    iteration = np.concatenate([np.full(len(p.costs), iteration_of.get(p.target, -1), dtype=np.int64) for p in parts])
+    iteration = np.concatenate([p.iteration for p in parts])
+    extra = {"seed": np.concatenate([p.seeds for p in parts])}
+    if all(p.recomputed is not None for p in parts):
+        extra["recomputed"] = np.concatenate([p.recomputed for p in parts]).astype(bool)
+    lead = {"target": [p.target for p in parts for _ in range(len(p.costs))]}
+    if first is not None:
+        lead["block"] = iteration - int(first)
     return Table("certificate", _samples(iteration, [p.gains for p in parts], [p.costs for p in parts],
                                          [p.collided for p in parts], gain_names(records, parts[0].gains.shape[1]),
-                                         lead={"target": [p.target for p in parts for _ in range(len(p.costs))]},
-                                         extra={"seed": np.concatenate([p.seeds for p in parts])}))
+                                         lead=lead, extra=extra, index=np.concatenate([p.index for p in parts])))
 
 
 def tables(run_dir: Path) -> list[Table]:
