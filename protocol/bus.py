@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 import zenoh
+import zenoh.ext
 
 from . import keys
 
@@ -204,17 +205,38 @@ def request(session: zenoh.Session, key: str, payload: bytes, timeout: float) ->
     return first_reply(send_query(session, key, payload, timeout))
 
 
-def publisher(session: zenoh.Session, key: str, encoding: zenoh.Encoding):
+def publisher(session: zenoh.Session, key: str, encoding: zenoh.Encoding, *, kept: int = 0):
+    """A publisher on `key`. kept > 0: it also keeps its last `kept` samples, which a subscriber
+    declared with history (subscribe(history=True), or any zenoh advanced subscriber with history)
+    receives first when it joins, then the live ones after them, none twice (zenoh.ext's
+    AdvancedPublisher: a cache behind a queryable on `key`/@adv/..., whose verbatim chunk no
+    wildcard of ours reaches, and a liveliness token there, so a subscriber that joined first
+    still gets the history). A plain subscriber sees its samples as any others."""
     # BLOCK: progress and policies must not vanish under bursts ("Reliable + Drop = BestEffort").
-    return session.declare_publisher(
-        key, encoding=encoding, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+    block, reliable = zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE
+    if kept <= 0:
+        return session.declare_publisher(key, encoding=encoding, congestion_control=block, reliability=reliable)
+    return zenoh.ext.declare_advanced_publisher(
+        session, key, encoding=encoding, congestion_control=block, reliability=reliable,
+        # The history's replies must arrive too; a full cache drops its oldest sample.
+        cache=zenoh.ext.CacheConfig(kept, replies_config=zenoh.ext.RepliesConfig(congestion_control=block)),
+        # Sequence numbers: the subscriber puts history and live samples in order and drops a sample
+        # it has had (without them it orders by timestamp, which a client session does not stamp).
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None),
+        publisher_detection=True,
     )
 
 
-def subscribe(session: zenoh.Session, key: str, on_payload: Callable[[str, bytes], None]):
+def subscribe(session: zenoh.Session, key: str, on_payload: Callable[[str, bytes], None], *, history: bool = False):
     """A subscriber handing (key, payload bytes) of each sample to on_payload, on a zenoh thread.
+    history: first what the publishers of `key` kept (publisher(kept=N)), also those that appear
+    later (a coordinator started or resumed after this), in their order, then the live samples.
     Keep the returned handle: the subscriber lives as long as it does (docs/protocol.md)."""
-    return session.declare_subscriber(key, lambda sample: on_payload(str(sample.key_expr), sample.payload.to_bytes()))
+    callback = lambda sample: on_payload(str(sample.key_expr), sample.payload.to_bytes())
+    if not history:
+        return session.declare_subscriber(key, callback)
+    return zenoh.ext.declare_advanced_subscriber(
+        session, key, callback, history=zenoh.ext.HistoryConfig(detect_late_publishers=True))
 
 
 def ask_all(session: zenoh.Session, key: str, timeout: float) -> list[bytes]:

@@ -52,10 +52,12 @@ def status_line(rec: dict) -> str:
 def watch(
     connect: o.Connect = None, run: o.RunFilter = "", as_json: o.Json = False,
     count: Annotated[int, typer.Option(metavar="N", help="Exit after this many progress records (0: never).")] = 0,
+    history: Annotated[bool, typer.Option("--history/--no-history", help="Begin with what the runs published before watch joined (iteration 0 on), or with the next record.")] = True,
     zenoh_config: o.ZenohConfig = None,
 ) -> None:
     """Follow the progress of runs on the bus (any run, from any host that reaches a router): one
-    line per iteration, the held-out certificate, and a line when a run finishes."""
+    line per iteration, from the run's first (the coordinator keeps its records for late joiners)
+    and then live, the held-out certificate, and a line when a run finishes."""
     import queue
 
     from protocol import bus, keys, records
@@ -63,32 +65,84 @@ def watch(
 
     k = keys.RunKeys(run) if run else None
     q: queue.SimpleQueue = queue.SimpleQueue()
-    seen = 0
+    shown = Shown()
     with client(connect, zenoh_config) as session:
-        subs = [bus.subscribe(session, key, lambda _key, payload: q.put(payload))
+        subs = [bus.subscribe(session, key, lambda _key, payload: q.put(payload), history=history)
                 for key in ((k.progress, k.events) if k else (keys.ALL_PROGRESS, keys.ALL_EVENTS))]
         try:
-            while count == 0 or seen < count:
+            while count == 0 or shown.progress < count:
                 try:
-                    rec = decode_record(q.get(timeout=0.5))
-                except queue.Empty:
-                    continue
+                    ready = shown.take(decode_record(q.get(timeout=HOLD_S)))
+                except queue.Empty:  # quiet: what was held for its progress line comes out anyway
+                    ready = shown.release()
                 except ValueError as e:  # a stranger's bytes on our keys: say so, keep watching
                     err_console.print(f"[yellow]ignoring an unreadable record:[/] {escape(str(e))}")
                     continue
-                if rec.get("schema") == records.EVENT:
-                    if show_event(rec, as_json) and k is not None:
+                for rec in ready:
+                    if rec.get("schema") == records.EVENT:
+                        if show_event(rec, as_json) and k is not None:
+                            return
+                        continue
+                    if as_json:
+                        print(json.dumps(rec), flush=True)
+                    else:
+                        console.print(progress_line(rec), soft_wrap=True, highlight=False)
+                    if count and shown.progress >= count:
                         return
-                    continue
-                seen += 1
-                if as_json:
-                    print(json.dumps(rec), flush=True)
-                else:
-                    console.print(progress_line(rec), soft_wrap=True, highlight=False)
         except KeyboardInterrupt:
             pass
         finally:
             bus.undeclare(subs)
+
+
+HOLD_S = 0.5  # how long watch waits, with nothing arriving, before it shows an event held back
+
+
+class Shown:
+    """What watch has shown, so that each record is shown once and in the run's order. A record is
+    (run, iteration, kind): the history and the live records overlap nowhere, but a coordinator
+    resumed while watch runs publishes again the iterations after its checkpoint (the same numbers:
+    a run is deterministic), and those are not shown twice. Progress and events come on two keys,
+    so the history of one may come before the other's: a run's certificate and its end wait until
+    its progress line of their iteration is shown (or HOLD_S of quiet, for a run whose line never
+    comes: it ended before a watcher --no-history joined)."""
+
+    def __init__(self) -> None:
+        self.seen: set[tuple] = set()
+        self.last: dict[str, int] = {}  # run -> the highest iteration of its progress lines shown
+        self.held: list[dict] = []
+        self.progress = 0  # progress lines shown
+
+    def take(self, rec: dict) -> list[dict]:
+        """The records to show now, in order, once `rec` arrived: none, it, and those it released."""
+        from protocol import records
+
+        run, it = rec.get("run"), rec.get("iteration")
+        if rec.get("schema") == records.PROGRESS:
+            ident = (run, it, "progress")
+        elif rec.get("schema") == records.EVENT and rec.get("event") in ("certified", "run_finished"):
+            claim = ((rec.get("detail") or {}).get("certificate") or {}).get("claim")
+            ident = (run, it, rec["event"], claim)
+        else:
+            return []  # the events watch does not show (workers joining and leaving, refusals)
+        if ident in self.seen:
+            return []
+        self.seen.add(ident)
+        if ident[2] != "progress":
+            if isinstance(it, int) and self.last.get(run, -1) < it:
+                self.held.append(rec)
+                return []
+            return [rec]
+        self.progress += 1
+        if isinstance(it, int):
+            self.last[run] = max(it, self.last.get(run, -1))
+        ready = [h for h in self.held if h["run"] == run and h["iteration"] <= it]
+        self.held = [h for h in self.held if not (h["run"] == run and h["iteration"] <= it)]
+        return [rec, *ready]
+
+    def release(self) -> list[dict]:
+        out, self.held = self.held, []
+        return out
 
 
 def show_event(rec: dict, as_json: bool) -> bool:

@@ -10,6 +10,11 @@ appeared); they run on zenoh threads and must not block. Leases and submissions 
 keys each: the per-worker one (props/<run>/lease/<worker id>; the handler also gets that id, which
 the message's must equal: on the secure profile the router lets only the certificate of that name
 ask there) and the unkeyed one (props/<run>/lease: any id, the plain profile's).
+
+Progress, events and the certificate are kept (the last PROGRESS_KEPT, EVENTS_KEPT and
+CERTIFICATES_KEPT): a subscriber with history (bus.subscribe(history=True): `props-coord watch`)
+joining mid-run gets the run so far, then the live records, none twice. Kept in this process's
+memory: a resumed run's history starts at the iteration it resumed from (the run directory has all).
 """
 from __future__ import annotations
 
@@ -18,6 +23,12 @@ from typing import Callable
 
 from .. import bus
 from ..keys import RunKeys
+
+# Records a late joiner receives first: every iteration of all but the longest runs (200 by
+# default; a record is a few kB), and the events of the run's end under a flood of others.
+PROGRESS_KEPT = 10_000
+EVENTS_KEPT = 10_000
+CERTIFICATES_KEPT = 100
 
 
 @dataclass(frozen=True)
@@ -34,9 +45,9 @@ class CoordinatorEndpoint:
     def __init__(self, session, keys: RunKeys, handlers: CoordinatorHandlers) -> None:
         self.keys = keys
         self._policy = bus.publisher(session, keys.policy, bus.MSGPACK)
-        self._progress = bus.publisher(session, keys.progress, bus.JSON)
-        self._events = bus.publisher(session, keys.events, bus.JSON)
-        self._certificate = bus.publisher(session, keys.certificate, bus.JSON)
+        self._progress = bus.publisher(session, keys.progress, bus.JSON, kept=PROGRESS_KEPT)
+        self._events = bus.publisher(session, keys.events, bus.JSON, kept=EVENTS_KEPT)
+        self._certificate = bus.publisher(session, keys.certificate, bus.JSON, kept=CERTIFICATES_KEPT)
 
         def on_token(key: str, appeared: bool) -> None:
             worker = keys.worker_of(key)
