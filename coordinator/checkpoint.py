@@ -43,7 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
-from props.algorithms.base import float_from_data, float_to_data
+# Not props.algorithms here: its package imports every algorithm, scipy.optimize and numba (1 s),
+# and `props-coord ls`, `doctor` and `verify` read run directories without them.
 from props.replay import Batch
 
 CHECKPOINT = "checkpoint.json"  # the manifest: the run's last consistent checkpoint
@@ -699,6 +700,8 @@ def _body_hash(body: dict) -> str:
 
 
 def _run_state_to_data(rs: dict) -> dict:
+    from props.algorithms.base import float_to_data
+
     def opt(v):
         return None if v is None else float_to_data(v)
 
@@ -1021,6 +1024,8 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
     state_entry = body["state"]["arrays"]
     state_arrays = read_npz(run_dir / state_entry["file"], _read_part(run_dir, state_entry, path))
     rs = body["run_state"]
+    from props.algorithms.base import float_from_data
+
     try:
         def opt(v, where):
             return None if v is None else float_from_data(v, where)
