@@ -23,6 +23,7 @@ re-check it with nothing but the files and the task plugin.
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from importlib import metadata
@@ -40,6 +41,7 @@ from . import checkpoint as ckpt
 from . import ledger as ledger_mod
 
 CERTIFICATE = "certificate.json"  # a copy of the latest claim, for readers of one file
+SCHEMA_FAMILY = "props.certificate/"  # records.CERTIFICATE is the one written; older ones: verify.OLDER
 CERTIFICATE_BATCH = "certificate_batch.npz"  # its samples
 TARGETS = ("policy", "controller")
 FIRST_OFFSET = 2  # block 0 of a run stopped at iteration i is batch i + FIRST_OFFSET (i + 1: the look-ahead)
@@ -49,6 +51,21 @@ LIES_METHOD = "negative-binomial"  # props.certificate.lies_upper
 PROJECT = "props-zenoh"
 COST_DEFINITION = ("min(J, b): each rollout's cost J as the task computes it, saturated at the task's declared "
                    "bound b; a rollout that collides costs exactly b")
+# Every method a certificate names, in words a reader of the file alone can look up (and verify.py
+# recomputes each with its own calls).
+METHODS = {
+    DEFAULT_METHOD: "one-sided betting confidence bound on E[cost / b] (Waudby-Smith & Ramdas 2024, predictable "
+                    "plug-in bets for the fixed K, fixed before any sample from the bets' variance), made robust to "
+                    "lies_bound changed samples among those the coordinator did not simulate itself "
+                    "(props.certificate.betting_upper)",
+    COLLISION_METHOD: "exact one-sided Clopper-Pearson upper bound on P(collision) from the collisions counted, plus "
+                      "lies_hiding_collisions (props.certificate.collision_upper)",
+    SEQUENTIAL_METHOD: "anytime-valid betting confidence sequence (Waudby-Smith & Ramdas 2024; a mixture over design "
+                       "sizes K_max, K_max/2, ... down to half a block), valid at whatever block the certification "
+                       "stopped, made robust to lies_bound changed samples (props.confseq)",
+    LIES_METHOD: "upper bound on the lies the audit's coins missed, from the lies they caught: negative-binomial "
+                 "quantiles, valid at every time (props.certificate.lies_upper)",
+}
 
 
 class GainsError(ValueError):
@@ -173,6 +190,16 @@ def targets(final: dict, gains=None, until: Until | None = None) -> Targets:
 # ---- the request, its blocks and its deltas ----------------------------------------------------------
 
 
+def in_words(plan) -> str:
+    """What a target's gains are, for a reader of the certificate alone."""
+    if isinstance(plan, FixedGains):
+        return "one fixed gain vector, `gains` (by name: gain_names), in every rollout"
+    shape = ("F = diag(factor): factor is sigma, one per gain" if np.ndim(plan.factor) == 1 else
+             "F = factor, lower triangular (n, n)")
+    return (f"each rollout's gains drawn from the Gaussian N(mu, F F^T), {shape}"
+            + ("; antithetic: samples 2k and 2k + 1 are mu + e_k and mu - e_k" if plan.antithetic else ""))
+
+
 def what(plan) -> dict:
     """The gains certified, as a certificate names them."""
     if isinstance(plan, FixedGains):
@@ -255,6 +282,7 @@ def describe(task, spec: dict, config, final_iteration: int) -> dict:
         },
         "delta": float(config.delta),
         "rule": ledger_mod.RULE,
+        "methods": METHODS,
     }
 
 
@@ -349,6 +377,7 @@ def claim(name: str, plan, s: Samples, b: float, share: dict, gain_names: list[s
     bnd = bounds(s, b, share, audit_probability, detected, seq, variances)
     its = [int(i) for i in dict.fromkeys(s.iteration.tolist())]
     body = {"target": name, "job": job_of(plan), "iteration": its[0], "gain_names": list(gain_names), **what(plan),
+            "certified": in_words(plan),
             "blocks": [{"iteration": it, "K": int(np.count_nonzero(s.iteration == it))} for it in its],
             "b": float(b), "delta": share["target"], "deltas": {k: v for k, v in share.items() if k != "target"},
             **{k: v for k, v in bnd.items() if k not in ("lies_bound", "lies_hiding_collisions")},
@@ -430,7 +459,7 @@ def samples_arrays(run: str, number: int, claims: list[dict]) -> dict:
 
 def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry, header: dict, claims: list[dict]) -> dict:
     """Claim `entry.number` made: certificates/NNNN.npz (its samples), certificates/NNNN.json (the
-    certificate, schema props.certificate/1), the ledger's entry claimed, certificates/latest.json,
+    certificate, schema records.CERTIFICATE: props.certificate/2), the ledger's entry claimed, certificates/latest.json,
     and copies of the latest as certificate.json and certificate_batch.npz. Returns the record as
     published. Nothing of an earlier claim is touched."""
     run_dir = Path(run_dir)
@@ -475,12 +504,17 @@ def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry,
 
 
 def made(run_dir: Path, entry: ledger_mod.Entry) -> dict:
-    """The certificate of a claim already made (its file, checked against the ledger's hash)."""
+    """The certificate of a claim already made (its file, checked against the ledger's hash), as it was
+    written: a claim made under an older schema is returned as it is, never rewritten (its hash is in
+    the ledger), and `props-coord verify` says what to do with it (docs/run-directory.md)."""
     path = Path(run_dir) / entry.file
     data = path.read_bytes()
     if ckpt.sha256(data) != entry.sha256:
         raise ledger_mod.LedgerError(path, f"is not the file the ledger recorded for claim {entry.number} (SHA-256 differs)")
-    return records.decode_record(data, records.CERTIFICATE)
+    record = json.loads(data)
+    if not str(record.get("schema", "")).startswith(SCHEMA_FAMILY):
+        raise ledger_mod.LedgerError(path, f"is not a certificate (schema {record.get('schema')!r})")
+    return record
 
 
 def entry_blocks(claims: list[dict], ledger: ledger_mod.Ledger) -> list[int]:

@@ -19,6 +19,11 @@ coordinator), checks that a certificate says what its samples say:
 main() prints one line per failure (and one "ok" line per certificate that holds) and returns 0 only
 when everything holds. The number of lies the audit detected is the coordinator's statement: the
 samples file holds the corrected costs, not what the liars sent.
+
+It checks the schema the writer writes (records.CERTIFICATE, props.certificate/2) and refuses an
+older one (OLDER) by name, with how to get a current certificate: props.certificate/1 covered
+several shapes (docs/run-directory.md, "Certificates"), most of which lack what a check needs, so
+no partial check of one could say "ok" honestly.
 """
 from __future__ import annotations
 
@@ -36,12 +41,28 @@ from props.certificate import betting_upper, lies_upper
 from props.confseq import cost_cs_upper, rate_cs_upper
 from props.sampling import context_seeds, gains_from_draws, standard_draws
 
+from protocol import records
+
 from . import checkpoint as ckpt
 from . import certification, ledger
 from .audit import AUDIT_TOLERANCE
 
 EXIT_OK, EXIT_FAILED = 0, 1
 REL = 1e-9  # a recomputed bound equals the stated one to this relative tolerance (floating point only)
+# The fields of a props.certificate/2 file that say what it certifies, and how (docs/run-directory.md).
+SELF_DESCRIBING = ("schema", "run", "iteration", "project", "task", "task_description", "cost_definition", "b",
+                   "context_distribution", "seeds", "delta", "rule", "methods", "claim", "delta_claim", "ledger", "samples",
+                   "targets")
+TARGET_FIELDS = ("target", "certified", "gain_names", "blocks", "K", "delta", "deltas", "cost_method", "collision_method",
+                 "cost_bound", "collision_bound", "bets", "audit", "text")
+# Older certificate schemas, refused with why: before the ledger a /1 file had no task spec, no seed
+# stream or blocks and no samples hash; later /1 files gained them a field at a time (the claim, the
+# audit, the bets' source), so a /1 label says nothing of which checks its fields allow.
+OLDER = {
+    "props.certificate/1": "an older schema (it may lack the task spec, the seed stream and blocks, the samples "
+                           "file's SHA-256, the audit or the source of the bets, and nothing in it says which), so "
+                           "none of its bounds can be re-checked as stated",
+}
 
 
 @dataclass
@@ -90,11 +111,34 @@ def verify_certificate(path: Path | str, resimulate: int = 0, rng: np.random.Gen
     return rep
 
 
+def _schema_refusal(schema, path: Path) -> str | None:
+    """Why a certificate of this schema is not checked, or None for the schema written now."""
+    if schema == records.CERTIFICATE:
+        return None
+    run_dir = _run_dir_of(path)
+    how = (f"get a {records.CERTIFICATE} certificate by certifying the run again: props-coord certify {run_dir} "
+           f"(a new claim on fresh seed blocks, at its own share of the run's budget; the old claim stays counted)")
+    if schema in OLDER:
+        return f"schema {schema}: {OLDER[schema]}; {how}"
+    return f"schema {schema!r} is not a certificate schema this verify checks ({records.CERTIFICATE}); {how}"
+
+
 def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Report) -> None:
-    for key in ("schema", "run", "iteration", "claim", "delta", "seeds", "samples", "targets", "task"):
-        if key not in cert:
-            fail(f"has no {key!r}: not a self-describing certificate (written before the ledger?)")
-            return
+    refused = _schema_refusal(cert.get("schema"), path)
+    if refused:
+        fail(refused)
+        return
+    # What makes the certificate self-describing (docs/run-directory.md, "Certificates"): a file that
+    # lacks any of it names nothing a reader could check, whatever its bounds say.
+    missing = [k for k in SELF_DESCRIBING if k not in cert]
+    missing += [f"task.{k}" for k in ("name", "version", "params", "distribution") if k not in cert.get("task", {})]
+    missing += [f"targets[{i}].{k}" for i, t in enumerate(cert.get("targets", [])) for k in TARGET_FIELDS if k not in t]
+    if missing:
+        fail(f"lacks {', '.join(missing)}: not a self-describing {records.CERTIFICATE} certificate")
+        return
+    named = {m for t in cert["targets"] for m in (t["cost_method"], t["collision_method"], t["audit"].get("lies_method"))} - {None}
+    if not named <= set(cert["methods"]):
+        fail(f"names method(s) {sorted(named - set(cert['methods']))} its `methods` does not describe")
     run, number, seeds = cert["run"], int(cert["claim"]), cert["seeds"]
     run_dir = _run_dir_of(path)
     # The samples file: the one named, of this run and this claim.

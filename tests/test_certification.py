@@ -77,6 +77,13 @@ def test_start_certifies_the_car_policy_and_its_mean_gains_on_held_out_samples(t
     assert cert["task"]["params"] == task.spec["params"] and "min(J, b)" in cert["cost_definition"]
     assert cert["context_distribution"]["parameters"]["n_obstacles"] == 10 and "car" in cert["context_distribution"]["words"]
     assert cert["seeds"]["root"] == 4 and cert["seeds"]["purpose"] == "certify" and cert["seeds"]["first_iteration"] == final["iteration"] + 2
+    # Each method a target names is described in the file, and so is what each target's gains are.
+    assert {m for t in cert["targets"] for m in (t["cost_method"], t["collision_method"], t["audit"]["lies_method"])} == {
+        "betting", "clopper-pearson", "negative-binomial"} <= set(cert["methods"])
+    assert "Waudby-Smith & Ramdas" in cert["methods"]["betting"] and "Clopper-Pearson" in cert["methods"]["clopper-pearson"]
+    assert [t["certified"] for t in cert["targets"]] == [
+        "each rollout's gains drawn from the Gaussian N(mu, F F^T), F = diag(factor): factor is sigma, one per gain",
+        "one fixed gain vector, `gains` (by name: gain_names), in every rollout"]
     for t in cert["targets"]:
         name, K, it = t["target"], t["K"], t["iteration"]
         s = samples_of(arrays, name, audit)

@@ -255,6 +255,19 @@ def test_deploy_observer_prints_every_progress_record_through_the_secure_router(
 # ---- the README's test command -------------------------------------------------------------------------------------
 
 
+def test_the_run_directory_doc_names_every_field_verify_requires_of_a_certificate():
+    """docs/run-directory.md's "Certificates" section is the file format: every field verify holds a
+    certificate to (coordinator/verify.py) is named there, and the /1 schema's fate with it."""
+    from coordinator import verify
+
+    doc = (ROOT / "docs" / "run-directory.md").read_text()
+    section = doc[doc.index("## Certificates: schema `props.certificate/2`"):doc.index("## Export")]
+    missing = [f for f in (*verify.SELF_DESCRIBING, *verify.TARGET_FIELDS) if f not in ("schema", "run", "iteration", "target")
+               and f"`{f}`" not in section]
+    assert not missing, missing
+    assert all(f"`{schema}` file is refused" in section for schema in verify.OLDER)
+
+
 def test_ci_runs_the_readmes_test_command_verbatim():
     readme = (ROOT / "README.md").read_text()
     block = re.search(r"^Run the tests:\s*\n```sh\n(.*?)^```", readme, re.S | re.M)

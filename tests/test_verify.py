@@ -80,6 +80,18 @@ def test_a_genuine_certificate_verifies_with_nothing_but_its_files(runs):
 
 
 @pytest.mark.slow
+def test_a_certificate_that_does_not_say_what_it_certifies_fails_naming_what_it_lacks(copy):
+    def strip(d):
+        del d["cost_definition"], d["task"]["distribution"], d["targets"][1]["certified"]
+    edit_json(copy / CERT, strip)
+    (got,) = failures(copy / CERT)
+    assert "lacks cost_definition, task.distribution, targets[1].certified: not a self-describing" in got, got
+    # A method named but not described is not self-describing either.
+    edit_json(copy / "certificate.json", lambda d: d["methods"].pop("clopper-pearson"))
+    assert any("names method(s) ['clopper-pearson'] its `methods` does not describe" in f for f in failures(copy / "certificate.json"))
+
+
+@pytest.mark.slow
 def test_an_edited_bound_fails(copy):
     edit_json(copy / CERT, lambda d: d["targets"][0].update(cost_bound=d["targets"][0]["cost_bound"] * 0.9))
     alone = failures(copy / CERT)
