@@ -1,0 +1,96 @@
+"""A lease flood from made-up ids on a real bus: before the defences, 20,000 lease requests under
+made-up ids got 1170 leases and no iteration completed during the flood's 108 s (iteration 0 took
+116 s against 8.5 s). Now leases go only to ids with a live liveliness token and all ids on probation
+share one lease budget: the flood gets no lease for an id off the bus, and the run goes on.
+
+One flood, two claims: the attacker (tests/attackers.py flood) is a process of its own, as a real one
+is (a thread here would share the interpreter lock of the run under test, and its Python work would
+be counted against the defence), and sends 20,000 requests as fast as it can, 64 outstanding at a
+time, each under a new id, one id in a hundred with a liveliness token.
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from coordinator.config import RunConfig
+from coordinator.leases import LeasePolicy
+from helpers import RunInThread, free_port, stop_all
+
+REQUESTS, TOKENS, IN_FLIGHT = 20_000, 200, 64
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
+
+
+@pytest.fixture(scope="module")
+def flood(tmp_path_factory) -> dict:
+    """The honest worker's batch wall times before the flood (after probation and compiles) and of
+    the batches that ran wholly within it, in the same run, and the attacker's report."""
+    from rollout_worker.worker import WorkerConfig, start_processes
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = RunConfig(task="quadratic", M=64, L=2, max_iterations=10_000, bound_threshold=1e-9, certify_samples=0,
+                    run_id="f-" + os.urandom(3).hex(), run_dir=str(tmp_path_factory.mktemp("flood") / "run"),
+                    listen=(endpoint,), local_workers=0, lease=LeasePolicy(first_size=4, max_size=64), link_lease_ms=1000,
+                    task_params={"work": 3000})
+    run = RunInThread(cfg)
+    procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+
+    def wait_records(count: int, timeout: float = 120) -> None:
+        deadline = time.monotonic() + timeout
+        while len(run.records) < count and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(run.records) >= count, f"{len(run.records)} iterations, not {count}"
+
+    attacker = None
+    try:
+        wait_records(3 + 6)
+        honest = [r["batch_wall_s"] for r in run.records[3:9]]
+        attacker = subprocess.Popen(
+            [sys.executable, str(Path(__file__).with_name("attackers.py")), "flood", endpoint, cfg.run_id, str(REQUESTS),
+             str(TOKENS), str(IN_FLIGHT)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        assert json.loads(attacker.stdout.readline()) == {"flood": "started"}
+        first = len(run.records) + 1  # the batch under way when the flood began is not wholly within it
+        report = json.loads(attacker.stdout.readline())  # every request answered (or timed out): the flood is over
+        flooded = [r["batch_wall_s"] for r in run.records[first:len(run.records)]]
+    finally:
+        if attacker is not None:
+            attacker.communicate("", timeout=30)  # stdin closes: its tokens go and it leaves
+        run.stop.set()
+        stop_all(procs)
+        run.thread.join(15)
+    print(f"flood: {report['sent']} requests in {report['seconds']:.1f} s, {report['leases_with_token']} leases to "
+          f"ids with a token, {report['leases_without_token']} without; honest batch {statistics.median(honest):.3f} s "
+          f"(median), {len(flooded)} batches within the flood, median {statistics.median(flooded or [float('nan')]):.3f} s")
+    return {"honest": honest, "flooded": flooded, "report": report}
+
+
+def test_a_lease_flood_from_made_up_ids_gets_no_lease_off_the_bus_and_does_not_freeze_the_run(flood):
+    report = flood["report"]
+    # The flood was real: every request sent and nearly all answered, by ids of both kinds.
+    assert report["sent"] == REQUESTS and report["answered"] >= 0.9 * REQUESTS, report
+    assert report["ids_with_token"] == TOKENS, report
+    assert report["leases_without_token"] == 0, report  # no lease to an id that is not on the bus
+    # Before, no iteration completed during the flood; now batches keep completing all through it.
+    assert len(flood["flooded"]) >= 3, flood
+
+
+# Open (issue 22): measured on 2 shared cores (load 3-7), this flood (1000-2400 requests/s) cuts the
+# honest rate to 0.16-0.49 of the rate before it (6 runs): each honest round trip waits behind the
+# flood's queued requests at the coordinator, and the ids with a token hoard about two leases of
+# every batch. One request at a time (264 requests/s, faster than the issue's 185/s) it kept 1.07,
+# 8 outstanding (450/s) 0.81. Not strict: the ratio is near the line on a loaded machine.
+@pytest.mark.xfail(strict=False, reason="a flood with 64 requests outstanding cuts the honest rate below half "
+                   "(0.16-0.49 measured); needs coordinator/serving.py")
+def test_a_lease_flood_from_made_up_ids_keeps_the_honest_rate_above_half(flood):
+    """The honest rate: the median batch wall time of the batches before the flood against that of
+    the batches wholly within it, in this same run."""
+    honest, attacked = statistics.median(flood["honest"]), statistics.median(flood["flooded"])
+    assert honest / attacked > 0.5, (honest, attacked, flood["report"])
