@@ -1,4 +1,5 @@
-"""TensorBoard event files of runs: every progress record as scalars, the policy's rollouts as images.
+"""TensorBoard event files of runs: every progress record as scalars, each batch's costs as a
+histogram, the run's settings as hparams, the policy's rollouts as images.
 
     log = TensorBoardLog("runs/tb", run_dir_of=lambda run: Path("runs/car-1"))
     coordinator.app.start(cfg, on_progress=log)     # the same records as on_progress (or a chain of them)
@@ -7,13 +8,16 @@
 One subdirectory per run, `<log_dir>/<run id>/`, so that `tensorboard --logdir <log_dir>` compares runs
 (an evaluation's algorithms and trials). Step = the record's iteration, wall time = its `time`.
 
+Two kinds of bound, never one name: `inrun_bound/` is the paper's eq. 5 on the replay window that
+chose the policy (it steers the search; not a guarantee), `certificate/` the held-out one.
+
 Scalars (`scalars(record)`; TensorBoard keeps them as float32):
     cost/mean, cost/std, cost/min, cost/max        the batch's empirical cost
     collision/rate                                 the batch's collision rate
-    bound/cost, bound/collision                    the paper's in-run PAC bound (eq. 5, each at delta/2)
-    bound/cost_alpha, bound/collision_alpha        the Renyi orders that gave them
-    bound/predicted                                what the PROPS update minimized before the batch was drawn
-    bound/undefined                                1 where the bound is undefined (its reason: text bound/undefined_reason)
+    inrun_bound/cost, inrun_bound/collision        the paper's in-run PAC bound (eq. 5, each at delta/2): not a guarantee
+    inrun_bound/cost_alpha, inrun_bound/collision_alpha   the Renyi orders that gave them
+    inrun_bound/predicted                          what the PROPS update minimized before the batch was drawn
+    inrun_bound/undefined                          1 where the bound is undefined (its reason: text inrun_bound/undefined_reason)
     policy/mu/<gain>, policy/sigma/<gain>          the policy that drew the batch (sigma: sqrt diag of a full factor)
     run/rollouts_per_s, run/batch_wall_s, run/elapsed_s, run/workers, run/tokens, run/audited,
     run/rejected (refusals so far, all codes), run/quarantined (workers caught), leases/<count>
@@ -21,11 +25,23 @@ At the end of a run: certificate/<target>/{cost_mean, cost_bound, collision_rate
 from its certificate.json (held out, the numbers a deployment relies on), and the claim as text
 certificate/<target>. Text run/config: the run's settings, once.
 
+Histogram cost/batch: the M costs of each batch (step: its iteration), read from the run directory's
+checkpoint (its signature and hashes checked) by a thread of its own soon after the coordinator wrote
+it (CostReader). The checkpoint holds the last L batches only: a batch that left it before the
+reader came has no histogram, none is made up (with a short window, L = 2, and iterations of tens
+of ms, the reader can miss one while torch is imported); those the finished run's checkpoint holds
+are always there.
+
+HParams (the HParams dashboard, one session per run): the run's settings from config.json (`hparams`:
+nested tables flattened as lease.max_size, lists as JSON text; where the run lives and is watched left
+out), against the metrics METRICS: the last in-run bound, cost and collision rate, and the
+certificate's bounds.
+
 An undefined value (null in the record: a bound whose domain is violated, no prediction at
 iteration 0) is not written at all: its curve has no point at that step, never an inf or a NaN, and
-bound/undefined says where. A vacuous bound (>= b, or >= 1 for collisions) is a number the coordinator
-published, and is written as it is; TensorBoard's "ignore outliers in chart scaling" (on by default)
-keeps a spike of a vacuous bound from flattening the curve.
+inrun_bound/undefined says where. A vacuous bound (>= b, or >= 1 for collisions) is a number the
+coordinator published, and is written as it is; TensorBoard's "ignore outliers in chart scaling" (on
+by default) keeps a spike of a vacuous bound from flattening the curve.
 
 Images `trajectories`: the policy's rollouts on the task's static obstacle set
 (rollout_worker/tasks/figures.py plot_rollouts, collided ones in red) every `figures_every` iterations
@@ -37,10 +53,11 @@ of the time at most). One figure waits at most: a figure still waiting when the 
 way to it (`dropped`), so fast iterations skip figure steps rather than fall behind; the last
 iteration's figure is always drawn.
 
-Off the hot path: calling the log puts the record on a queue (about 10 us); a thread of its own turns
-records into events (about 1 ms a record) and the writer flushes every few seconds, so a slow disk or
-a slow figure delays the event files, never an iteration. A failure to write (a full disk) stops the
-logging with a warning; the run goes on.
+Off the hot path: calling the log puts the record on two queues (bench/bench_tensorboard.py: about a
+microsecond); a thread of its own turns records into events (about 3 ms a record with its
+histograms) and the writer flushes every few seconds, so a slow disk or a slow figure delays the
+event files, never an iteration. A failure to write (a full disk) stops the logging with a
+warning; the run goes on.
 """
 from __future__ import annotations
 
@@ -61,6 +78,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import checkpoint as ckpt
+
 log = logging.getLogger("props.tensorboard")
 
 INSTALL_HINT = "pip install 'props-zenoh[tensorboard]'"
@@ -69,6 +88,13 @@ FIGURE_ROLLOUTS = 50  # rollouts drawn in each figure
 FLUSH_S = 5.0  # the event files are at most this far behind the run
 FIGURE_DUTY = 0.2  # the figure process draws at most this share of the time (the first figure aside)
 COLORSPACE = {"L": 1, "LA": 2, "RGB": 3, "RGBA": 4}  # PIL's image modes as TensorBoard's Summary.Image numbers them
+HISTOGRAM_TAG = "cost/batch"
+CERTIFIED = ("policy", "controller")  # the targets `start` certifies (coordinator/certification.py)
+METRICS = ("inrun_bound/cost", "inrun_bound/collision", "cost/mean", "collision/rate") + tuple(
+    f"certificate/{t}/{k}" for t in CERTIFIED for k in ("cost_bound", "collision_bound"))
+# Settings that say where a run lives and who watches it, not what it computes: no hparams.
+NOT_HPARAMS = ("run_id", "run_dir", "listen", "connect", "zenoh_config", "worker_zenoh_config", "state_key",
+               "tensorboard", "tensorboard_figures_every")
 
 
 class TensorBoardMissing(ImportError):
@@ -100,9 +126,9 @@ def scalars(record: dict) -> dict[str, float]:
     put("collision/rate", record["collision_rate"])
     bound = record["bound"]
     for k in ("cost", "collision", "cost_alpha", "collision_alpha"):
-        put(f"bound/{k}", bound.get(k))
-    put("bound/predicted", record.get("predicted_bound"))
-    out["bound/undefined"] = float(bound.get("undefined_reason") is not None or bound.get("cost") is None
+        put(f"inrun_bound/{k}", bound.get(k))
+    put("inrun_bound/predicted", record.get("predicted_bound"))
+    out["inrun_bound/undefined"] = float(bound.get("undefined_reason") is not None or bound.get("cost") is None
                                    or bound.get("collision") is None)
     policy = record["policy"]
     for name, mu, sigma in zip(policy["gain_names"], policy["mu"], sigma_of(policy["factor"]).tolist()):
@@ -117,6 +143,29 @@ def scalars(record: dict) -> dict[str, float]:
     return out
 
 
+def hparams(config: dict) -> dict[str, float | int | str]:
+    """The run's settings (config.json's "config") as hparams: numbers and text as they are, nested
+    tables flattened (lease.max_size), lists as JSON text, None left out (torch would skip it), and
+    NOT_HPARAMS left out."""
+    out: dict[str, float | int | str] = {}
+
+    def put(name: str, value) -> None:
+        if isinstance(value, dict):
+            for k, v in value.items():
+                put(f"{name}.{k}", v)
+        elif isinstance(value, bool):  # torch would write True as the number 1
+            out[name] = str(value).lower()
+        elif isinstance(value, (int, float, str)):
+            out[name] = value
+        elif value is not None:
+            out[name] = json.dumps(value)
+
+    for k, v in config.items():
+        if k not in NOT_HPARAMS:
+            put(k, v)
+    return out
+
+
 def certificate_scalars(certificate: dict) -> dict[str, float]:
     """{tag: value} of a certificate record (props.certificate/1), one group per target."""
     out = {}
@@ -125,6 +174,104 @@ def certificate_scalars(certificate: dict) -> dict[str, float]:
             if t.get(k) is not None:
                 out[f"certificate/{t['target']}/{k}"] = float(t[k])
     return out
+
+
+def batch_costs(run_dir: Path, run_id: str, have=()) -> dict[int, np.ndarray | str]:
+    """{iteration: costs (M,)} of the batches run `run_id`'s checkpoint holds that are not in
+    `have`, each read as --resume reads it (the manifest's signature, the part's SHA-256), or
+    {iteration: why} for a part that fails its check. Empty without a checkpoint (yet), or with
+    another run's; a part gone meanwhile (it left the window as the next checkpoint landed) is skipped."""
+    try:
+        manifest = ckpt.read_manifest(run_dir)
+    except (OSError, ValueError):  # none yet, or one the run itself refuses (and says so)
+        return {}
+    if manifest.get("run") != run_id:
+        return {}
+    out: dict[int, np.ndarray | str] = {}
+    for entry in manifest.get("batches", []):
+        it = int(entry["iteration"])
+        if it in have:
+            continue
+        path = run_dir / entry["file"]
+        try:
+            data = path.read_bytes()
+            if ckpt.sha256(data) != entry["sha256"]:
+                raise ValueError(f"{entry['file']}: its SHA-256 differs from the checkpoint's")
+            out[it] = np.asarray(ckpt.read_npz(path, data)["costs"], dtype=np.float64)
+        except FileNotFoundError:
+            continue
+        except (OSError, ValueError, KeyError) as e:
+            out[it] = f"{type(e).__name__}: {e}"
+    return out
+
+
+class CostReader:
+    """Each batch's costs, read from its run's checkpoint soon after the coordinator wrote it, by a
+    thread of its own that imports nothing heavy: the checkpoint holds the last L batches only, and
+    the log's thread may be seconds behind (importing torch while a run's first iterations go by).
+    `poke(run)` at each record (a queue put); the log takes what was read with `take`."""
+
+    POLL_S = 0.5  # also read the latest run again this often: its checkpoint lands after its record
+
+    def __init__(self, run_dir_of: Callable[[str], Path | None]) -> None:
+        self.run_dir_of = run_dir_of
+        self.read: dict[str, set[int]] = {}  # run -> every iteration read so far
+        self._costs: dict[str, dict[int, np.ndarray | str]] = {}  # run -> iteration -> costs (or why not), until taken
+        self._dirs: dict[str, Path | None] = {}
+        self._lock = threading.Lock()  # one reading at a time (this thread's, or the log's at a run's end)
+        self._pokes: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name="props-tensorboard-costs", daemon=True)
+        self._thread.start()
+
+    def poke(self, run_id: str) -> None:
+        self._pokes.put(run_id)
+
+    def read_now(self, run_id: str) -> None:
+        with self._lock:
+            if run_id not in self._dirs:
+                self._dirs[run_id] = self.run_dir_of(run_id)
+            run_dir = self._dirs[run_id]
+            if run_dir is None:
+                return
+            got = batch_costs(Path(run_dir), run_id, self.read.setdefault(run_id, set()))
+            self.read[run_id].update(got)
+            self._costs.setdefault(run_id, {}).update(got)
+
+    def take(self, run_id: str, ready: Callable[[int], bool]) -> dict[int, np.ndarray | str]:
+        """What was read of run `run_id`'s batches for which ready(iteration), handed over once."""
+        with self._lock:
+            mine = self._costs.get(run_id, {})
+            out = {it: c for it, c in mine.items() if ready(it)}
+            for it in out:
+                del mine[it]
+        return dict(sorted(out.items()))
+
+    def close(self) -> None:
+        self._pokes.put(None)
+        self._thread.join(5.0)
+
+    def _loop(self) -> None:
+        latest = None
+        while True:
+            try:
+                runs = [self._pokes.get(timeout=self.POLL_S if latest is not None else None)]
+            except queue.Empty:
+                runs = [latest]
+            while True:  # a burst of records is one reading
+                try:
+                    runs.append(self._pokes.get_nowait())
+                except queue.Empty:
+                    break
+            if None in runs:
+                return
+            for run_id in dict.fromkeys(runs):
+                try:
+                    self.read_now(run_id)
+                except Exception as e:  # run_dir_of's own failure: no histograms, never a stopped run
+                    log.warning("no cost histograms for run %s: %s", run_id, e)
+                    with self._lock:
+                        self._dirs[run_id] = None
+            latest = runs[-1]
 
 
 class FigureProcess:
@@ -218,6 +365,10 @@ class _Run:
         self.task_spec = task_spec  # None: no figures (no config.json, or a task without positions)
         self.last: dict | None = None
         self.figures: list[int] = []  # steps whose figure was asked for
+        self.first: int | None = None  # the first iteration this log wrote (a resumed run's: its purge step)
+        self.times: dict[int, float | None] = {}  # iteration -> its record's time (the histograms' wall time)
+        self.histograms: set[int] = set()  # iterations whose costs were written
+        self.session_end = None  # the hparams' SessionEndInfo, written when the run finishes
 
 
 class _Job:
@@ -260,12 +411,14 @@ class TensorBoardLog:
         self._jobs = 0
         self._closed = False
         self._writer_class = None  # torch.utils.tensorboard.SummaryWriter, imported by the thread
+        self.costs = CostReader(run_dir_of)
         # Its imports (torch: seconds) happen in the thread too, while the run starts.
         self._thread = threading.Thread(target=self._loop, name="props-tensorboard", daemon=True)
         self._thread.start()
 
     def __call__(self, record: dict) -> None:
         self._queue.put(record)
+        self.costs.poke(record["run"])
 
     def close(self, finished: bool = True, timeout: float | None = None) -> None:
         """Write what is queued, then (finished) the last run's final figure and certificate, and
@@ -329,17 +482,21 @@ class TensorBoardLog:
                                         max_queue=1000, flush_secs=self.flush_s)
             config = self._read(Path(run_dir) / "config.json") or {}
             run = self._runs[run_id] = _Run(run_id, Path(run_dir), writer, config.get("task_spec"))
+            run.first = int(record["iteration"])
             if "config" in config:
                 writer.add_text("run/config", "```\n" + json.dumps(config["config"], indent=2) + "\n```",
                                 int(record["iteration"]), walltime=record.get("time"))
+                self._hparams(run, config["config"], record)
         self._current = run
         step, wall = int(record["iteration"]), record.get("time")
         for tag, value in scalars(record).items():
             run.writer.add_scalar(tag, value, step, walltime=wall)
         reason = record["bound"].get("undefined_reason")
         if reason is not None:
-            run.writer.add_text("bound/undefined_reason", reason, step, walltime=wall)
+            run.writer.add_text("inrun_bound/undefined_reason", reason, step, walltime=wall)
         run.last = record
+        run.times[step] = wall
+        self._histograms(run)
         if self.figures_every and step % self.figures_every == 0:
             self._figure(run, record, final=False)
 
@@ -350,6 +507,8 @@ class TensorBoardLog:
         step = int(run.last["iteration"])
         if self.figures_every and step not in run.figures:
             self._figure(run, run.last, final=True)
+        self.costs.read_now(run.run_id)  # the finished checkpoint holds the last batch
+        self._histograms(run)
         cert = self._read(run.run_dir / "certificate.json")
         if cert is not None and cert.get("run") == run.run_id:
             for tag, value in certificate_scalars(cert).items():
@@ -357,8 +516,12 @@ class TensorBoardLog:
             for t in cert.get("targets", []):
                 if t.get("text"):
                     run.writer.add_text(f"certificate/{t['target']}", t["text"], step, walltime=cert.get("time"))
+        if run.session_end is not None:
+            run.writer._get_file_writer().add_summary(run.session_end, step, cert.get("time") if cert else None)
+            run.session_end = None
 
     def _end(self, finished: bool) -> None:
+        self.costs.close()  # what it read is kept; a run's end reads its checkpoint once more itself
         try:
             if finished and self.failed is None and self._current is not None:
                 self._finish(self._current)
@@ -374,6 +537,29 @@ class TensorBoardLog:
             except Exception as e:
                 if self.failed is None:
                     self._fail(f"{type(e).__name__}: {e}")
+
+    def _hparams(self, run: _Run, config: dict, record: dict) -> None:
+        """The run's settings as one HParams session, in the run's own event files: add_hparams would
+        write them to a subdirectory, a second run beside the one whose scalars are the metrics."""
+        from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
+        experiment, start, run.session_end = hparams_summaries(hparams(config), {tag: None for tag in METRICS})
+        writer = run.writer._get_file_writer()
+        for summary in (experiment, start):
+            writer.add_summary(summary, int(record["iteration"]), record.get("time"))
+
+    def _histograms(self, run: _Run) -> None:
+        """cost/batch of each batch the cost reader has read, once its progress record is written
+        (its step's wall time). A resumed run's batches from before it resumed: the log of the
+        process before wrote them (purge_step keeps them)."""
+        for it, costs in self.costs.take(run.run_id, lambda it: it in run.times or it < run.first).items():
+            if it < run.first or it in run.histograms:
+                continue
+            run.histograms.add(it)
+            if isinstance(costs, str):
+                log.warning("no cost histogram for iteration %d of run %s: %s", it, run.run_id, costs)
+                continue
+            run.writer.add_histogram(HISTOGRAM_TAG, costs, it, walltime=run.times[it])
 
     @staticmethod
     def _read(path: Path) -> dict | None:

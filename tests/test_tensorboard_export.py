@@ -8,6 +8,7 @@ import io
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ def accumulator(path: Path):
     pytest.importorskip("tensorboard", reason="the extra: pip install 'props-zenoh[tensorboard]'")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    ea = EventAccumulator(str(path), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    ea = EventAccumulator(str(path), size_guidance={"scalars": 0, "images": 0, "tensors": 0, "histograms": 0})
     ea.Reload()
     return ea
 
@@ -45,10 +46,11 @@ def expected_scalars(rec: dict) -> dict[str, float | None]:
     """The tags named in the README, straight from the record (None: undefined, so no point)."""
     b, pol = rec["bound"], rec["policy"]
     out = {"cost/mean": rec["cost"]["mean"], "cost/std": rec["cost"]["std"], "cost/min": rec["cost"]["min"],
-           "cost/max": rec["cost"]["max"], "collision/rate": rec["collision_rate"], "bound/cost": b["cost"],
-           "bound/collision": b["collision"], "bound/cost_alpha": b["cost_alpha"], "bound/collision_alpha": b["collision_alpha"],
-           "bound/predicted": rec["predicted_bound"], "run/rollouts_per_s": rec["rollouts_per_s"], "run/workers": rec["workers"],
-           "bound/undefined": float(b["undefined_reason"] is not None or b["cost"] is None or b["collision"] is None)}
+           "cost/max": rec["cost"]["max"], "collision/rate": rec["collision_rate"], "inrun_bound/cost": b["cost"],
+           "inrun_bound/collision": b["collision"], "inrun_bound/cost_alpha": b["cost_alpha"],
+           "inrun_bound/collision_alpha": b["collision_alpha"], "inrun_bound/predicted": rec["predicted_bound"],
+           "run/rollouts_per_s": rec["rollouts_per_s"], "run/workers": rec["workers"],
+           "inrun_bound/undefined": float(b["undefined_reason"] is not None or b["cost"] is None or b["collision"] is None)}
     for name, mu, sigma in zip(pol["gain_names"], pol["mu"], pol["factor"]):  # PROPS: a diagonal factor
         out[f"policy/mu/{name}"], out[f"policy/sigma/{name}"] = mu, sigma
     return out
@@ -81,7 +83,26 @@ def test_tensorboard_scalars_figures_and_certificate_read_back_as_the_run_wrote_
         want = {r["iteration"]: expected_scalars(r)[tag] for r in records}
         got = {e.step: e.value for e in ea.Scalars(tag)} if tag in tags["scalars"] else {}
         assert got == {i: f32(v) for i, v in want.items() if v is not None}, tag  # undefined: no point at all
-    assert {e.step: e.value for e in ea.Scalars("bound/predicted")}.keys() == set(range(1, ITERATIONS))  # none at 0
+    assert {e.step: e.value for e in ea.Scalars("inrun_bound/predicted")}.keys() == set(range(1, ITERATIONS))  # none at 0
+    assert not [t for t in tags["scalars"] if t.startswith("bound/")]  # no tag reads the in-run bound as the guarantee
+    # Each batch's costs: those the finished checkpoint holds are its files' exactly; the earlier
+    # ones, read while the run went on, have the progress records' M, min, max and mean.
+    manifest = ckpt.read_manifest(run_dir)
+    histograms = {h.step: h.histogram_value for h in ea.Histograms("cost/batch")}
+    kept = {e["iteration"]: np.load(run_dir / e["file"], allow_pickle=False)["costs"] for e in manifest["batches"]}
+    assert set(kept) == {ITERATIONS - 2, ITERATIONS - 1} <= set(histograms) <= set(range(ITERATIONS))
+    for it, h in histograms.items():
+        rec = records[it]
+        assert (h.num, h.min, h.max) == (M, rec["cost"]["min"], rec["cost"]["max"]), it
+        assert h.sum == pytest.approx(M * rec["cost"]["mean"], rel=1e-12), it
+        if it in kept:
+            assert (h.sum, h.sum_squares) == (float(kept[it].sum()), float(np.dot(kept[it], kept[it]))), it
+    # The run's settings, an HParams session of its own event files, against the bounds as metrics.
+    session = hparams_session(ea)
+    config = json.loads((run_dir / ckpt.CONFIG).read_text())["config"]
+    assert session["M"] == M and session["L"] == L and session["task"] == "car" and session["algorithm"] == config["algorithm"]
+    assert session["task_params.horizon"] == 6.0 and session["lease.max_size"] == config["lease"]["max_size"]
+    assert "run_dir" not in session and "listen" not in session
     # The trajectory figures: PNGs of the policy's rollouts every EVERY iterations and at the end.
     images = ea.Images("trajectories")
     assert [im.step for im in images] == FIGURE_STEPS
@@ -100,6 +121,20 @@ def test_tensorboard_scalars_figures_and_certificate_read_back_as_the_run_wrote_
         text = ea.Tensors(f"certificate/{t['target']}/text_summary")[0].tensor_proto.string_val[0].decode()
         assert text == t["text"]
     assert "run/config/text_summary" in tags["tensors"]
+
+
+def hparams_session(ea) -> dict:
+    """The hparams of a run's event files, as the HParams dashboard reads them; also checks that
+    its metrics are the in-run bound and the certificate's, and that the session ended."""
+    from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
+
+    content = ea.PluginTagToContent("hparams")
+    data = {tag: HParamsPluginData.FromString(raw) for tag, raw in content.items()}
+    metrics = [m.name.tag for m in data["_hparams_/experiment"].experiment.metric_infos]
+    assert {"inrun_bound/cost", "inrun_bound/collision", "certificate/policy/cost_bound"} <= set(metrics), metrics
+    assert "_hparams_/session_end_info" in data
+    values = data["_hparams_/session_start_info"].session_start_info.hparams
+    return {k: getattr(v, v.WhichOneof("kind")) for k, v in values.items()}
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -214,11 +249,11 @@ def test_an_undefined_bound_is_no_point_and_a_vacuous_one_is_written_as_publishe
     log.close()
     assert log.failed is None
     ea = accumulator(tmp_path / "tb" / "synthetic")
-    assert [(e.step, e.value) for e in ea.Scalars("bound/cost")] == [(0, 15.0), (1, 36000.0), (3, 12.0)]
-    assert [e.step for e in ea.Scalars("bound/collision")] == [0, 1, 3]
-    assert [(e.step, e.value) for e in ea.Scalars("bound/undefined")] == [(0, 0.0), (1, 0.0), (2, 1.0), (3, 0.0)]
-    assert "bound/predicted" not in ea.Tags()["scalars"]  # never defined: never written
-    said = ea.Tensors("bound/undefined_reason/text_summary")
+    assert [(e.step, e.value) for e in ea.Scalars("inrun_bound/cost")] == [(0, 15.0), (1, 36000.0), (3, 12.0)]
+    assert [e.step for e in ea.Scalars("inrun_bound/collision")] == [0, 1, 3]
+    assert [(e.step, e.value) for e in ea.Scalars("inrun_bound/undefined")] == [(0, 0.0), (1, 0.0), (2, 1.0), (3, 0.0)]
+    assert "inrun_bound/predicted" not in ea.Tags()["scalars"]  # never defined: never written
+    said = ea.Tensors("inrun_bound/undefined_reason/text_summary")
     assert [(t.step, t.tensor_proto.string_val[0].decode()) for t in said] == [(2, reason)]
     assert [(e.step, e.value, e.wall_time) for e in ea.Scalars("run/rejected")][:1] == [(0, 2.0, 1000.0)]
     assert ea.Tags()["images"] == []  # no run directory, so no task to draw
@@ -233,25 +268,117 @@ def test_a_resumed_run_hides_the_events_of_the_iterations_it_recomputes(tmp_path
             for it in range(first, last):
                 log(synthetic(it, bound))
     assert len(list((tmp_path / "tb" / "synthetic").iterdir())) == 2
-    got = [(e.step, e.value) for e in accumulator(tmp_path / "tb" / "synthetic").Scalars("bound/cost")]
+    got = [(e.step, e.value) for e in accumulator(tmp_path / "tb" / "synthetic").Scalars("inrun_bound/cost")]
     assert got == [(0, 15.0), (1, 15.0), (2, 15.0)] + [(i, 11.0) for i in range(3, 8)]
 
 
 @needs_tensorboard
 def test_the_coordinators_cost_per_record_is_a_queue_put(tmp_path):
-    import time
-
+    """A call hands the record to the log's own thread and returns: the coordinator never waits for
+    the writer, the disk or the run directory (how long a call takes: bench/bench_tensorboard.py)."""
     from coordinator.tensorboard import TensorBoardLog
 
-    log = TensorBoardLog(tmp_path / "tb", run_dir_of=lambda run: tmp_path)
-    spent = []
+    caller, held, asked_by = threading.current_thread(), threading.Event(), []
+
+    def run_dir_of(run):
+        asked_by.append(threading.current_thread())
+        if threading.current_thread() is not caller:
+            held.wait()  # the log's thread is stuck on its first record until the caller is done
+        return tmp_path
+
+    log = TensorBoardLog(tmp_path / "tb", run_dir_of=run_dir_of)
     for it in range(200):
-        t0 = time.perf_counter()
         log(synthetic(it, 10.0))
-        spent.append(time.perf_counter() - t0)
+    assert not (tmp_path / "tb").exists()  # all 200 calls returned with nothing written: they queued
+    held.set()
     log.close()
-    assert np.median(spent) < 1e-3 and log.failed is None
+    assert asked_by and caller not in asked_by and log.failed is None  # the log's threads asked, never the caller
     assert len(accumulator(tmp_path / "tb" / "synthetic").Scalars("cost/mean")) == 200
+
+
+def synthetic_checkpoint(run_dir: Path, iterations: int, L: int) -> dict[int, np.ndarray]:
+    """A run directory as the coordinator leaves it after `iterations` iterations: its config and a
+    checkpoint holding the last L batches (M = 8 costs each); the costs of every batch drawn."""
+    from coordinator.config import RunConfig
+    from props.algorithms import make_algorithm
+    from props.replay import Batch
+    from props.sampling import draw_gains
+
+    alg = make_algorithm("props", {"M": 8, "L": L})
+    state = alg.init(np.zeros(2), 1.0)
+    batches = {}
+    for it in range(iterations):
+        xi = draw_gains(alg.plan(state), 1, it, range(8))
+        costs = np.clip(np.sum(xi**2, axis=1), 0, 20.0)
+        batches[it] = Batch(alg.plan(state), xi, costs, costs > 4, 20.0)
+    store = ckpt.PartStore()
+    config = RunConfig(task="car", M=8, L=L, run_id="synthetic", run_dir=str(run_dir), task_params={"horizon": 6.0}).to_dict()
+    ckpt.write_config(run_dir, store, {"config": config, "task_spec": {}})
+    values, arrays = alg.state_to_data(state)
+    ckpt.save_checkpoint(run_dir, store, ckpt.Checkpoint(
+        run="synthetic", algorithm="props", iteration=iterations, finished=False, L=L,
+        window={k: batches[k] for k in range(max(0, iterations - L), iterations)}, keep_history=False,
+        state_values=values, state_arrays=arrays,
+        run_state={"rejected": {}, "lease_counts": {}, "predicted": None, "alpha_hints": (None, None), "elapsed_s": 1.0}))
+    return {it: b.costs for it, b in batches.items()}
+
+
+def read_while_in_the_window(log, run: str, iterations) -> None:
+    """Wait (no time limit but the module's: nothing here is timed) until the log's cost reader has
+    read those batches."""
+    import time
+
+    while not set(iterations) <= log.costs.read.get(run, set()):
+        time.sleep(0.01)
+
+
+@needs_tensorboard
+def test_each_batch_is_a_histogram_of_its_costs_even_after_it_left_the_checkpoint(tmp_path):
+    from coordinator.tensorboard import TensorBoardLog
+
+    run_dir = tmp_path / "run"
+    costs = synthetic_checkpoint(run_dir, iterations=3, L=3)  # the checkpoint after iteration 2
+    with TensorBoardLog(tmp_path / "tb", run_dir_of=lambda run: run_dir, figures_every=0) as log:
+        for it in range(3):
+            log(synthetic(it, 10.0))
+        read_while_in_the_window(log, "synthetic", range(3))
+        costs = synthetic_checkpoint(run_dir, iterations=6, L=3)  # batches 0-2 have left it
+        for it in range(3, 6):
+            log(synthetic(it, 10.0))
+    assert log.failed is None
+    ea = accumulator(tmp_path / "tb" / "synthetic")
+    got = {h.step: (h.wall_time, h.histogram_value) for h in ea.Histograms("cost/batch")}
+    assert sorted(got) == list(range(6))
+    for it, (wall, h) in got.items():
+        c = costs[it]
+        assert (h.num, h.min, h.max, h.sum, h.sum_squares) == (8, c.min(), c.max(), c.sum(), float(np.dot(c, c))), it
+        assert sum(h.bucket) == 8 and wall == 1000.0 + it  # at its record's time
+    session = hparams_session(ea)
+    assert session["M"] == 8 and session["L"] == 3 and session["task"] == "car" and session["task_params.horizon"] == 6.0
+    assert session["lease.backup_factor"] == 1.5 and session["delta"] == 0.05 and "run_id" not in session
+
+
+@needs_tensorboard
+def test_a_batch_the_log_came_too_late_for_has_no_histogram_and_none_is_made_up(tmp_path):
+    from coordinator.tensorboard import TensorBoardLog
+
+    run_dir = tmp_path / "run"
+    costs = synthetic_checkpoint(run_dir, iterations=6, L=3)  # batches 0-2 left before the log saw them
+    with TensorBoardLog(tmp_path / "tb", run_dir_of=lambda run: run_dir, figures_every=0) as log:
+        for it in range(6):
+            log(synthetic(it, 10.0))
+    got = {h.step: h.histogram_value for h in accumulator(tmp_path / "tb" / "synthetic").Histograms("cost/batch")}
+    assert sorted(got) == [3, 4, 5] and all(got[it].sum == costs[it].sum() for it in got)
+
+
+def test_hparams_flatten_the_settings_and_leave_out_where_the_run_lives():
+    from coordinator.tensorboard import hparams
+
+    got = hparams({"task": "car", "M": 300, "bound_threshold": None, "task_params": {"horizon": 6.0, "walls": {"n": 2}},
+                   "listen": ["tcp/127.0.0.1:7447"], "certify_until": "", "flag": True, "algorithm_config": {"eta": [1, 2]},
+                   "run_dir": "runs/x", "state_key": "k"})
+    assert got == {"task": "car", "M": 300, "task_params.horizon": 6.0, "task_params.walls.n": 2, "certify_until": "",
+                   "flag": "true", "algorithm_config.eta": "[1, 2]"}
 
 
 def test_start_and_evaluate_refuse_tensorboard_when_it_is_not_installed(tmp_path, monkeypatch):
