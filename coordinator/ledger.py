@@ -20,8 +20,9 @@ On disk, in the run directory (docs/run-directory.md):
     certificates/ledger.json   this file's Ledger: the budget, the rule, the next free block and
                                every claim (reserved or claimed, its blocks, its delta_j, its file
                                and that file's SHA-256), with the SHA-256 of its own body and, when
-                               the run has a state key (RUN_DIR/state.key, coordinator/checkpoint.py),
-                               an HMAC-SHA-256 of it: a ledger rewritten without the key is refused
+                               the run has a state key, an HMAC-SHA-256 of it: a ledger rewritten
+                               without the key is refused. The key is the checkpoint's (run_key):
+                               the file the run's --state-key names, else RUN_DIR/state.key
     certificates/.lock         flock'd around every read-modify-write (two `certify` at once get
                                two numbers and disjoint blocks)
 
@@ -181,13 +182,22 @@ class Ledger:
         body = {k: v for k, v in data.items() if k != "sha256"}
         if hashlib.sha256(_canonical(body)).hexdigest() != data.get("sha256"):
             raise LedgerError(path, "its SHA-256 does not match its contents (edited or torn): refused")
+        sig = body.get("signature")
         if signed and key is not None:
-            sig = body.get("signature")
             if not isinstance(sig, dict) or not isinstance(sig.get("hmac"), str):
                 raise LedgerError(path, f"not signed, but this run has a state key ({key.path}): written without it; refused")
             if not hmac.compare_digest(key.sign(_mac_message(body)), sig["hmac"]):
+                if sig.get("key_id") != key.id:
+                    raise LedgerError(path, f"its signature does not match the state key {key.path} (key id {key.id}): "
+                                            f"it names another key (key id {sig.get('key_id')}); give that key, or it is forged")
                 raise LedgerError(path, f"its signature does not match its contents and the state key {key.path}: "
                                         "rewritten without the key; refused")
+        elif signed and sig is not None:
+            # As for the checkpoint: a signed ledger read with no key at hand is not taken on trust,
+            # or losing the key file (or the setting that names it) would switch the check off.
+            key_id = sig.get("key_id") if isinstance(sig, dict) else None
+            raise LedgerError(path, f"signed with a state key (key id {key_id}) and no key is at hand to check it: restore "
+                                    f"{Path(path).parent.parent / ckpt.STATE_KEY}, or the file the run's --state-key names")
         if data.get("rule") != RULE:
             raise LedgerError(path, f"rule {data.get('rule')!r} is not {RULE!r}")
         try:
@@ -225,9 +235,41 @@ def _mac_message(body: dict) -> bytes:
     return b"props-ledger\0" + _canonical(signed)
 
 
-def _key(run_dir: Path):
-    """The run's state key (RUN_DIR/state.key) or None; a key file that is refused is refused here too."""
-    return ckpt.state_key(run_dir)
+class _RunKey:
+    def __repr__(self) -> str:
+        return "RUN_KEY"
+
+
+RUN_KEY = _RunKey()  # the key argument's default: run_key(run_dir)
+
+
+def run_key(run_dir: Path | str):
+    """The state key the run's checkpoint manifests are signed with, or None: the file its settings
+    name (--state-key FILE, in config.json: what --resume and `props-coord certify` take up, as the
+    checkpoint does), else RUN_DIR/state.key where there is one. config.json's copy in the checkpoint
+    stands in for a damaged config.json; neither readable is refused by name (they say where the key
+    is). A key file that is refused is refused here too."""
+    run_dir = Path(run_dir)
+    copies = [run_dir / name for name in (ckpt.CONFIG, ckpt.CONFIG_COPY) if (run_dir / name).is_file()]
+    file, why = None, None
+    for path in copies:
+        try:
+            file = json.loads(path.read_bytes())["config"].get("state_key") or None
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
+            why = why or LedgerError(path, f"unreadable ({type(e).__name__}: {e}): it names the run's state key, which "
+                                           f"signs {LEDGER}")
+            continue
+        if file is not None and not isinstance(file, str):
+            raise LedgerError(path, f"its state_key is {file!r}, not a file name")
+        why = None
+        break
+    if why is not None:
+        raise why
+    return ckpt.state_key(run_dir, file)
+
+
+def _key(run_dir: Path, key):
+    return run_key(run_dir) if key is RUN_KEY else key
 
 
 # ---- the file, under its lock ------------------------------------------------------------------------
@@ -248,9 +290,10 @@ def locked(run_dir: Path | str):
         os.close(fd)
 
 
-def read(run_dir: Path | str, signed: bool = True) -> Ledger | None:
+def read(run_dir: Path | str, signed: bool = True, key=RUN_KEY) -> Ledger | None:
     """The run's ledger, None when it has none; LedgerError when it is not exactly what was written
-    (signed=False: its HMAC is not required, for an auditor without the run's state key)."""
+    (signed=False: its HMAC is not required, for an auditor without the run's state key). key: the
+    state key (default: the run's, run_key; None: none)."""
     path = Path(run_dir) / LEDGER
     if not path.is_file():
         return None
@@ -258,11 +301,11 @@ def read(run_dir: Path | str, signed: bool = True) -> Ledger | None:
         data = json.loads(path.read_bytes())
     except ValueError as e:
         raise LedgerError(path, f"not valid JSON ({e})") from None
-    return Ledger.from_data(data, path, key=_key(Path(run_dir)) if signed else None, signed=signed)
+    return Ledger.from_data(data, path, key=_key(Path(run_dir), key) if signed else None, signed=signed)
 
 
-def write(run_dir: Path | str, ledger: Ledger) -> None:
-    ckpt.write_json(Path(run_dir) / LEDGER, ledger.to_data(key=_key(Path(run_dir))))
+def write(run_dir: Path | str, ledger: Ledger, key=RUN_KEY) -> None:
+    ckpt.write_json(Path(run_dir) / LEDGER, ledger.to_data(key=_key(Path(run_dir), key)))
 
 
 def _fresh(run_dir: Path, run: str, delta: float, first_iteration: int) -> Ledger:
@@ -275,28 +318,30 @@ def _fresh(run_dir: Path, run: str, delta: float, first_iteration: int) -> Ledge
 
 
 def reserve(run_dir: Path | str, run: str, delta: float, first_iteration: int, request: dict,
-            blocks: int) -> tuple[Ledger, Entry]:
+            blocks: int, key=RUN_KEY) -> tuple[Ledger, Entry]:
     """Under the lock: the entry for `request` (a new number and fresh blocks, or its own pending
     reservation), written to the ledger before any sample is drawn."""
     run_dir = Path(run_dir)
+    key = _key(run_dir, key)
     with locked(run_dir):
-        ledger = read(run_dir) or _fresh(run_dir, run, delta, first_iteration)
+        ledger = read(run_dir, key=key) or _fresh(run_dir, run, delta, first_iteration)
         if ledger.run != run or ledger.first_iteration != first_iteration or ledger.delta != delta:
             raise LedgerError(run_dir / LEDGER, f"is the ledger of run {ledger.run!r} (delta {ledger.delta}, first "
                               f"iteration {ledger.first_iteration}), not of {run!r} (delta {delta}, {first_iteration})")
         new, entry = ledger.reserve(fingerprint(request), blocks)
         if new is not ledger:
-            write(run_dir, new)
+            write(run_dir, new, key)
         return new, entry
 
 
-def commit(run_dir: Path | str, number: int, used, file: str, sha256: str, summary: str) -> Ledger:
+def commit(run_dir: Path | str, number: int, used, file: str, sha256: str, summary: str, key=RUN_KEY) -> Ledger:
     """Under the lock: claim `number` made, in `file` (its SHA-256), drawing blocks `used`."""
     run_dir = Path(run_dir)
+    key = _key(run_dir, key)
     with locked(run_dir):
-        ledger = read(run_dir)
+        ledger = read(run_dir, key=key)
         if ledger is None:
             raise LedgerError(run_dir / LEDGER, "is missing: a claim needs its reservation")
         new = ledger.claim(number, used, file, sha256, summary)
-        write(run_dir, new)
+        write(run_dir, new, key)
         return new

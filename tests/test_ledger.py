@@ -186,3 +186,84 @@ def test_with_a_state_key_the_ledger_is_signed_and_a_resealed_one_is_refused(tmp
     path.write_text(json.dumps(data))
     with pytest.raises(ledger.LedgerError, match="not signed"):
         ledger.read(tmp_path)
+
+
+def _reseal(path, data, key=None) -> None:
+    """The ledger file rewritten as someone would who re-hashes it: signed with `key` (their own) or not."""
+    import hashlib
+
+    data = {k: v for k, v in data.items() if k not in ("sha256", "signature")}
+    if key is not None:
+        data["signature"] = {"alg": "HMAC-SHA-256", "key_id": key.id}
+        data["signature"]["hmac"] = key.sign(ledger._mac_message(data))
+    data["sha256"] = hashlib.sha256(ledger._canonical(data)).hexdigest()
+    path.write_text(json.dumps(data))
+
+
+@pytest.mark.timeout(180)
+def test_a_run_with_state_key_file_signs_its_ledger_with_that_key_and_a_ledger_resealed_without_it_is_refused(
+        tmp_path, endpoint, run_in_thread):
+    """--state-key FILE (outside the run directory) signs the checkpoint manifests, and now the ledger
+    of claims too: before, the ledger looked for RUN_DIR/state.key only, found none, and was written
+    unsigned, so anyone could rewrite it (move next_block back onto drawn seeds) and re-hash it."""
+    import io
+    import os
+
+    from coordinator import checkpoint as ckpt
+    from coordinator import verify
+    from coordinator.config import RunConfig
+    from coordinator.leases import LeasePolicy
+
+    key_file = tmp_path / "keys" / "run.key"
+    key = ckpt.create_state_key(key_file)
+    run_dir = tmp_path / "run"
+    cfg = RunConfig(task="quadratic", M=20, L=2, seed=11, max_iterations=2, bound_threshold=1e-9, certify_samples=100,
+                    run_id="k-" + os.urandom(3).hex(), run_dir=str(run_dir), listen=(endpoint,), local_workers=1,
+                    lease=LeasePolicy(min_deadline_s=3.0), link_lease_ms=1000, state_key=str(key_file))
+    result = run_in_thread(cfg).join(150)
+    assert result["certificate"]["claim"] == 1
+    assert not (run_dir / ckpt.STATE_KEY).exists()  # the key stays where it was given: none made in the run directory
+    manifest = json.loads((run_dir / ckpt.CHECKPOINT).read_text())
+    path = run_dir / ledger.LEDGER
+    data = json.loads(path.read_text())
+    # The ledger is signed with the checkpoint's key, and reads back with it (the run's, found through
+    # its settings, as `props-coord certify` and --resume find it, or given).
+    assert data["signature"]["key_id"] == key.id == manifest["signature"]["key_id"]
+    assert data["signature"]["hmac"] == key.sign(ledger._mac_message({k: v for k, v in data.items() if k != "sha256"}))
+    assert ledger.run_key(run_dir).secret == key.secret
+    led = ledger.read(run_dir)
+    assert [e.number for e in led.claimed] == [1] and ledger.read(run_dir, key=key) == led
+    out = io.StringIO()
+    assert verify.main(run_dir, 10, out=out) == 0, out.getvalue()
+    # Resealed by someone without the key: the claim's seeds handed out again, the file re-hashed.
+    moved = {**data, "next_block": 0}
+    _reseal(path, moved)  # unsigned
+    with pytest.raises(ledger.LedgerError, match=f"not signed, but this run has a state key \\({key_file}\\)") as e:
+        ledger.read(run_dir)
+    assert str(path) in str(e.value)  # refused by name
+    _reseal(path, moved, ckpt.create_state_key(tmp_path / "mine.key"))  # signed with a key of their own
+    with pytest.raises(ledger.LedgerError, match="names another key"):
+        ledger.read(run_dir)
+    # Nor does dropping the setting that names the key help: a signed ledger with no key at hand is refused.
+    _reseal(path, data | {"next_block": 0}, ckpt.create_state_key(tmp_path / "again.key"))
+    config = json.loads((run_dir / ckpt.CONFIG).read_text())
+    config["config"]["state_key"] = ""
+    (run_dir / ckpt.CONFIG).write_text(json.dumps(config))
+    with pytest.raises(ledger.LedgerError, match="no key is at hand"):
+        ledger.read(run_dir)
+
+
+def test_the_ledger_finds_the_run_key_through_the_copy_of_a_damaged_config_and_refuses_when_neither_reads(tmp_path):
+    from coordinator import checkpoint as ckpt
+
+    key = ckpt.create_state_key(tmp_path / "elsewhere.key")
+    (tmp_path / ckpt.CONFIG_COPY).parent.mkdir(parents=True)
+    (tmp_path / ckpt.CONFIG_COPY).write_text(json.dumps({"config": {"state_key": str(key.path)}}))
+    (tmp_path / ckpt.CONFIG).write_text("{}")  # damaged: the copy names the key
+    assert ledger.run_key(tmp_path).secret == key.secret
+    led, _ = ledger.reserve(tmp_path, "r", 0.05, 7, {"x": 1}, 2)
+    assert json.loads((tmp_path / ledger.LEDGER).read_text())["signature"]["key_id"] == key.id
+    assert ledger.read(tmp_path, key=key) == led
+    (tmp_path / ckpt.CONFIG_COPY).write_text("not json")
+    with pytest.raises(ledger.LedgerError, match=f"{tmp_path / ckpt.CONFIG}: unreadable"):
+        ledger.read(tmp_path)
