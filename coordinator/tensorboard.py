@@ -167,7 +167,7 @@ def hparams(config: dict) -> dict[str, float | int | str]:
 
 
 def certificate_scalars(certificate: dict) -> dict[str, float]:
-    """{tag: value} of a certificate record (props.certificate/1), one group per target."""
+    """{tag: value} of a certificate record (props.certificate/2), one group per target."""
     out = {}
     for t in certificate.get("targets", []):
         for k in ("cost_mean", "cost_bound", "collision_rate", "collision_bound", "K"):

@@ -34,7 +34,9 @@ import numpy as np
 from scipy.optimize import brentq
 from scipy.stats import beta as beta_dist
 
-SCHEMA = "props.certificate/1"
+# Not props.certificate/N, the run's self-describing certificate file (protocol/records.py): this is the
+# library's bounds of one sample set, a smaller shape that verify would mistake for an old file.
+SCHEMA = "props.certificate-bounds/1"
 METHODS = ("betting", "bernstein", "hoeffding", "pac")
 DEFAULT_METHOD = "betting"
 COLLISION_METHOD = "clopper-pearson"
@@ -426,7 +428,7 @@ class Certificate:
         return f"held-out, {self.K} rollouts: {claim} {coll} and {cost}"
 
     def to_dict(self) -> dict:
-        """JSON-able, schema props.certificate/1 (all floats finite)."""
+        """JSON-able, schema props.certificate-bounds/1 (all floats finite)."""
         return {
             "schema": SCHEMA,
             "held_out": True,

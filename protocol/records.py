@@ -13,7 +13,7 @@ from .codec import ProtocolError, from_json, to_json
 PROGRESS = "props.progress/1"
 EVENT = "props.event/1"
 STATUS = "props.status/1"
-CERTIFICATE = "props.certificate/1"
+CERTIFICATE = "props.certificate/2"
 SCHEMAS = (PROGRESS, EVENT, STATUS, CERTIFICATE)
 ENCODING = "application/json"
 

@@ -49,7 +49,7 @@ def test_a_run_without_a_main_guard_finishes(tmp_path, how):
     else:
         out, _ = _python(["-"], tmp_path, stdin=code)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "RESULT 2 False 3 props.certificate/1" in out.stdout
+    assert "RESULT 2 False 3 props.certificate/2" in out.stdout
 
 
 def test_workers_that_cannot_run_the_task_end_the_run_with_the_reason(tmp_path):

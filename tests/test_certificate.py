@@ -234,7 +234,7 @@ def test_certificate_json_round_trips_and_its_text_states_the_claim():
     costs, collided = _sample(rng, 3000)
     cert = certify_held_out(costs, collided, B)
     d = json.loads(json.dumps(cert.to_dict()))
-    assert d["schema"] == SCHEMA == "props.certificate/1"
+    assert d["schema"] == SCHEMA == "props.certificate-bounds/1"
     assert set(d) == {"schema", "held_out", "K", "delta", "joint", "delta_each", "b", "cost_mean", "cost_bound",
                       "cost_method", "cost_vacuous", "collisions", "collision_rate", "collision_bound",
                       "collision_method", "collision_vacuous", "text"}

@@ -61,7 +61,7 @@ def test_start_certifies_the_car_policy_and_its_mean_gains_on_held_out_samples(t
     cert, final, arrays = load(tmp_path / "run")
     with np.load(tmp_path / "run" / cert["samples"]["audit_file"], allow_pickle=False) as z:
         audit = {k: z[k] for k in z.files}
-    assert cert["schema"] == "props.certificate/1" and cert["held_out"] is True
+    assert cert["schema"] == "props.certificate/2" and cert["held_out"] is True
     assert [t["target"] for t in cert["targets"]] == ["policy", "controller"]
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     task = make_task(config["task_spec"])

@@ -92,6 +92,32 @@ def test_a_certificate_that_does_not_say_what_it_certifies_fails_naming_what_it_
 
 
 @pytest.mark.slow
+def test_a_props_certificate_1_file_is_refused_by_name_and_certifying_again_gives_a_2_that_verifies(copy):
+    """docs/run-directory.md, "Certificates": /1 named several shapes, so verify checks none of them and
+    says how to get a current certificate; that way (props-coord certify) gives one that verifies."""
+    from typer.testing import CliRunner
+
+    from coordinator.cli import app
+
+    assert json.loads((copy / CERT).read_text())["schema"] == "props.certificate/2"
+    edit_json(copy / CERT, lambda d: d.update(schema="props.certificate/1"))
+    (got,) = failures(copy / CERT)
+    assert got.startswith(f"{copy / CERT}: schema props.certificate/1: an older schema (it may lack the task spec"), got
+    assert f"get a props.certificate/2 certificate by certifying the run again: props-coord certify {copy} " in got, got
+    out = io.StringIO()
+    assert verify.main(copy / CERT, 0, out=out) == verify.EXIT_FAILED and out.getvalue() == f"FAILED {got}\n"
+    # A label this verify does not know is refused too, never read as if it were the current one.
+    edit_json(copy / "certificate.json", lambda d: d.update(schema="props.certificate/9"))
+    assert "schema 'props.certificate/9' is not a certificate schema this verify checks" in failures(copy / "certificate.json")[0]
+    r = CliRunner().invoke(app, ["certify", str(copy), "--certify-samples", "100", "--local-workers", "1",
+                                 "--listen", f"tcp/127.0.0.1:{free_port()}"])
+    assert r.exit_code == 0, r.output
+    again = copy / "certificates" / "0002.json"
+    assert json.loads(again.read_text())["schema"] == "props.certificate/2"
+    assert failures(again) == []
+
+
+@pytest.mark.slow
 def test_an_edited_bound_fails(copy):
     edit_json(copy / CERT, lambda d: d["targets"][0].update(cost_bound=d["targets"][0]["cost_bound"] * 0.9))
     alone = failures(copy / CERT)
