@@ -1,6 +1,7 @@
 """Audits: the coordinator re-simulates an unpredictable share of every worker's samples before a batch
-is used, and recomputes what a worker caught later had delivered. Pure functions of the task, the
-seed and the batch's arrays; the run applies their verdicts (quarantine, events) under its lock.
+is used (the Auditor, as submissions arrive), and recomputes what a worker caught later had
+delivered (pure functions of the task, the seed and the batch's arrays). The run applies the
+verdicts (quarantine, events) under its lock.
 
 Simulation is deterministic (sample j depends on its gains and its context seed alone), so an honest
 result equals its re-simulation to float64 rounding; the picks come from the OS's entropy, so no
@@ -8,9 +9,14 @@ worker can predict them, and they never enter a result.
 """
 from __future__ import annotations
 
+import itertools
 import math
+import queue
 import secrets
-from dataclasses import dataclass
+import threading
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,42 +41,99 @@ class Verdict:
 NOTHING = Verdict(0, (), {}, {}, {})
 
 
-def picks(source: np.ndarray, fraction: float, rng: np.random.Generator, every: set[int] = frozenset()) -> np.ndarray:
-    """Sorted indices to re-simulate: max(1, ceil(fraction x n_w)) random samples of each worker w,
-    and every sample of the workers in `every` (indices into the batch's names: ids on probation)."""
-    chosen = []
-    for w in np.unique(source[source >= 0]):
-        mine = np.flatnonzero(source == w)
-        if int(w) in every:
-            chosen.append(mine)
-            continue
-        chosen.append(rng.choice(mine, size=min(mine.size, max(1, math.ceil(fraction * mine.size))), replace=False))
-    return np.sort(np.concatenate(chosen)) if chosen else np.empty(0, dtype=np.int64)
-
-
-def audit_batch(task, seed: int, it: int, purpose: str, xi: np.ndarray, costs: np.ndarray, collided: np.ndarray,
-                source: np.ndarray, names: list[str], fraction: float, probation: set[str] = frozenset()) -> Verdict:
-    """Re-simulate picks() of a complete batch (xi (M, n), costs (M,), collided (M,), source (M,): the
-    index into `names` of who delivered each sample): every sample of the ids on `probation`, a
-    `fraction` of the others'. A worker whose result differs beyond AUDIT_TOLERANCE x b, or in its
-    collision flag, is a liar."""
-    every = {i for i, w in enumerate(names) if w in probation}
-    if fraction <= 0 and not every:
-        return NOTHING
-    idx = picks(source, fraction, np.random.default_rng(secrets.randbits(128)), every)
-    if fraction <= 0:
-        idx = idx[np.isin(source[idx], list(every))]
-    if idx.size == 0:
-        return NOTHING
-    truth = task.simulate(xi[idx], context_seeds(seed, it, idx, purpose))
+def wrong(task, seed: int, it: int, purpose: str, idx: np.ndarray, xi: np.ndarray, costs: np.ndarray,
+          collided: np.ndarray) -> np.ndarray:
+    """Which of samples idx (their gains xi, reported costs and collision flags) differ from their
+    re-simulation here beyond AUDIT_TOLERANCE x b, or in the flag."""
+    truth = task.simulate(xi, context_seeds(seed, it, idx, purpose))
     b = float(task.cost_bound)
-    wrong = (np.abs(truth.costs - costs[idx]) > AUDIT_TOLERANCE * b) | (truth.collided != collided[idx])
-    liars = tuple(sorted({names[source[j]] for j in idx[wrong]}))
-    by = {liar: source[idx] == names.index(liar) for liar in liars}
-    checked = np.bincount(source[idx], minlength=len(names))
-    return Verdict(int(idx.size), liars, {w: int(np.count_nonzero(m)) for w, m in by.items()},
-                   {w: int(np.count_nonzero(wrong & m)) for w, m in by.items()},
-                   {w: int(k) for w, k in zip(names, checked) if k and w not in liars})
+    return (np.abs(truth.costs - costs) > AUDIT_TOLERANCE * b) | (truth.collided != collided)
+
+
+@dataclass
+class _Tally:
+    """One batch's audits so far."""
+
+    audited: int = 0
+    pending: int = 0
+    checked: Counter = field(default_factory=Counter)
+    mismatches: Counter = field(default_factory=Counter)
+
+
+class Auditor:
+    """Audits each training submission as it arrives, on a thread of its own, while the other workers
+    still simulate: when a batch's last result is in, only that lease's share is left to re-simulate
+    (before, the whole batch's audit ran after it: 2.5 ms at M = 300 and 13.8 ms at M = 3000 on the
+    critical path). The picks: every accepted sample of an id on probation, and max(1, ceil(fraction
+    x n)) of the n of any other submission, drawn from the OS's entropy, so that no worker can predict
+    them (per submission, not per batch: a small lease is checked no less than a large one).
+    Samples found right are credited at once (`on_right`): an id leaves probation within the batch
+    in which it proved itself, not at its end."""
+
+    def __init__(self, task, seed: int, fraction: float, on_right: Callable[[str, int], None] = lambda worker, n: None):
+        self.task, self.seed, self.fraction, self.on_right = task, seed, fraction, on_right
+        self.rng = np.random.default_rng(secrets.randbits(128))
+        self.tallies: dict[int, _Tally] = {}
+        self.cond = threading.Condition()
+        self.jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self.error: BaseException | None = None
+        threading.Thread(target=self._serve, name="auditor", daemon=True).start()
+
+    def submitted(self, it: int, purpose: str, worker: str, idx: np.ndarray, xi: np.ndarray, costs: np.ndarray,
+                  collided: np.ndarray, every: bool) -> int:
+        """Queue the audit of the samples idx (batch indices) just accepted from `worker`, with the
+        values stored for them; every: all of them (an id on probation). Called under the run's lock,
+        so the coins are drawn by one thread at a time. Returns how many were picked."""
+        if idx.size == 0 or (self.fraction <= 0 and not every):
+            return 0
+        if not every:
+            k = min(idx.size, max(1, math.ceil(self.fraction * idx.size)))
+            pick = np.sort(self.rng.choice(idx.size, size=k, replace=False))
+            idx, xi, costs, collided = idx[pick], xi[pick], costs[pick], collided[pick]
+        with self.cond:
+            self.tallies.setdefault(it, _Tally()).pending += 1
+        self.jobs.put((it, purpose, worker, idx, np.array(xi), np.array(costs), np.array(collided)))
+        return int(idx.size)
+
+    def _serve(self) -> None:
+        while True:
+            jobs = [self.jobs.get()]
+            while not self.jobs.empty():  # what queued meanwhile goes in the same simulate call (a task's
+                jobs.append(self.jobs.get())  # per-call cost is paid once, as by the audit of a whole batch)
+            for (it, purpose), group in itertools.groupby(sorted(jobs, key=lambda j: (j[0], j[1])), key=lambda j: (j[0], j[1])):
+                self._audit(it, purpose, list(group))
+
+    def _audit(self, it: int, purpose: str, jobs: list) -> None:
+        try:
+            cat = [np.concatenate([j[k] for j in jobs]) for k in range(3, 7)]
+            bad = np.split(wrong(self.task, self.seed, it, purpose, *cat), np.cumsum([j[3].size for j in jobs])[:-1])
+        except BaseException as e:  # a task that cannot re-simulate: verdict() raises it on the main thread
+            bad, self.error = [np.zeros(j[3].size, dtype=bool) for j in jobs], e
+        for (_, _, worker, idx, *_), b in zip(jobs, bad):
+            if self.error is None and not b.any():
+                self.on_right(worker, int(idx.size))
+        with self.cond:
+            t = self.tallies.setdefault(it, _Tally())
+            for (_, _, worker, idx, *_), b in zip(jobs, bad):
+                t.audited += int(idx.size)
+                t.checked[worker] += int(idx.size)
+                t.mismatches[worker] += int(np.count_nonzero(b))
+                t.pending -= 1
+            self.cond.notify_all()
+
+    def verdict(self, it: int) -> Verdict:
+        """Every audit of batch `it` queued so far, once all are done (a batch is complete: each of its
+        results was queued before its completion was announced); the tally starts again."""
+        with self.cond:
+            self.cond.wait_for(lambda: self.tallies.get(it, _Tally()).pending == 0 or self.error is not None)
+            if self.error is not None:
+                raise self.error
+            t = self.tallies.pop(it, _Tally())
+            for old in [i for i in self.tallies if i < it and not self.tallies[i].pending]:
+                del self.tallies[old]  # a batch abandoned (the stopping rule fired on the one before)
+        liars = tuple(sorted(w for w, n in t.mismatches.items() if n))
+        return Verdict(t.audited, liars, {w: t.checked[w] for w in liars}, {w: t.mismatches[w] for w in liars},
+                       {w: n for w, n in t.checked.items() if n and w not in liars})
 
 
 @dataclass(frozen=True)

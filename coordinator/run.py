@@ -100,9 +100,10 @@ class Coordinator:
         if rejected is not None:
             self.state.rejected, self.state.lease_counts = rejected, lease_counts
         self.events = EventLog(self.keys.run, self.run_dir / ckpt.EVENTS, lambda: self.state.current.it)
+        self.auditor = audit.Auditor(self.task, self.config.seed, self.config.audit_fraction, self._verified)
         self.serving = Serving(self.state, self.keys.run, float(self.task.cost_bound), self.events,
                                lambda: {"config": self.config.to_dict(), "task_spec": self.task.spec},
-                               probation=self.config.audit_fraction > 0)
+                               probation=self.config.audit_fraction > 0, auditor=self.auditor)
         self.writer = Writer()  # progress lines and checkpoints, in order, off the critical path
         if certify_only is None and not resume and not self.needs_sizing:
             self.checkpoint(now=True)  # so that a run killed during its first batch resumes too (sized runs: once M is known)
@@ -344,21 +345,19 @@ class Coordinator:
             self.events.emit("lease_expired", lease=rec.lease, worker=rec.worker, start=rec.start, stop=rec.stop, why="deadline")
 
     # audit (audit.py): re-simulate an unpredictable share of every worker's samples before the batch is used
+    def _verified(self, worker: str, n: int) -> None:
+        """The auditor found n samples of `worker` right (ids on probation graduate on them)."""
+        with self.state.lock:
+            self.state.workers.verified[worker] += n
+
     def audit(self, cur: IterationState) -> bool:
-        """A worker caught is quarantined for the run and every sample it delivered is discarded and
-        leased again (and, in training, its samples in the window recomputed). True when someone
-        was caught (the batch is open again)."""
+        """The verdict of the training batch's audits, made as its results arrived (audit.Auditor):
+        a worker caught is quarantined for the run and every sample it delivered is discarded and
+        leased again, and its samples in the window recomputed. True when someone was caught (the
+        batch is open again)."""
         book, s = cur.book, self.state
-        fraction = self.config.certify_audit_fraction if cur.job != "train" else self.config.audit_fraction
-        with s.lock:
-            source, names = book.source.copy(), list(book.sources)
-            # With audits on, ids on probation have every sample checked (audit_fraction 0: trusted workers).
-            probation = {w for w in names if not s.workers.proven(w)} if fraction > 0 else set()
-        verdict = audit.audit_batch(self.task, self.config.seed, cur.it, cur.policy.purpose, book.xi, book.costs,
-                                    book.collided, source, names, fraction, probation)
+        verdict = self.auditor.verdict(cur.it)
         self.audited += verdict.audited
-        with s.lock:
-            s.workers.verified.update(verdict.right)
         for liar in verdict.liars:
             with s.lock:
                 s.workers.quarantined.add(liar)
@@ -369,7 +368,7 @@ class Coordinator:
                              mismatches=verdict.mismatches[liar], discarded=discarded, leases_dropped=len(dropped))
             log.warning("worker %s quarantined: %d of its audited samples differ from their re-simulation", liar,
                         verdict.mismatches[liar])
-        if verdict.liars and cur.job == "train":
+        if verdict.liars:
             self.recompute_window(set(verdict.liars))
         return bool(verdict.liars)
 

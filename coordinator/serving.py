@@ -13,6 +13,7 @@ import numpy as np
 
 from protocol import Ack, Lease, LeaseRequest, ProtocolError, Reject, StopRequest, Submit, Wait, decode
 
+from .audit import Auditor
 from .events import EventLog
 from .leases import check_submit
 from .state import IterationState, Phase, RunState
@@ -30,9 +31,10 @@ class Serving:
     on `events`. `status_body()` gives the rest of a status record (config, task spec)."""
 
     def __init__(self, state: RunState, run: str, b: float, events: EventLog, status_body: Callable[[], dict],
-                 probation: bool = True) -> None:
+                 probation: bool = True, auditor: Auditor | None = None) -> None:
         self.state, self.run, self.b, self.events, self.status_body = state, run, b, events, status_body
         self.probation = probation  # new ids share a lease budget until proven (audits on; off: trusted workers)
+        self.auditor = auditor  # given every accepted training result (None: no audits, as in the rooms' tests)
 
     # ---- decisions (pure but for the state they read and count into) ------------------------------
     def refusal(self, it: int, code: str, reason: str, count: bool = True) -> Reject:
@@ -138,10 +140,16 @@ class Serving:
             if s.current is not cur:  # the batch moved on while we checked
                 accepted, dup, complete = 0, sub.stop - sub.start, False
             else:
+                stop = min(sub.stop, cur.book.M)
+                fresh = np.flatnonzero(~cur.book.filled[sub.start:stop])  # the samples this result fills
                 accepted, dup = cur.book.accept(rec, sub.start, expected, sub.costs, sub.collided)
                 complete = cur.book.complete
                 if accepted:
                     s.workers.delivered(sub.worker, sub.stop - sub.start, time.monotonic() - rec.issued)
+                    if self.auditor is not None and cur.job == "train":  # certification audits its own way
+                        self.auditor.submitted(cur.it, cur.policy.purpose, sub.worker, sub.start + fresh, expected[fresh],
+                                               sub.costs[fresh], sub.collided[fresh],
+                                               every=self.probation and not s.workers.proven(sub.worker))
         return Ack(run=self.run, it=sub.it, lease=sub.lease, accepted=accepted, duplicates=dup), cur if complete else None
 
     def worker_seen(self, worker: str, appeared: bool) -> None:

@@ -142,8 +142,23 @@ def test_a_worker_that_leaves_frees_its_leases(room, task):
     assert kinds == ["worker_joined", "worker_left", "lease_expired"]
 
 
+def audited(room, task, fraction: float) -> Serving:
+    """The room's Serving with a real Auditor of `fraction`, crediting right samples as the run does."""
+    state, events, _ = room
+
+    def right(worker, n):
+        with state.lock:
+            state.workers.verified[worker] += n
+
+    return Serving(state, RUN, float(task.cost_bound), events, lambda: {"config": {}, "task_spec": task.spec},
+                   auditor=audit.Auditor(task, SEED, fraction, right))
+
+
 def test_the_audit_names_the_liar_and_recompute_restores_the_truth(room, task):
-    state, _, serving = room
+    """Audited as results arrive; the verdict waits for every queued audit, so a lie in the batch's
+    last result is caught before the update uses it."""
+    state, _, _ = room
+    serving = audited(room, task, 1.0)
     cur = publish(state, task)
     for w in ("honest", "liar"):
         serving.worker_seen(w, True)
@@ -151,19 +166,19 @@ def test_the_audit_names_the_liar_and_recompute_restores_the_truth(room, task):
         for w in ("honest", "liar"):
             lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker=w, rate=0.0), time.monotonic())
             if isinstance(lease, Lease):
-                serving.submission(results(task, cur, lease, w, lie=(w == "liar")))
+                serving.submission(results(task, cur, lease, w, lie=(w == "liar" and lease.stop == M)))
     book = cur.book
     names = list(book.sources)
-    verdict = audit.audit_batch(task, SEED, 0, "train", book.xi, book.costs, book.collided, book.source.copy(), names,
-                                fraction=1.0)
-    assert verdict.liars == ("liar",) and verdict.audited == M and verdict.mismatches["liar"] == verdict.checked["liar"] > 0
+    assert names[book.source[-1]] == "liar"  # the lie is in the batch's last lease
+    verdict = serving.auditor.verdict(0)
+    assert verdict.liars == ("liar",) and verdict.audited == M and 0 < verdict.mismatches["liar"] <= verdict.checked["liar"]
     source = book.source.copy()
     costs, collided, r = audit.recompute(task, SEED, 0, "train", book.xi, book.costs, book.collided, source, names, {"liar"})
     truth = task.simulate(book.xi, context_seeds(SEED, 0, np.arange(M)))
     np.testing.assert_array_equal(costs, truth.costs)
-    assert r.samples == r.changed == int(np.count_nonzero(book.source == names.index("liar")))
+    assert r.samples == int(np.count_nonzero(book.source == names.index("liar"))) and 0 < r.changed <= r.samples
     assert np.all(source[book.source == names.index("liar")] == -1)  # recomputed: nobody's anymore
-    assert audit.audit_batch(task, SEED, 0, "train", book.xi, book.costs, book.collided, book.source, names, 0.0) is audit.NOTHING
+    assert serving.auditor.verdict(0) == audit.NOTHING  # the tally starts again
 
 
 def test_the_sizer_measures_from_the_first_result_and_ignores_the_quarantined(room, task):
@@ -225,22 +240,27 @@ def test_work_goes_only_to_ids_on_the_bus_and_new_ids_share_one_budget(room, tas
 
 
 def test_every_sample_of_an_id_on_probation_is_audited_and_counts_toward_its_proof(room, task):
-    state, _, serving = room
+    """An id on probation has every sample it delivers re-simulated, a proven one one per result
+    (max(1, ceil(fraction x n)), per submission: a small lease is checked no less than a large
+    one), and the samples found right count toward the proof at once."""
+    state, _, _ = room
+    serving = audited(room, task, 1e-9)
     cur = publish(state, task)
     for w in ("new", "old"):
         serving.worker_seen(w, True)
     state.workers.verified["old"] = state.workers.PROBATION
+    sent = Counter()
     while not cur.book.complete:
         for w in ("new", "old"):
             lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker=w, rate=0.0), time.monotonic())
             if isinstance(lease, Lease):
-                serving.submission(results(task, cur, lease, w))
+                ack, _ = serving.submission(results(task, cur, lease, w))
+                sent[w] += ack.accepted > 0
     book = cur.book
-    names, source = list(book.sources), book.source.copy()
-    mine = {w: int(np.count_nonzero(source == names.index(w))) for w in names}
-    verdict = audit.audit_batch(task, SEED, 0, "train", book.xi, book.costs, book.collided, source, names,
-                                fraction=1e-9, probation={"new"})
-    assert verdict.liars == () and verdict.right == {"new": mine["new"], "old": 1}  # all of new's, one of old's
+    mine = {w: int(np.count_nonzero(book.source == list(book.sources).index(w))) for w in book.sources}
+    verdict = serving.auditor.verdict(0)
+    assert verdict.liars == () and verdict.right == {"new": mine["new"], "old": sent["old"]}  # all of new's, one a result of old's
+    assert state.workers.verified["new"] == mine["new"] and state.workers.verified["old"] == state.workers.PROBATION + sent["old"]
 
 
 def test_ids_on_probation_do_not_shrink_a_proven_workers_lease_beyond_their_budget(room, task):
