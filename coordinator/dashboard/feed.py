@@ -1,6 +1,7 @@
-"""What fills the dashboard's Board: the bus (progress and events as they are published, every run's
-status polled) and run directories (finished runs, and the history of a run begun before the
-dashboard: the bus keeps none)."""
+"""What fills the dashboard's Board: the bus (each live run's progress and events from its first, as
+its coordinator keeps them for late joiners, then as they are published; every run's status polled)
+and run directories (finished runs, and what a resumed coordinator no longer keeps). The Board
+takes each record once, whichever way it came."""
 from __future__ import annotations
 
 import json
@@ -54,7 +55,7 @@ class BusFeed:
         self.session = session
         with session:
             on_record = lambda key, raw: self.board.add_record(raw, key)
-            subs = [bus.subscribe(session, key, on_record) for key in (keys.ALL_PROGRESS, keys.ALL_EVENTS)]
+            subs = [bus.subscribe(session, key, on_record, history=True) for key in (keys.ALL_PROGRESS, keys.ALL_EVENTS)]
             try:
                 while not self.stop.is_set():
                     if bus.has_router(session):
