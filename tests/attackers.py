@@ -17,6 +17,22 @@ declared and the first request goes, then, when every request is answered or tim
 submits: what it gets, it hoards), {"sent", "answered", "leases", "leases_with_token",
 "leases_without_token", "ids_with_token", "seconds", "iterations"} and waits for its stdin to close
 (its tokens stay on the bus until then, as a hoarder's would).
+
+    python tests/attackers.py liar ENDPOINT RUN_ID PHASE [ALIVE [LIES]]
+
+lies as a worker that read docs/protocol.md: PHASE certify, a new id for every lease of a
+certification batch and one lie per lease (a collision, else the costliest sample, reported as cost 0,
+not collided), at most ALIVE (6) lying ids keeping their token and any id a public worker_quarantined
+event names dropping it at once; PHASE train, training leases under one id at a time (a new one when
+the events say it was caught), its LIES (50) costliest samples of each lease reported as cost 0, not
+collided. It prints {"liar": "started"}, and when its stdin closes {"ids", "leases", "lies_submitted",
+"lies_acked" (lies in submissions acknowledged with samples accepted), "caught" (its ids it learnt were
+quarantined), "not_leased" (the other answers, by reason)}.
+
+    python tests/attackers.py churn ENDPOINT RUN_ID
+
+declares and drops worker tokens under new ids as fast as it can, 200 at a time; prints
+{"churn": "started"}, and {"tokens": n, "seconds": s} when its stdin closes.
 """
 from __future__ import annotations
 
@@ -29,7 +45,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from protocol import Lease, LeaseRequest, RunKeys, bus, decode  # noqa: E402
+import numpy as np  # noqa: E402
+
+from props.sampling import FixedGains, SamplingPlan, context_seeds, draw_gains  # noqa: E402
+from protocol import Ack, Lease, LeaseRequest, Policy, RunKeys, Submit, Wait, bus, decode  # noqa: E402
+from rollout_worker.tasks import make_task  # noqa: E402
 
 
 def hoard(endpoint: str, run: str, stop: threading.Event) -> dict:
@@ -112,6 +132,125 @@ def flood(endpoint: str, run: str, stop: threading.Event, requests: int = 20_000
         session.close()
 
 
+def hide_one(costs: np.ndarray, collided: np.ndarray) -> int:
+    """A collision (else the costliest sample) reported as cost 0, not collided: the lie that moves a
+    certificate most. Returns how many samples it changed."""
+    j = int(np.argmax(collided)) if collided.any() else int(np.argmax(costs))
+    changed = int(costs[j] != 0.0 or collided[j])
+    costs[j], collided[j] = 0.0, False
+    return changed
+
+
+def hide_costliest(k: int):
+    def lie(costs: np.ndarray, collided: np.ndarray) -> int:
+        """The k costliest samples reported as cost 0, not collided."""
+        idx = np.argsort(-costs, kind="stable")[:k]
+        changed = int(np.count_nonzero((costs[idx] != 0.0) | collided[idx]))
+        costs[idx], collided[idx] = 0.0, False
+        return changed
+    return lie
+
+
+def liar(endpoint: str, run: str, stop: threading.Event, phase: str = "certify", alive: int = 6, lies: int = 50,
+         on_start=None) -> dict:
+    """Leases of `phase`'s batches under throw-away ids, the right gains, lied costs (see the module's
+    docstring); adaptive: an id a public worker_quarantined event names is dropped at once."""
+    if phase not in ("certify", "train"):
+        raise ValueError(f"phase is certify or train, got {phase!r}")
+    session = bus.open_session(bus.make_config("client", connect=[endpoint]))
+    keys = RunKeys(run)
+    caught: set[str] = set()
+    tokens: list[tuple[str, object]] = []
+    got = {"ids": 0, "leases": 0, "lies_submitted": 0, "lies_acked": 0}
+    lie = hide_one if phase == "certify" else hide_costliest(lies)
+    waits: dict[str, int] = {}  # the replies that were not a lease, by reason
+
+    def on_event(_key, payload):
+        try:
+            rec = json.loads(payload)
+        except ValueError:
+            return
+        if rec.get("event") == "worker_quarantined":
+            caught.add(rec["detail"]["worker"])
+
+    def new_id() -> str:
+        got["ids"] += 1
+        who = f"liar-{got['ids']}"
+        tokens.append((who, bus.token(session, keys.alive_worker(who))))
+        return who
+
+    sub = bus.subscribe(session, keys.events, on_event)
+    task, current = None, None
+    spare = new_id()  # declared a round ahead: the coordinator has seen its token when it asks with it
+    if on_start is not None:
+        on_start()
+    try:
+        while not stop.is_set():
+            reply = bus.request(session, keys.policy, b"", 2.0)
+            policy = decode(reply[1], Policy) if reply and reply[0] else None
+            if policy is None or policy.purpose != phase:
+                time.sleep(0.02)
+                continue
+            task = task or make_task(policy.task)
+            keep = max(2, alive) if phase == "certify" else 2  # the id in use and the spare
+            for w, tok in [t for t in tokens if t[0] in caught] + tokens[:-keep]:
+                if (w, tok) in tokens:
+                    tokens.remove((w, tok))
+                    bus.undeclare([tok])
+            if phase == "certify" or current is None or current in caught:
+                current, spare = spare, new_id()
+            reply = bus.request(session, keys.lease, LeaseRequest(run=run, it=policy.it, worker=current, rate=1.0).encode(), 5.0)
+            lease = decode(reply[1]) if reply and reply[0] else None
+            if not isinstance(lease, Lease):
+                why = lease.reason.split(":")[0][:40] if isinstance(lease, Wait) else type(lease).__name__
+                waits[why] = waits.get(why, 0) + 1
+                if isinstance(lease, Wait) and lease.reason.startswith("quarantined"):
+                    caught.add(current)  # the reply says so before the events do
+                time.sleep(1.0 if isinstance(lease, Wait) and lease.finished else 0.01)
+                continue
+            got["leases"] += 1
+            idx = np.arange(lease.start, lease.stop)
+            if policy.job == "certify/gains":
+                xi = np.repeat(FixedGains(policy.mu).mu[None], idx.size, 0)
+            else:
+                xi = draw_gains(SamplingPlan(policy.mu, policy.factor, policy.antithetic), policy.seed, policy.it, idx,
+                                policy.purpose)
+            truth = task.simulate(xi, context_seeds(policy.seed, policy.it, idx, policy.purpose))
+            costs, collided = truth.costs.copy(), truth.collided.copy()
+            n = lie(costs, collided)
+            sent = Submit(run=run, it=policy.it, lease=lease.lease, worker=current, key=lease.key, start=lease.start,
+                          stop=lease.stop, xi=xi, costs=costs, collided=collided, sim_s=0.01)
+            got["lies_submitted"] += n
+            ack = bus.request(session, keys.submit, sent.encode(), 5.0)
+            msg = decode(ack[1]) if ack else None  # an Ack, or a Reject (an error reply)
+            if isinstance(msg, Ack) and msg.accepted:
+                got["lies_acked"] += n
+            else:
+                why = f"submit: {msg.code if hasattr(msg, 'code') else 'accepted 0' if isinstance(msg, Ack) else msg!r}"
+                waits[why] = waits.get(why, 0) + 1
+        return {**got, "caught": len(caught), "not_leased": waits}
+    finally:
+        bus.undeclare([t for _, t in tokens] + [sub])
+        session.close()
+
+
+def churn(endpoint: str, run: str, stop: threading.Event, on_start=None) -> dict:
+    """Worker tokens under new ids declared and dropped, 200 at a time, until `stop`."""
+    session = bus.open_session(bus.make_config("client", connect=[endpoint]))
+    keys, n = RunKeys(run), 0
+    if on_start is not None:
+        on_start()
+    t0 = time.monotonic()
+    try:
+        while not stop.is_set():
+            handles = [bus.token(session, keys.alive_worker(f"churn-{n + i}")) for i in range(200)]
+            bus.undeclare(handles)
+            n += len(handles)
+        return {"tokens": n, "seconds": time.monotonic() - t0}
+    finally:
+        session.close()
+
+
 def main() -> None:
     what, endpoint, run, *rest = sys.argv[1:]
     stop = threading.Event()
@@ -121,8 +260,15 @@ def main() -> None:
     elif what == "flood":
         flood(endpoint, run, stop, *map(int, rest), on_start=lambda: print(json.dumps({"flood": "started"}), flush=True),
               on_done=lambda report: print(json.dumps(report), flush=True))
+    elif what == "liar":
+        phase, *numbers = rest
+        print(json.dumps(liar(endpoint, run, stop, phase, *map(int, numbers),
+                              on_start=lambda: print(json.dumps({"liar": "started"}), flush=True))), flush=True)
+    elif what == "churn":
+        print(json.dumps(churn(endpoint, run, stop, on_start=lambda: print(json.dumps({"churn": "started"}), flush=True))),
+              flush=True)
     else:
-        raise SystemExit(f"unknown attack {what!r}: hoard or flood")
+        raise SystemExit(f"unknown attack {what!r}: hoard, flood, liar or churn")
 
 
 if __name__ == "__main__":
