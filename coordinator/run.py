@@ -193,6 +193,7 @@ class Coordinator:
             # refusal is counted but never published or written, and no lease request is left held.
             time.sleep(0.05)
             self.serving.answer_parked()
+            self.serving.slow.close()
             self.events.flush(force=True)
 
     def train(self, stop: threading.Event) -> dict | None:

@@ -5,7 +5,10 @@ bytes into those decisions and back, so every rule here is testable without a bu
 """
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
+import threading
 import time
 from typing import Callable
 
@@ -26,6 +29,66 @@ CONTRACT_CODES = ("cost_out_of_bound", "collision_below_b")  # refusals the task
 MAX_SUSPECTS = 8  # such samples waiting for the main thread to re-simulate them
 
 
+class Tarpit:
+    """A "wait" to an id that is not proven, answered when its retry_s has passed, not at once: the
+    coordinator enforces the pause it asks for. A client that ignores retry_s with many requests in
+    flight under made-up ids (a flood: 64 outstanding made 1000-2400 requests/s) is slowed to its
+    in-flight count over retry_s, instead of taking the interpreter lock from the run (measured: the
+    honest iteration rate fell to 0.16-0.49 of its rate before the flood); an honest worker waits
+    the same either way. At most MAX_HELD at once (beyond: answered at once, as before)."""
+
+    MAX_HELD = 4096
+    MAX_S = 1.0  # held at most this long: within any asker's query timeout (a quarantined worker is told to retry in 60 s)
+
+    def __init__(self) -> None:
+        self.heap: list = []
+        self.count = itertools.count()  # ties in time are answered in arrival order, never compared as requests
+        self.cond = threading.Condition()
+        self.closed = False
+        threading.Thread(target=self._serve, name="tarpit", daemon=True).start()
+
+    def hold(self, due: float, request, reply) -> bool:
+        """Keep `request` to answer `reply` at `due` (monotonic); False when full or closed (answer now)."""
+        with self.cond:
+            if self.closed or len(self.heap) >= self.MAX_HELD:
+                return False
+            request.hold()
+            heapq.heappush(self.heap, (due, next(self.count), request, reply))
+            self.cond.notify()
+        return True
+
+    def _serve(self) -> None:
+        while True:
+            with self.cond:
+                while not self.closed and (not self.heap or self.heap[0][0] > time.monotonic()):
+                    self.cond.wait(None if not self.heap else max(0.0, self.heap[0][0] - time.monotonic()))
+                if self.closed and not self.heap:
+                    return
+                due, now = [], time.monotonic()
+                while self.heap and (self.closed or self.heap[0][0] <= now):
+                    due.append(heapq.heappop(self.heap))
+            for _, _, request, reply in due:
+                _answer_held(request, reply)
+
+    def close(self) -> None:
+        """Answer everything held now (the run ends: the queryables go)."""
+        with self.cond:
+            self.closed = True
+            held, self.heap = self.heap, []
+            self.cond.notify()
+        for _, _, request, reply in held:
+            _answer_held(request, reply)
+
+
+def _answer_held(request, reply) -> None:
+    try:
+        request.answer(reply.encode())
+    except Exception as e:  # the asker gave up meanwhile
+        log.info("a held lease request could not be answered: %s", e)
+    finally:
+        request.close()
+
+
 class Serving:
     """The answers of run `run` (cost bound b) from `state`; refusals are counted there and queued
     on `events`. `status_body()` gives the rest of a status record (config, task spec)."""
@@ -35,6 +98,7 @@ class Serving:
         self.state, self.run, self.b, self.events, self.status_body = state, run, b, events, status_body
         self.probation = probation  # new ids share a lease budget until proven (audits on; off: trusted workers)
         self.auditor = auditor  # given every accepted training result (None: no audits, as in the rooms' tests)
+        self.slow = Tarpit()
 
     # ---- decisions (pure but for the state they read and count into) ------------------------------
     def refusal(self, it: int, code: str, reason: str, count: bool = True) -> Reject:
@@ -80,7 +144,9 @@ class Serving:
         if req.worker not in s.workers.tokens:
             # Work goes only to ids on the bus: one whose token the coordinator has not seen (yet: it
             # may be on its way) gets none, so leases cannot be taken under made-up ids.
-            return Wait(run=self.run, it=cur.it, retry_s=0.1,
+            # Half a second: a worker declares its token before it asks, so only a request that
+            # overtook its own token waits it out (and the Tarpit holds a flood's that long).
+            return Wait(run=self.run, it=cur.it, retry_s=0.5,
                         reason="no liveliness token of this worker id on the bus (declare props/<run>/alive/worker/<id>)")
         if s.workers.strikes[req.worker] >= MAX_STRIKES:
             # Its leases keep expiring: no more work for it until one of its results is accepted
@@ -184,7 +250,12 @@ class Serving:
                 s.parked.append((request, req))
                 request.hold()
                 return
-            reply = self.lease_reply(req, time.monotonic())
+            now = time.monotonic()
+            reply = self.lease_reply(req, now)
+            unproven = self.probation and not s.workers.proven(req.worker)
+        if isinstance(reply, Wait) and unproven and not reply.finished and \
+                self.slow.hold(now + min(reply.retry_s, Tarpit.MAX_S), request, reply):
+            return
         request.answer(reply.encode())
 
     def answer_parked(self) -> None:

@@ -3,9 +3,9 @@ process shares the coordinator's interpreter lock (the run under test is a threa
 own Python work was measured as the defence's cost (a hoarder thread halved the honest rate on a
 loaded CI machine while the coordinator had nothing to do with it).
 
-    python tests/attackers.py hoard ENDPOINT RUN_ID
+    python tests/attackers.py hoard ENDPOINT RUN_ID [IN_FLIGHT]
 
-prints {"first_lease": it} when it holds its first lease, runs until its stdin closes, then prints
+asks for leases under a new id each time, IN_FLIGHT (16) requests outstanding, and prints {"first_lease": it} when it holds its first lease, runs until its stdin closes, then prints
 {"ids": ..., "leases": ..., "iterations": [...]}: one JSON line each.
 
     python tests/attackers.py flood ENDPOINT RUN_ID [REQUESTS [TOKENS [IN_FLIGHT]]]
@@ -52,24 +52,39 @@ from protocol import Ack, Lease, LeaseRequest, Policy, RunKeys, Submit, Wait, bu
 from rollout_worker.tasks import make_task  # noqa: E402
 
 
-def hoard(endpoint: str, run: str, stop: threading.Event) -> dict:
+def hoard(endpoint: str, run: str, stop: threading.Event, in_flight: int = 16) -> dict:
     """A new worker id for every lease request (identities are free), each with its liveliness token
-    on the bus; every lease it gets is kept and never submitted."""
+    on the bus, declared one request ahead so that the coordinator has seen it when the id asks;
+    IN_FLIGHT requests outstanding at a time; every lease it gets is kept and never submitted."""
     session = bus.open_session(bus.make_config("client", connect=[endpoint]))
-    keys, tokens, iterations, leases = RunKeys(run), [], set(), 0
-    try:
-        while not stop.is_set():
+    keys, tokens, iterations, count, lock = RunKeys(run), [], set(), [0], threading.Lock()
+
+    def new_id() -> str:
+        with lock:
             who = f"sybil-{len(tokens) + 1}"
             tokens.append(session.liveliness().declare_token(keys.alive_worker(who)))
+        return who
+
+    def loop() -> None:
+        ready = new_id()
+        while not stop.is_set():
+            who, ready = ready, new_id()
             got = bus.request(session, keys.lease, LeaseRequest(run=run, it=0, worker=who, rate=1e6).encode(), 2.0)
             msg = decode(got[1]) if got and got[0] else None
             if isinstance(msg, Lease):
-                if not leases:  # the attack has begun: the test measures from here
-                    print(json.dumps({"first_lease": msg.it}), flush=True)
-                leases += 1
-                iterations.add(msg.it)
-            time.sleep(0.002)
-        return {"ids": len(tokens), "leases": leases, "iterations": sorted(iterations)}
+                with lock:
+                    if not count[0]:  # the attack has begun: the test measures from here
+                        print(json.dumps({"first_lease": msg.it}), flush=True)
+                    count[0] += 1
+                    iterations.add(msg.it)
+
+    threads = [threading.Thread(target=loop, daemon=True) for _ in range(in_flight)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        return {"ids": len(tokens), "leases": count[0], "iterations": sorted(iterations)}
     finally:
         for t in tokens:
             t.undeclare()
@@ -256,7 +271,7 @@ def main() -> None:
     stop = threading.Event()
     threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     if what == "hoard":
-        print(json.dumps(hoard(endpoint, run, stop)), flush=True)
+        print(json.dumps(hoard(endpoint, run, stop, *map(int, rest))), flush=True)
     elif what == "flood":
         flood(endpoint, run, stop, *map(int, rest), on_start=lambda: print(json.dumps({"flood": "started"}), flush=True),
               on_done=lambda report: print(json.dumps(report), flush=True))

@@ -5,7 +5,7 @@ share one lease budget: the flood gets no lease for an id off the bus, and the r
 
 One flood, two claims: the attacker (tests/attackers.py flood) is a process of its own, as a real one
 is (a thread here would share the interpreter lock of the run under test, and its Python work would
-be counted against the defence), and sends 20,000 requests as fast as it can, 64 outstanding at a
+be counted against the defence), and sends 20,000 requests as fast as it can, 512 outstanding at a
 time, each under a new id, one id in a hundred with a liveliness token.
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ from coordinator.config import RunConfig
 from coordinator.leases import LeasePolicy
 from helpers import RunInThread, free_port, stop_all
 
-REQUESTS, TOKENS, IN_FLIGHT = 20_000, 200, 64
+REQUESTS, TOKENS, IN_FLIGHT = 20_000, 200, 512
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -82,13 +82,10 @@ def test_a_lease_flood_from_made_up_ids_gets_no_lease_off_the_bus_and_does_not_f
     assert len(flood["flooded"]) >= 3, flood
 
 
-# Open (issue 22): measured on 2 shared cores (load 3-7), this flood (1000-2400 requests/s) cuts the
-# honest rate to 0.16-0.49 of the rate before it (6 runs): each honest round trip waits behind the
-# flood's queued requests at the coordinator, and the ids with a token hoard about two leases of
-# every batch. One request at a time (264 requests/s, faster than the issue's 185/s) it kept 1.07,
-# 8 outstanding (450/s) 0.81. Not strict: the ratio is near the line on a loaded machine.
-@pytest.mark.xfail(strict=False, reason="a flood with 64 requests outstanding cuts the honest rate below half "
-                   "(0.16-0.49 measured); needs coordinator/serving.py")
+# Before the Tarpit (coordinator/serving.py) this flood (512 outstanding: 20,000 requests in 4.6 s)
+# cut the honest rate to 0.16 of the rate before it (0.16-0.49 with 64 outstanding over 6 runs); now
+# each "wait" to an id that is not proven is answered after its retry_s, the flood runs at its
+# in-flight count over that (20,000 in about 20 s) and the honest rate stayed at 0.86.
 def test_a_lease_flood_from_made_up_ids_keeps_the_honest_rate_above_half(flood):
     """The honest rate: the median batch wall time of the batches before the flood against that of
     the batches wholly within it, in this same run."""

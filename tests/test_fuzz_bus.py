@@ -614,7 +614,9 @@ def test_real_worker_under_a_flood_reaches_the_reference_result(live, reference)
         churn_stop.set()
         stop_all(worker)
     assert not flood.errors, flood.errors[:10]
-    assert flood.sent >= 1000 and sum(flood.refused.values()) >= 500, (flood.sent, flood.refused, flood.stale)
+    # The flood was real. Fewer than its 1000+ before the Tarpit: its id is on probation, and its lease
+    # requests that get "wait" are answered after their retry_s now (coordinator/serving.py).
+    assert flood.sent >= 300 and sum(flood.refused.values()) >= 200, (flood.sent, flood.refused, flood.stale)
     assert len(flood.refused) >= 8  # most kinds of refusal met the moving run
     # The run's result is the undisturbed one, every sample taken once.
     records = live.run.records

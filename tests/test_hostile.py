@@ -391,8 +391,11 @@ def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_h
     from helpers import stop_all
     from rollout_worker.worker import WorkerConfig, start_processes
 
-    cfg = quick(tmp_path, endpoint, M=64, L=2, max_iterations=10_000, task_params={"work": 3000},
-                lease=LeasePolicy(first_size=4, max_size=64))
+    # The car, whose simulation costs by the rollout as a vehicle's does: the honest worker backs up
+    # the quarter the hoarder holds with one more lease a batch, a round trip's cost. (The quadratic
+    # task's `work` is a cost per simulate call: there any second lease doubles a batch's time, the
+    # hoarder or not.)
+    cfg = quick(tmp_path, endpoint, task="car", M=256, L=2, max_iterations=10_000, lease=LeasePolicy(first_size=4, max_size=256))
     run = run_in_thread(cfg)
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
 
@@ -419,4 +422,5 @@ def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_h
         stop_all(procs)
     report = json.loads(out.strip().splitlines()[-1])
     assert len(report["iterations"]) >= 3 and report["iterations"][0] >= start - 1, report  # the attack was real, in these batches
+    print(f"hoarder: honest batch {honest:.3f} s, attacked {attacked:.3f} s, ratio {honest / attacked:.2f}, {report}")
     assert honest / attacked > 0.5, (honest, attacked, report)
