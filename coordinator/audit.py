@@ -67,11 +67,13 @@ class Auditor:
     critical path). The picks: every accepted sample of an id on probation, and max(1, ceil(fraction
     x n)) of the n of any other submission, drawn from the OS's entropy, so that no worker can predict
     them (per submission, not per batch: a small lease is checked no less than a large one).
-    Samples found right are credited at once (`on_right`): an id leaves probation within the batch
-    in which it proved itself, not at its end."""
+    Each check is told at once: on_checked(it, worker, idx, right, every) from the auditor's thread
+    (the run credits right samples, so an id leaves probation within the batch in which it proved
+    itself, and counts a probation id's held results, or frees them, as soon as they are checked)."""
 
-    def __init__(self, task, seed: int, fraction: float, on_right: Callable[[str, int], None] = lambda worker, n: None):
-        self.task, self.seed, self.fraction, self.on_right = task, seed, fraction, on_right
+    def __init__(self, task, seed: int, fraction: float,
+                 on_checked: Callable[[int, str, np.ndarray, bool, bool], None] = lambda it, worker, idx, right, every: None):
+        self.task, self.seed, self.fraction, self.on_checked = task, seed, fraction, on_checked
         self.rng = np.random.default_rng(secrets.randbits(128))
         self.tallies: dict[int, _Tally] = {}
         self.cond = threading.Condition()
@@ -92,7 +94,7 @@ class Auditor:
             idx, xi, costs, collided = idx[pick], xi[pick], costs[pick], collided[pick]
         with self.cond:
             self.tallies.setdefault(it, _Tally()).pending += 1
-        self.jobs.put((it, purpose, worker, idx, np.array(xi), np.array(costs), np.array(collided)))
+        self.jobs.put((it, purpose, worker, idx, np.array(xi), np.array(costs), np.array(collided), every))
         return int(idx.size)
 
     def _serve(self) -> None:
@@ -105,13 +107,13 @@ class Auditor:
 
     def _audit(self, it: int, purpose: str, jobs: list) -> None:
         try:
-            cat = [np.concatenate([j[k] for j in jobs]) for k in range(3, 7)]
+            cat = [np.concatenate([j[k] for j in jobs]) for k in range(3, 7)]  # idx, xi, costs, collided
             bad = np.split(wrong(self.task, self.seed, it, purpose, *cat), np.cumsum([j[3].size for j in jobs])[:-1])
         except BaseException as e:  # a task that cannot re-simulate: verdict() raises it on the main thread
             bad, self.error = [np.zeros(j[3].size, dtype=bool) for j in jobs], e
-        for (_, _, worker, idx, *_), b in zip(jobs, bad):
-            if self.error is None and not b.any():
-                self.on_right(worker, int(idx.size))
+        for (_, _, worker, idx, *_, every), b in zip(jobs, bad):
+            if self.error is None:
+                self.on_checked(it, worker, idx, not b.any(), every)
         with self.cond:
             t = self.tallies.setdefault(it, _Tally())
             for (_, _, worker, idx, *_), b in zip(jobs, bad):

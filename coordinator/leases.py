@@ -2,7 +2,9 @@
 
 Pure state, no bus: the coordinator calls it under its lock. Invariants: a sample index is filled
 at most once (the first valid result wins); an index is re-leased only when no live lease covers
-it; at the tail, idle workers get one backup copy of the oldest outstanding lease.
+it; at the tail, idle workers get one backup copy of the oldest outstanding lease. A result of an
+id on probation is held `pending` (not filled, not leased again) until its audit confirms it, or
+frees its indices: a new id's lie never counts, even for a moment.
 
 Affinity: a book may be given each worker's first range of the previous iteration; a worker is then
 offered that same range again when it is free and still about its size, and others take it only
@@ -127,6 +129,7 @@ class LeaseBook:
         self.costs = np.zeros(self.M)
         self.collided = np.zeros(self.M, dtype=bool)
         self.filled = np.zeros(self.M, dtype=bool)
+        self.pending = np.zeros(self.M, dtype=bool)  # results of ids on probation, in their audit
         self.cover = np.zeros(self.M, dtype=np.int64)  # live leases covering each index
         self.leases: dict[int, LeaseRecord] = {}
         # Who delivered each sample (an index into `sources`, -1: nobody yet): audits check by worker.
@@ -148,7 +151,7 @@ class LeaseBook:
     @property
     def fully_leased(self) -> bool:
         """Every index filled or under a live lease: what is left is waiting for results."""
-        return not bool((~self.filled & (self.cover == 0)).any())
+        return not bool((~self.filled & (self.cover == 0) & ~self.pending).any())
 
     @property
     def n_filled(self) -> int:
@@ -196,7 +199,7 @@ class LeaseBook:
             rate_for_time = max(rate, ref_rate / self.PEER_SLACK)
         else:
             rate_for_time = rate
-        free = ~self.filled & (self.cover == 0)
+        free = ~self.filled & (self.cover == 0) & ~self.pending
         if free.any() and (cap is None or cap > 0):
             k = self._size(rate, workers, pool_rate, reserve)
             k = k if cap is None else min(cap, k)
@@ -259,9 +262,12 @@ class LeaseBook:
     def known(self, lease: int) -> LeaseRecord | None:
         return self.leases.get(lease)
 
-    def accept(self, rec: LeaseRecord, start: int, xi: np.ndarray, costs: np.ndarray, collided: np.ndarray) -> tuple[int, int]:
+    def accept(self, rec: LeaseRecord, start: int, xi: np.ndarray, costs: np.ndarray, collided: np.ndarray,
+               pending: bool = False) -> tuple[int, int]:
         """Store results for indices start.. not yet filled; return (accepted, duplicates). Indices at
-        or beyond M (a lease granted before the book was shrunk) count as duplicates: not needed."""
+        or beyond M (a lease granted before the book was shrunk) count as duplicates: not needed.
+        pending: held for their audit (confirm / discard), not filled yet; a pending index is still
+        open to another's result, which then takes it."""
         idx = np.arange(start, start + costs.shape[0])
         new = idx < self.M
         new[new] = ~self.filled[idx[new]]
@@ -269,13 +275,14 @@ class LeaseBook:
         self.xi[take] = xi[new]
         self.costs[take] = costs[new]
         self.collided[take] = collided[new]
-        self.filled[take] = True
+        self.filled[take] = not pending
+        self.pending[take] = pending
         if rec.worker not in self.sources:
             self.sources.append(rec.worker)
         self.source[take] = self.sources.index(rec.worker)
         self._close(rec)
         accepted, dup = int(new.sum()), int((~new).sum())
-        self.counts["accepted"] += accepted
+        self.counts["accepted"] += 0 if pending else accepted  # a pending one counts when confirmed: once
         self.counts["duplicates"] += dup
         return accepted, dup
 
@@ -294,6 +301,7 @@ class LeaseBook:
             return 0
         mine = self.source == self.sources.index(worker)
         self.filled[mine] = False
+        self.pending[mine] = False
         self.source[mine] = -1
         self.costs[mine], self.collided[mine], self.xi[mine] = 0.0, False, 0.0
         self.counts["discarded"] += int(mine.sum())
@@ -317,9 +325,21 @@ class LeaseBook:
             if rec.open and rec.start >= M:
                 self._close(rec)
         self.M = M
-        for name in ("xi", "costs", "collided", "filled", "cover", "source", "_owner"):
+        for name in ("xi", "costs", "collided", "filled", "pending", "cover", "source", "_owner"):
             setattr(self, name, getattr(self, name)[:M].copy())
         self.affinity = {w: r for w, r in self.affinity.items() if r[1] <= M}
+
+    def confirm(self, worker: str, idx: np.ndarray) -> int:
+        """The audit found `worker`'s pending results at idx right: they count now (those another's
+        result took meanwhile stay that one's); returns how many."""
+        if worker not in self.sources:
+            return 0
+        idx = idx[idx < self.M]
+        ok = idx[self.pending[idx] & (self.source[idx] == self.sources.index(worker))]
+        self.pending[ok] = False
+        self.filled[ok] = True
+        self.counts["accepted"] += int(ok.size)
+        return int(ok.size)
 
     def first_ranges(self) -> dict[str, tuple[int, int]]:
         """Each worker's first (non-backup) lease of this book: the next book's affinity."""

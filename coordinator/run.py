@@ -100,7 +100,8 @@ class Coordinator:
         if rejected is not None:
             self.state.rejected, self.state.lease_counts = rejected, lease_counts
         self.events = EventLog(self.keys.run, self.run_dir / ckpt.EVENTS, lambda: self.state.current.it)
-        self.auditor = audit.Auditor(self.task, self.config.seed, self.config.audit_fraction, self._verified)
+        self.auditor = audit.Auditor(self.task, self.config.seed, self.config.audit_fraction,
+                                     lambda *checked: self.serving.on_checked(*checked))
         self.serving = Serving(self.state, self.keys.run, float(self.task.cost_bound), self.events,
                                lambda: {"config": self.config.to_dict(), "task_spec": self.task.spec},
                                probation=self.config.audit_fraction > 0, auditor=self.auditor)
@@ -346,11 +347,6 @@ class Coordinator:
             self.events.emit("lease_expired", lease=rec.lease, worker=rec.worker, start=rec.start, stop=rec.stop, why="deadline")
 
     # audit (audit.py): re-simulate an unpredictable share of every worker's samples before the batch is used
-    def _verified(self, worker: str, n: int) -> None:
-        """The auditor found n samples of `worker` right (ids on probation graduate on them)."""
-        with self.state.lock:
-            self.state.workers.verified[worker] += n
-
     def audit(self, cur: IterationState) -> bool:
         """The verdict of the training batch's audits, made as its results arrived (audit.Auditor):
         a worker caught is quarantined for the run and every sample it delivered is discarded and
@@ -362,14 +358,16 @@ class Coordinator:
         for liar in verdict.liars:
             with s.lock:
                 s.workers.quarantined.add(liar)
-                discarded = book.discard(liar)
+                discarded = book.discard(liar) + s.workers.freed.pop(liar, 0)
                 dropped = book.drop_worker(liar)
-                cur.done.clear()
             self.events.emit("worker_quarantined", worker=liar, audited=verdict.checked[liar],
                              mismatches=verdict.mismatches[liar], discarded=discarded, leases_dropped=len(dropped))
             log.warning("worker %s quarantined: %d of its audited samples differ from their re-simulation", liar,
                         verdict.mismatches[liar])
         if verdict.liars:
+            with s.lock:
+                if not book.complete:  # (a probation liar's results never counted: the batch may be whole)
+                    cur.done.clear()
             self.recompute_window(set(verdict.liars))
         return bool(verdict.liars)
 

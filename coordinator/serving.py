@@ -30,8 +30,9 @@ MAX_SUSPECTS = 8  # such samples waiting for the main thread to re-simulate them
 
 
 class Tarpit:
-    """A "wait" to an id that is not proven, answered when its retry_s has passed, not at once: the
-    coordinator enforces the pause it asks for. A client that ignores retry_s with many requests in
+    """A "wait" that a flood of new ids meets (no token, the budget of ids on probation in use,
+    quarantined, struck: Serving.decide), to an id that is not proven, answered when its retry_s has
+    passed, not at once: the coordinator enforces the pause it asks for. A client that ignores retry_s with many requests in
     flight under made-up ids (a flood: 64 outstanding made 1000-2400 requests/s) is slowed to its
     in-flight count over retry_s, instead of taking the interpreter lock from the run (measured: the
     honest iteration rate fell to 0.16-0.49 of its rate before the flood); an honest worker waits
@@ -130,28 +131,35 @@ class Serving:
 
     def lease_reply(self, req: LeaseRequest, now: float) -> Lease | Wait:
         """The answer to a lease request now (under the lock): a lease, or why to wait."""
+        return self.decide(req, now)[0]
+
+    def decide(self, req: LeaseRequest, now: float) -> tuple[Lease | Wait, bool]:
+        """(lease_reply's answer, whether to hold it for its retry_s: the waits that a flood of new
+        ids meets, so the Tarpit slows exactly those. Not "batch fully leased": an honest new worker
+        told that is woken by the next policy's push, which a held query would make it miss, and
+        then asks at the batch's start, when there is room for it.)"""
         s, cur = self.state, self.state.current
         s.workers.asked(req.worker)
         shown = cur.it if cur.policy is not None else 0  # no batch was published yet: none to name
         if s.phase == Phase.FINISHED:
-            return Wait(run=self.run, it=shown, retry_s=1.0, reason="run finished", finished=True)
+            return Wait(run=self.run, it=shown, retry_s=1.0, reason="run finished", finished=True), False
         if s.phase != Phase.COLLECT:
             # Short: the push of the next policy normally wakes the worker sooner, but the run may
             # end instead, and a worker that asks again soon learns it and leaves at once.
-            return Wait(run=self.run, it=shown, retry_s=0.05, reason=f"coordinator is in {s.phase}")
+            return Wait(run=self.run, it=shown, retry_s=0.05, reason=f"coordinator is in {s.phase}"), False
         if req.worker in s.workers.quarantined:
-            return Wait(run=self.run, it=cur.it, retry_s=60.0, reason="quarantined: an audit found your results wrong")
+            return Wait(run=self.run, it=cur.it, retry_s=60.0, reason="quarantined: an audit found your results wrong"), True
         if req.worker not in s.workers.tokens:
             # Work goes only to ids on the bus: one whose token the coordinator has not seen (yet: it
             # may be on its way) gets none, so leases cannot be taken under made-up ids.
             # Half a second: a worker declares its token before it asks, so only a request that
             # overtook its own token waits it out (and the Tarpit holds a flood's that long).
             return Wait(run=self.run, it=cur.it, retry_s=0.5,
-                        reason="no liveliness token of this worker id on the bus (declare props/<run>/alive/worker/<id>)")
+                        reason="no liveliness token of this worker id on the bus (declare props/<run>/alive/worker/<id>)"), True
         if s.workers.strikes[req.worker] >= MAX_STRIKES:
             # Its leases keep expiring: no more work for it until one of its results is accepted
             # (a backup lease it already holds may still bring one).
-            return Wait(run=self.run, it=cur.it, retry_s=1.0, reason=f"{MAX_STRIKES} of your leases expired; no more leases")
+            return Wait(run=self.run, it=cur.it, retry_s=1.0, reason=f"{MAX_STRIKES} of your leases expired; no more leases"), True
         active = s.workers.active(req.worker)
         on_probation = self.probation and not s.workers.proven(req.worker)
         budget = s.workers.unproven_budget(cur.book, cur.book.policy.first_size) if self.probation else None
@@ -166,10 +174,11 @@ class Serving:
         rec = cur.book.grant(req.worker, req.rate, len(active), now, s.workers.pool_rate(req.worker, req.rate, active),
                              s.workers.ref_rate(req.worker), cap=cap, backups=not on_probation, reserve=reserve)
         if rec is None:
-            why = "batch fully leased" if cap != 0 else "the lease budget of new (unproven) worker ids is in use"
-            return Wait(run=self.run, it=cur.it, retry_s=0.1, reason=why)
+            if cap == 0:
+                return Wait(run=self.run, it=cur.it, retry_s=0.1, reason="the lease budget of new (unproven) worker ids is in use"), True
+            return Wait(run=self.run, it=cur.it, retry_s=0.1, reason="batch fully leased"), False
         return Lease(run=self.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
-                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased, key=rec.key)
+                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased, key=rec.key), False
 
     def submission(self, sub: Submit) -> tuple[Ack | Reject, IterationState | None]:
         """(the answer, the batch this submission completed or None)."""
@@ -208,15 +217,38 @@ class Serving:
             else:
                 stop = min(sub.stop, cur.book.M)
                 fresh = np.flatnonzero(~cur.book.filled[sub.start:stop])  # the samples this result fills
-                accepted, dup = cur.book.accept(rec, sub.start, expected, sub.costs, sub.collided)
+                audited = self.auditor is not None and cur.job == "train"  # certification audits its own way
+                # An id on probation has every sample checked, and counted only once checked right.
+                every = audited and self.probation and not s.workers.proven(sub.worker)
+                accepted, dup = cur.book.accept(rec, sub.start, expected, sub.costs, sub.collided, pending=every)
                 complete = cur.book.complete
                 if accepted:
                     s.workers.delivered(sub.worker, sub.stop - sub.start, time.monotonic() - rec.issued)
-                    if self.auditor is not None and cur.job == "train":  # certification audits its own way
+                    if audited:
                         self.auditor.submitted(cur.it, cur.policy.purpose, sub.worker, sub.start + fresh, expected[fresh],
-                                               sub.costs[fresh], sub.collided[fresh],
-                                               every=self.probation and not s.workers.proven(sub.worker))
+                                               sub.costs[fresh], sub.collided[fresh], every=every)
         return Ack(run=self.run, it=sub.it, lease=sub.lease, accepted=accepted, duplicates=dup), cur if complete else None
+
+    def checked(self, it: int, worker: str, idx: np.ndarray, right: bool, every: bool) -> IterationState | None:
+        """The auditor checked `worker`'s samples idx of batch `it`: right ones credit the worker (an
+        id on probation graduates on them). A probation id's results (every: all of them checked)
+        were held pending: right, they count now; wrong, the id is quarantined at once and its
+        results freed for others before they ever counted (the batch's verdict reports it after).
+        The batch this completed, or None."""
+        s = self.state
+        with s.lock:
+            if right:
+                s.workers.verified[worker] += int(idx.size)
+            cur = s.current
+            if not every or cur.it != it or cur.job != "train":
+                return None
+            if right:
+                cur.book.confirm(worker, idx)
+            else:
+                s.workers.quarantined.add(worker)
+                s.workers.freed[worker] += cur.book.discard(worker)
+                cur.book.drop_worker(worker)
+            return cur if cur.book.complete else None
 
     def worker_seen(self, worker: str, appeared: bool) -> None:
         """A worker's token appeared or went: a worker gone has its leases closed (their indices free)."""
@@ -251,10 +283,9 @@ class Serving:
                 request.hold()
                 return
             now = time.monotonic()
-            reply = self.lease_reply(req, now)
-            unproven = self.probation and not s.workers.proven(req.worker)
-        if isinstance(reply, Wait) and unproven and not reply.finished and \
-                self.slow.hold(now + min(reply.retry_s, Tarpit.MAX_S), request, reply):
+            reply, slow = self.decide(req, now)
+            slow = slow and self.probation and not s.workers.proven(req.worker)
+        if slow and self.slow.hold(now + min(reply.retry_s, Tarpit.MAX_S), request, reply):
             return
         request.answer(reply.encode())
 
@@ -289,6 +320,11 @@ class Serving:
         finally:
             if completed is not None:
                 completed.done.set()
+
+    def on_checked(self, it: int, worker: str, idx: np.ndarray, right: bool, every: bool) -> None:
+        completed = self.checked(it, worker, idx, right, every)
+        if completed is not None:
+            completed.done.set()
 
     def on_policy(self, request) -> None:
         cur = self.state.current

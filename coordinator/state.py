@@ -131,6 +131,9 @@ class Workers:
     # PROBATION of them. Identities are free; verified work is not. In memory: a resumed run
     # puts every id on probation again.
     verified: Counter = field(default_factory=Counter)
+    # Pending results of a probation id freed at once when its audit found a lie (Serving.checked),
+    # until the batch's verdict reports them in its worker_quarantined event.
+    freed: Counter = field(default_factory=Counter)
 
     PROBATION = 16  # audited-right samples that make an id proven
     UNPROVEN_SHARE = 0.25  # of a batch, the most that ids on probation may hold under lease at once

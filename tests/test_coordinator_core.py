@@ -143,15 +143,12 @@ def test_a_worker_that_leaves_frees_its_leases(room, task):
 
 
 def audited(room, task, fraction: float) -> Serving:
-    """The room's Serving with a real Auditor of `fraction`, crediting right samples as the run does."""
+    """The room's Serving with a real Auditor of `fraction`, wired as the run wires them."""
     state, events, _ = room
-
-    def right(worker, n):
-        with state.lock:
-            state.workers.verified[worker] += n
-
-    return Serving(state, RUN, float(task.cost_bound), events, lambda: {"config": {}, "task_spec": task.spec},
-                   auditor=audit.Auditor(task, SEED, fraction, right))
+    auditor = audit.Auditor(task, SEED, fraction, lambda *checked: serving.on_checked(*checked))
+    serving = Serving(state, RUN, float(task.cost_bound), events, lambda: {"config": {}, "task_spec": task.spec},
+                      auditor=auditor)
+    return serving
 
 
 def test_the_audit_names_the_liar_and_recompute_restores_the_truth(room, task):
@@ -162,6 +159,7 @@ def test_the_audit_names_the_liar_and_recompute_restores_the_truth(room, task):
     cur = publish(state, task)
     for w in ("honest", "liar"):
         serving.worker_seen(w, True)
+        state.workers.verified[w] = state.workers.PROBATION  # proven: their results count as they come
     while not cur.book.complete:
         for w in ("honest", "liar"):
             lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker=w, rate=0.0), time.monotonic())
@@ -309,3 +307,30 @@ def test_the_precomputed_expected_gains_equal_the_seed_stream_recomputation_of_e
     np.testing.assert_array_equal(draws.gains(plan, start, stop), draw_gains(plan, seed, it, np.arange(start, stop)))
     lazy = ExpectedDraws(seed, it, M, n, antithetic)  # the sizing batch's: rows as submissions arrive
     np.testing.assert_array_equal(lazy.gains(plan, start, stop), draws.gains(plan, start, stop))
+
+
+def test_a_new_ids_lie_never_counts_its_results_wait_for_their_audit(room, task):
+    """An id on probation has its results held pending (not filled, not leased again) until the
+    auditor has re-simulated them: right, they count; wrong, the id is quarantined at once and the
+    indices go to others, so the batch completes without a lie ever having been in it."""
+    state, _, _ = room
+    serving = audited(room, task, 0.02)
+    cur = publish(state, task)
+    for w in ("new-liar", "new-honest", "old"):
+        serving.worker_seen(w, True)
+    state.workers.verified["old"] = state.workers.PROBATION
+    lease = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="new-liar", rate=0.0), time.monotonic())
+    ack, completed = serving.submission(results(task, cur, lease, "new-liar", lie=True))
+    assert ack.accepted == lease.stop - lease.start and completed is None
+    assert serving.auditor.verdict(0).liars == ("new-liar",)  # checked (the verdict waits for it) ...
+    assert "new-liar" in state.workers.quarantined and not cur.book.filled.any()  # ... and it never counted
+    assert not cur.book.pending.any() and state.workers.verified["new-liar"] == 0
+    honest = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="new-honest", rate=0.0), time.monotonic())
+    assert honest.start == lease.start  # the liar's indices are free again
+    serving.submission(results(task, cur, honest, "new-honest"))
+    serving.auditor.verdict(0)
+    assert cur.book.filled[honest.start:honest.stop].all() and state.workers.verified["new-honest"] == honest.stop - honest.start
+    while not cur.book.complete:
+        rest = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="old", rate=0.0), time.monotonic())
+        _, completed = serving.submission(results(task, cur, rest, "old"))
+    assert completed is cur and not np.any(cur.book.source == cur.book.sources.index("new-liar"))  # none of its results
