@@ -34,6 +34,7 @@ import dataclasses
 import datetime
 import json
 import logging
+import math
 import os
 import platform
 import secrets
@@ -629,9 +630,13 @@ Holm's step-down correction across the {max(len(ec.algorithms) - 1, 0)} comparis
 ## Table III: held-out certificates (which method yields the best certified controller)
 
 Each final policy, and its mean gains (the controller a robot runs), certified on K rollouts drawn
-after training from seed streams no training batch uses: with probability >= {1 - ec.delta:.0%} each
-(cost and collision jointly, delta/2 each) the true collision probability and expected cost are at
-most these. Clopper-Pearson for collisions, a betting confidence bound for cost (docs/algorithms.md).
+after training from seed streams no training batch uses: a run's certificates (policy and controller,
+cost and collision) are claim 1 of its ledger and hold jointly with probability >= 1 - delta_1 =
+{1 - ec.delta * 6 / math.pi ** 2:.2%} (delta_1 = delta 6 / pi^2 of the run's delta = {ec.delta:g}, split over
+the four bounds: docs/algorithms.md); the true collision probability and expected cost are at most
+these. Each row is a claim of its own run: the best of them, picked here, is no claim until it is
+certified again on fresh samples after the pick. Clopper-Pearson for collisions, a betting
+confidence bound for cost.
 
 {certificates_markdown(results)}
 
