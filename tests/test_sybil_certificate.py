@@ -38,9 +38,11 @@ pytestmark = pytest.mark.timeout(300)
 # Near the bounds' edge: the policy N(MU, SIGMA^2 I) collides in 29.9% of its rollouts and costs
 # 2.174 in expectation (closed form), so a few dozen hidden collisions in a block of 400 move an
 # unwidened bound past the truth.
-# work: a cost per simulate call (per lease), so that certifying 2 x 1200 samples in leases of 64 takes
-# about a second: a client that polls the policy every 20 ms meets it (at 300, 0.1 s: it missed it 1 in 4).
-PARAMS = {"n": 4, "target": 1.0, "noise": 1.0, "bound": 4.0, "collision_radius": 1.5, "work": 3000}
+PARAMS = {"n": 4, "target": 1.0, "noise": 1.0, "bound": 4.0, "collision_radius": 1.5, "work": 0}
+# On the bus, work (a cost per simulate call: per lease) makes certifying 2 x 1200 samples in leases of
+# 64 take about a second, so that a client polling the policy every 20 ms meets it (at 300, 0.1 s: it
+# missed it 1 run in 4). It changes no cost: the truth is PARAMS'.
+BUS_PARAMS = {**PARAMS, "work": 3000}
 MU, SIGMA = [1.55, 1.55, 1.55, 1.55], 0.4
 DELTA, P_AUDIT, K, LEASE = 0.05, 0.25, 400, 4
 
@@ -225,7 +227,7 @@ class SybilLiar(threading.Thread):
 
 
 def _config(run_dir, endpoint, **kw) -> RunConfig:
-    base = dict(task="quadratic", task_params=PARAMS, algorithm="fixed", algorithm_config={"mu": MU, "factor": [SIGMA] * 4},
+    base = dict(task="quadratic", task_params=BUS_PARAMS, algorithm="fixed", algorithm_config={"mu": MU, "factor": [SIGMA] * 4},
                 M=20, L=2, seed=9, max_iterations=2, bound_threshold=1e-9, certify_samples=1200, delta=DELTA,
                 run_id="sy-" + os.urandom(3).hex(), run_dir=str(run_dir), listen=(endpoint,), local_workers=1,
                 lease=LeasePolicy(first_size=LEASE, max_size=64, min_deadline_s=5.0), link_lease_ms=1000)
