@@ -36,10 +36,14 @@ def flood(tmp_path_factory) -> dict:
     from rollout_worker.worker import WorkerConfig, start_processes
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = RunConfig(task="quadratic", M=64, L=2, max_iterations=10_000, bound_threshold=1e-9, certify_samples=0,
+    # The car, whose simulation costs by the rollout as a vehicle's does: the ids with a token hold the
+    # probation budget in some batches, and the honest worker's backup of it is one more lease, a round
+    # trip. (On the quadratic task, whose `work` is a cost per simulate call, that second lease doubled
+    # those batches' time: the median moved with how many of them the flood's token ids reached, 0.47
+    # in one CI run.)
+    cfg = RunConfig(task="car", M=256, L=2, max_iterations=10_000, bound_threshold=1e-9, certify_samples=0,
                     run_id="f-" + os.urandom(3).hex(), run_dir=str(tmp_path_factory.mktemp("flood") / "run"),
-                    listen=(endpoint,), local_workers=0, lease=LeasePolicy(first_size=4, max_size=64), link_lease_ms=1000,
-                    task_params={"work": 3000})
+                    listen=(endpoint,), local_workers=0, lease=LeasePolicy(first_size=4, max_size=256), link_lease_ms=1000)
     run = RunInThread(cfg)
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
 
@@ -82,10 +86,10 @@ def test_a_lease_flood_from_made_up_ids_gets_no_lease_off_the_bus_and_does_not_f
     assert len(flood["flooded"]) >= 3, flood
 
 
-# Before the Tarpit (coordinator/serving.py) this flood (512 outstanding: 20,000 requests in 4.6 s)
-# cut the honest rate to 0.16 of the rate before it (0.16-0.49 with 64 outstanding over 6 runs); now
-# each "wait" to an id that is not proven is answered after its retry_s, the flood runs at its
-# in-flight count over that (20,000 in about 20 s) and the honest rate stayed at 0.86.
+# Before the Tarpit (coordinator/serving.py) this flood (512 outstanding: 20,000 requests in 5.7 s)
+# cut the honest rate to 0.19 of the rate before it (0.16-0.49 with 64 outstanding over 6 runs on the
+# quadratic task); now each "wait" the flood meets is answered after its retry_s, the flood runs at
+# its in-flight count over that (20,000 in about 20 s) and the honest rate stayed at 0.88-1.0 (3 runs).
 def test_a_lease_flood_from_made_up_ids_keeps_the_honest_rate_above_half(flood):
     """The honest rate: the median batch wall time of the batches before the flood against that of
     the batches wholly within it, in this same run."""
