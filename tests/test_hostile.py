@@ -334,7 +334,10 @@ def test_a_liar_returning_made_up_costs_fast_cannot_size_the_batch(tmp_path, end
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
     kinds = [e["event"] for e in events]
     sized = next(e["detail"] for e in events if e["event"] == "batch_sized")
-    assert sum(sent) > sized["samples_measured"] >= 0, (sum(sent), sized)  # it delivered more than everything counted
+    # The attack was real: at least a whole lease of lies at a claimed 1e6 rollouts/s (counted, it would
+    # have sized M). It now sends less than the honest measurement: a new id's results wait for their
+    # audit, and its first wrong one quarantines it (before, it went on until the batch's close).
+    assert sum(sent) >= 1024 and sized["samples_measured"] > 0, (sum(sent), sized)
     assert "liar" in run.coordinator.state.workers.quarantined and "liar" not in sized["workers"] and len(sized["workers"]) == 1
     assert kinds.index("worker_quarantined") < kinds.index("batch_sized")
     assert all(r["M"] == sized["M"] for r in run.records)
