@@ -60,10 +60,13 @@ def test_a_first_run_says_what_it_waits_for_before_any_result(tmp_path):
                           "--run-dir", str(tmp_path / "run"), "--no-display"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache")})
+    progress = tmp_path / "run" / "progress.jsonl"
     try:
         line = p.stderr.readline()
+        # Read as the line arrives: a result may land while the run stops (CI saw one), not before it.
+        results_before = progress.read_text() if progress.exists() else ""
     finally:
         p.send_signal(signal.SIGINT)
         p.communicate(timeout=60)
     assert line.startswith("starting, ") and "waiting for the first results" in line and "compiles its kernels" in line, line
-    assert not list((tmp_path / "run").glob("progress.jsonl")) or not (tmp_path / "run" / "progress.jsonl").read_text()
+    assert not results_before, results_before
