@@ -97,13 +97,21 @@ class Auditor:
         self.jobs.put((it, purpose, worker, idx, np.array(xi), np.array(costs), np.array(collided), every))
         return int(idx.size)
 
+    def close(self) -> None:
+        """End the auditor's thread once what is queued is checked (the run is over)."""
+        self.jobs.put(None)
+
     def _serve(self) -> None:
         while True:
             jobs = [self.jobs.get()]
             while not self.jobs.empty():  # what queued meanwhile goes in the same simulate call (a task's
                 jobs.append(self.jobs.get())  # per-call cost is paid once, as by the audit of a whole batch)
+            last = None in jobs
+            jobs = [j for j in jobs if j is not None]
             for (it, purpose), group in itertools.groupby(sorted(jobs, key=lambda j: (j[0], j[1])), key=lambda j: (j[0], j[1])):
                 self._audit(it, purpose, list(group))
+            if last:
+                return
 
     def _audit(self, it: int, purpose: str, jobs: list) -> None:
         try:

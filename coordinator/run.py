@@ -195,6 +195,7 @@ class Coordinator:
             time.sleep(0.05)
             self.serving.answer_parked()
             self.serving.slow.close()
+            self.auditor.close()
             self.events.flush(force=True)
 
     def train(self, stop: threading.Event) -> dict | None:
