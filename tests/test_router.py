@@ -174,8 +174,10 @@ def test_the_coordinator_is_killed_and_resumed_while_the_worker_stays_connected_
     router = procs.start("router", [sys.executable, "-m", "coordinator.router", "--listen", endpoint, *zc("router")])
     wait_for("the router", lambda: "Zenoh router listening on" in procs.text("router", "out") or router.poll() is not None, 30)
     assert router.poll() is None, procs.text("router")
+    # Pinned and without --exit-when-done: a worker that waits for its coordinator whatever happens
+    # (--exit-when-done leaves a run whose coordinator is gone, which a kill is: a race in this test).
     worker = procs.start("worker", [sys.executable, "-m", "rollout_worker.cli", "--connect", endpoint, "--run", run_id, "--procs", "1",
-                                    "--exit-when-done", *zc("worker")])
+                                    *zc("worker")])
     start = [sys.executable, "-m", "coordinator.cli", "start", "--connect", endpoint, "--local-workers", "0", "--no-display", *zc("coordinator")]
     first = procs.start("first", [*start, *RUN_ARGS, "--config", str(slow), "--run-id", run_id, "--run-dir", str(run_dir)])
     progress = run_dir / "progress.jsonl"
@@ -189,13 +191,15 @@ def test_the_coordinator_is_killed_and_resumed_while_the_worker_stays_connected_
     assert worker.poll() is None and router.poll() is None  # nothing else went down
     resumed = procs.start("resumed", [*start, "--resume", str(run_dir)])
     assert resumed.wait(150) == 0, procs.text("resumed")
-    assert worker.wait(30) == 0, procs.text("worker")  # the one worker process, from start to end: it saw the run finish
-    assert router.poll() is None
+    assert worker.poll() is None and router.poll() is None, procs.text("worker")  # the one worker process, from start to end
+    worker.send_signal(signal.SIGTERM)
+    assert worker.wait(30) == 0, procs.text("worker")  # and it leaves cleanly when told to
     final = json.loads((run_dir / "final_policy.json").read_text())
     records = jsonl(progress)
     assert final["iteration"] == ITERATIONS - 1 and final["stopped_by"]["max_iterations"] is True
     assert [r["iteration"] for r in records][-1] == ITERATIONS - 1
-    assert all(r["workers"] >= 1 for r in records)  # every batch, before and after the kill, was that worker's
+    assert all(r["workers"] >= 1 for r in records)  # every batch, before and after the kill, was that worker's (no other)
+    assert len(records) > before
     assert (run_dir / "certificate.json").is_file()
 
     # The undisturbed run of the same settings, on the same router, reaches the same final policy.
