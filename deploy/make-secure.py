@@ -39,6 +39,10 @@ SERVED = ["props/*/lease", "props/*/lease/*", "props/*/submit", "props/*/submit/
 # The unkeyed props/*/lease and props/*/submit take any id: on this profile no client may query them
 # (the coordinator still declares them, for the plain profile; the router keeps them to itself).
 ASKED_OF_COORDINATOR = ["props/*/lease/*", "props/*/submit/*", *READ_BY_ALL, "props/*/stop"]
+# What the coordinator keeps of progress, events and certificates for a reader that joins late
+# (protocol/bus.py publisher(kept=)): zenoh.ext's cache, a queryable and a liveliness token under
+# <key>/@adv/..., which no wildcard of the keys above reaches (@adv is a verbatim chunk).
+HISTORY = ["props/*/progress/@adv/**", "props/*/events/@adv/**", "props/*/certificate/@adv/**"]
 
 
 def rule(rid: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict:
@@ -79,6 +83,9 @@ def access_control(workers: list[str]) -> dict:
         rule("coordinator-receive", "egress", ["query"], ASKED_OF_COORDINATOR),
         rule("coordinator-receive-workers", "egress", ["liveliness_token"], ["props/*/alive/worker/**"]),
         rule("coordinator-matching", "egress", ["declare_subscriber"], PUBLISHED),  # its publishers see who listens
+        rule("coordinator-history", "ingress", ["declare_queryable", "reply", "liveliness_token"], HISTORY),
+        rule("coordinator-history-replies", "ingress", ["reply"], PUBLISHED),  # a kept sample is answered on its own key
+        rule("coordinator-history-asked", "egress", ["query", "declare_liveliness_subscriber"], HISTORY),
         # ---- every worker ----
         rule("worker-ask", "ingress", ["query"], READ_BY_ALL),
         rule("worker-pushes", "ingress", ["declare_subscriber"], ["props/*/policy"]),
@@ -93,6 +100,9 @@ def access_control(workers: list[str]) -> dict:
         rule("observer-receive", "egress", ["put"], PUBLISHED),
         rule("observer-receive-replies", "egress", ["reply", "declare_queryable"], READ_BY_ALL),
         rule("observer-receive-presence", "egress", ["liveliness_token"], ["props/*/alive/**"]),
+        rule("observer-history", "ingress", ["query", "liveliness_query", "declare_liveliness_subscriber"], HISTORY),
+        rule("observer-receive-history", "egress", ["reply", "declare_queryable", "liveliness_token"], HISTORY),
+        rule("observer-receive-kept", "egress", ["reply"], PUBLISHED),
         # ---- operator: stop a run ----
         rule("operator-stop", "ingress", ["query"], ["props/*/stop"]),
         rule("operator-receive-stop", "egress", ["reply"], ["props/*/stop"]),
@@ -129,11 +139,13 @@ ROUTER_HEAD = """\
 // Every client must present a certificate signed by the PROPS CA (deploy/certs/make-certs.sh);
 // the router then authorizes it by the certificate's CN:
 //   coordinator  publishes policy, progress, events, certificate; answers lease, submit, policy,
-//                status and stop queries; holds props/*/alive/coordinator
+//                status and stop queries; holds props/*/alive/coordinator; keeps the last progress,
+//                events and certificates for readers that join late (props/*/<key>/@adv/**)
 //   <worker CN>  asks for leases and submits results on its own keys only, props/<run>/lease/<id>
 //                and props/<run>/submit/<id>, holds props/<run>/alive/worker/<id>, where <id> is its
 //                CN or <CN>-p<k> (props-worker --id <CN> --procs N); asks for policies and status
-//   observer     reads progress, events, policy, certificate and status (dashboards, watch)
+//   observer     reads progress, events, policy, certificate and status (dashboards, watch),
+//                and what the coordinator kept of them
 //   operator     what the observer may, and stop a run (props/<run>/stop: props-coord stop, the
 //                dashboard's stop button)
 // Anything else is denied (default_permission: "deny"), in both directions: a worker cannot

@@ -213,7 +213,8 @@ def check_acl(acl: dict, workers: list[str]) -> None:
         asked = granted(s, "ingress", "query")
         assert not asked & {"props/*/lease", "props/*/submit", "props/*/lease/*", "props/*/submit/*", "props/*/**"}, s
         assert ("props/*/stop" in asked) == (s == "operator"), s
-    assert granted("observer", "ingress", "query") == {"props/*/policy", "props/*/status"}
+    history = {"props/*/progress/@adv/**", "props/*/events/@adv/**", "props/*/certificate/@adv/**"}  # what the coordinator kept
+    assert granted("observer", "ingress", "query") == {"props/*/policy", "props/*/status"} | history
 
 
 def test_router_secure_access_control_denies_by_default_and_binds_each_worker_id_to_its_certificate():

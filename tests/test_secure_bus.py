@@ -377,6 +377,27 @@ def test_observer_reads_progress_and_status_but_cannot_ask_for_work(open_as, sec
     assert set(at_router) == {b"progress"}  # (its own subscriber hears the observer's put locally)
 
 
+def test_a_late_observer_gets_what_the_coordinator_kept_and_nothing_a_worker_kept(open_as, held):
+    # props-coord watch and the dashboard read a run from iteration 0 (bus.subscribe(history=True)):
+    # the kept samples answer from under <key>/@adv/..., which the keys' own rules do not reach.
+    k = run_keys()
+    coord, worker = open_as("coordinator"), open_as("worker")
+    kept = bus.publisher(coord, k.progress, bus.JSON, kept=10)
+    forged = bus.publisher(worker, k.progress, bus.JSON, kept=10)  # a worker posing as a publisher with history
+    held += [kept, forged]
+    for i in range(3):
+        kept.put(f"progress {i}".encode())
+        forged.put(f"forged {i}".encode())
+    got: list[bytes] = []
+    observer = open_as("observer")
+    held.append(bus.subscribe(observer, k.progress, lambda key, payload: got.append(payload), history=True))
+    assert wait_for(lambda: len(got) >= 3), got  # none arrived before the ACL let the history through
+    kept.put(b"progress 3")  # and then the live ones, after the history
+    assert wait_for(lambda: len(got) >= 4), got
+    time.sleep(QUIET_S)
+    assert got == [b"progress 0", b"progress 1", b"progress 2", b"progress 3"]
+
+
 # ---- the real worker through the secure router --------------------------------------------------------
 
 

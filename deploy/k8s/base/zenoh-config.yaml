@@ -123,11 +123,13 @@ data:
     // Every client must present a certificate signed by the PROPS CA (deploy/certs/make-certs.sh);
     // the router then authorizes it by the certificate's CN:
     //   coordinator  publishes policy, progress, events, certificate; answers lease, submit, policy,
-    //                status and stop queries; holds props/*/alive/coordinator
+    //                status and stop queries; holds props/*/alive/coordinator; keeps the last progress,
+    //                events and certificates for readers that join late (props/*/<key>/@adv/**)
     //   <worker CN>  asks for leases and submits results on its own keys only, props/<run>/lease/<id>
     //                and props/<run>/submit/<id>, holds props/<run>/alive/worker/<id>, where <id> is its
     //                CN or <CN>-p<k> (props-worker --id <CN> --procs N); asks for policies and status
-    //   observer     reads progress, events, policy, certificate and status (dashboards, watch)
+    //   observer     reads progress, events, policy, certificate and status (dashboards, watch),
+    //                and what the coordinator kept of them
     //   operator     what the observer may, and stop a run (props/<run>/stop: props-coord stop, the
     //                dashboard's stop button)
     // Anything else is denied (default_permission: "deny"), in both directions: a worker cannot
@@ -177,6 +179,12 @@ data:
             "key_exprs": ["props/*/alive/worker/**"]},
           {"id": "coordinator-matching", "permission": "allow", "flows": ["egress"], "messages": ["declare_subscriber"],
             "key_exprs": ["props/*/policy", "props/*/progress", "props/*/events", "props/*/certificate"]},
+          {"id": "coordinator-history", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable", "reply", "liveliness_token"],
+            "key_exprs": ["props/*/progress/@adv/**", "props/*/events/@adv/**", "props/*/certificate/@adv/**"]},
+          {"id": "coordinator-history-replies", "permission": "allow", "flows": ["ingress"], "messages": ["reply"],
+            "key_exprs": ["props/*/policy", "props/*/progress", "props/*/events", "props/*/certificate"]},
+          {"id": "coordinator-history-asked", "permission": "allow", "flows": ["egress"], "messages": ["query", "declare_liveliness_subscriber"],
+            "key_exprs": ["props/*/progress/@adv/**", "props/*/events/@adv/**", "props/*/certificate/@adv/**"]},
           // ---- every worker ----
           {"id": "worker-ask", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": ["props/*/policy", "props/*/status"]},
           {"id": "worker-pushes", "permission": "allow", "flows": ["ingress"], "messages": ["declare_subscriber"], "key_exprs": ["props/*/policy"]},
@@ -198,6 +206,12 @@ data:
           {"id": "observer-receive-replies", "permission": "allow", "flows": ["egress"], "messages": ["reply", "declare_queryable"],
             "key_exprs": ["props/*/policy", "props/*/status"]},
           {"id": "observer-receive-presence", "permission": "allow", "flows": ["egress"], "messages": ["liveliness_token"], "key_exprs": ["props/*/alive/**"]},
+          {"id": "observer-history", "permission": "allow", "flows": ["ingress"], "messages": ["query", "liveliness_query", "declare_liveliness_subscriber"],
+            "key_exprs": ["props/*/progress/@adv/**", "props/*/events/@adv/**", "props/*/certificate/@adv/**"]},
+          {"id": "observer-receive-history", "permission": "allow", "flows": ["egress"], "messages": ["reply", "declare_queryable", "liveliness_token"],
+            "key_exprs": ["props/*/progress/@adv/**", "props/*/events/@adv/**", "props/*/certificate/@adv/**"]},
+          {"id": "observer-receive-kept", "permission": "allow", "flows": ["egress"], "messages": ["reply"],
+            "key_exprs": ["props/*/policy", "props/*/progress", "props/*/events", "props/*/certificate"]},
           // ---- operator: stop a run ----
           {"id": "operator-stop", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": ["props/*/stop"]},
           {"id": "operator-receive-stop", "permission": "allow", "flows": ["egress"], "messages": ["reply"], "key_exprs": ["props/*/stop"]},
@@ -217,11 +231,11 @@ data:
         ],
         policies: [
           {"id": "coordinator", "subjects": ["coordinator"],
-            "rules": ["coordinator-publish", "coordinator-serve", "coordinator-presence", "coordinator-watch-workers", "coordinator-receive", "coordinator-receive-workers", "coordinator-matching"]},
+            "rules": ["coordinator-publish", "coordinator-serve", "coordinator-presence", "coordinator-watch-workers", "coordinator-receive", "coordinator-receive-workers", "coordinator-matching", "coordinator-history", "coordinator-history-replies", "coordinator-history-asked"]},
           {"id": "workers", "subjects": ["worker:worker"],
             "rules": ["worker-ask", "worker-pushes", "worker-find-coordinator", "worker-receive", "worker-receive-pushes", "worker-receive-coordinator"]},
           {"id": "readers", "subjects": ["observer", "operator"],
-            "rules": ["observer-subscribe", "observer-query", "observer-presence", "observer-receive", "observer-receive-replies", "observer-receive-presence"]},
+            "rules": ["observer-subscribe", "observer-query", "observer-presence", "observer-receive", "observer-receive-replies", "observer-receive-presence", "observer-history", "observer-receive-history", "observer-receive-kept"]},
           {"id": "operator", "subjects": ["operator"], "rules": ["operator-stop", "operator-receive-stop"]},
           {"id": "worker:worker", "subjects": ["worker:worker"], "rules": ["worker:worker:ask", "worker:worker:answers", "worker:worker:token"]},
         ],
