@@ -203,10 +203,14 @@ def liar(endpoint: str, run: str, stop: threading.Event, phase: str = "certify",
         while not stop.is_set():
             reply = bus.request(session, keys.policy, b"", 2.0)
             policy = decode(reply[1], Policy) if reply and reply[0] else None
+            if policy is not None and task is None:
+                # Ready before the phase it attacks, as a prepared attacker is: the task's kernels
+                # compiled (a fresh process takes seconds, and a certification may not last that long).
+                task = make_task(policy.task)
+                task.simulate(np.zeros((1, task.n)), context_seeds(policy.seed, 0, np.arange(1), policy.purpose))
             if policy is None or policy.purpose != phase:
                 time.sleep(0.02)
                 continue
-            task = task or make_task(policy.task)
             keep = max(2, alive) if phase == "certify" else 2  # the id in use and the spare
             for w, tok in [t for t in tokens if t[0] in caught] + tokens[:-keep]:
                 if (w, tok) in tokens:
