@@ -457,11 +457,13 @@ def samples_arrays(run: str, number: int, claims: list[dict]) -> dict:
     return arrays
 
 
-def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry, header: dict, claims: list[dict]) -> dict:
+def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry, header: dict, claims: list[dict],
+         key=ledger_mod.RUN_KEY) -> dict:
     """Claim `entry.number` made: certificates/NNNN.npz (its samples), certificates/NNNN.json (the
     certificate, schema records.CERTIFICATE: props.certificate/2), the ledger's entry claimed, certificates/latest.json,
     and copies of the latest as certificate.json and certificate_batch.npz. Returns the record as
-    published. Nothing of an earlier claim is touched."""
+    published. Nothing of an earlier claim is touched. key: the state key that signs the ledger
+    (ledger.key_of)."""
     run_dir = Path(run_dir)
     number = entry.number
     data = ckpt.npz_bytes(samples_arrays(run, number, claims))
@@ -471,7 +473,7 @@ def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry,
         ckpt.atomic_write(run_dir / npz_name, data)
     ckpt.save_arrays(run_dir / audit_name, **{f"{c['target']}_audited": c["_samples"].audited for c in claims})
     digest = ckpt.sha256(data)
-    before = ledger_mod.read(run_dir)
+    before = ledger_mod.read(run_dir, key=key)
     numbers = sorted({e.number for e in before.claimed} | {number})
     so_far = 1.0 - ledger_mod.spent(numbers, before.delta)
     targets_out = []
@@ -493,7 +495,7 @@ def save(run_dir: Path, run: str, final_iteration: int, entry: ledger_mod.Entry,
     file_digest = ckpt.sha256((run_dir / json_name).read_bytes())
     used = entry_blocks(claims, before)
     ledger_mod.commit(run_dir, number, used, json_name, file_digest,
-                      "; ".join(f"{t['target']}: K={t['K']}" for t in targets_out))
+                      "; ".join(f"{t['target']}: K={t['K']}" for t in targets_out), key=key)
     ckpt.write_json(run_dir / ledger_mod.LATEST, {"claim": number, "file": json_name, "sha256": file_digest,
                                                   "samples": npz_name})
     # For readers of one file (the dashboard, export, evaluate): the latest claim, copied.

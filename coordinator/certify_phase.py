@@ -105,8 +105,10 @@ def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: di
     per = certification.blocks_per_target(K, until)
     size = until.block_size(K) if until else K
     req = certification.request(tgts, K, p)
+    # The key the command was given (--state-key FILE: a key moved since the run began), else the run's own.
+    key = ledger_mod.key_of(run_dir, getattr(config, "state_key", ""))
     led, entry = ledger_mod.reserve(run_dir, run, float(config.delta), certification.first_iteration(final_iteration),
-                                    req, len(tgts) * per)
+                                    req, len(tgts) * per, key=key)
     if entry.status == ledger_mod.CLAIMED:
         return certification.made(run_dir, entry)
     share = certification.shares(entry.delta, len(tgts), p)
@@ -147,4 +149,4 @@ def certify(batch: Callable, tgts: Targets, final_iteration: int, task, spec: di
                                   sorted(set().union(*(m.liars for m in mine))), until, K, variances)
               for target, mine in zip(tgts, blocks)]
     header = certification.describe(task, spec, config, final_iteration)
-    return certification.save(run_dir, run, final_iteration, entry, header, claims)
+    return certification.save(run_dir, run, final_iteration, entry, header, claims, key=key)

@@ -268,6 +268,13 @@ def run_key(run_dir: Path | str):
     return ckpt.state_key(run_dir, file)
 
 
+def key_of(run_dir: Path | str, state_key: str | None):
+    """The key a command signs the ledger with: the file it was given (--state-key FILE, the run's
+    setting as resumed or certified now: a key moved since the run began), else the run's own
+    (RUN_KEY: what its config.json names, else RUN_DIR/state.key)."""
+    return ckpt.state_key(run_dir, state_key) if state_key else RUN_KEY
+
+
 def _key(run_dir: Path, key):
     return run_key(run_dir) if key is RUN_KEY else key
 

@@ -253,6 +253,42 @@ def test_a_run_with_state_key_file_signs_its_ledger_with_that_key_and_a_ledger_r
         ledger.read(run_dir)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_props_coord_certify_takes_a_state_key_moved_since_the_run(tmp_path, endpoint, run_in_thread):
+    """The run's --state-key FILE moved elsewhere: `props-coord certify` without the key is refused,
+    naming the file it looked for and how to give it; with --state-key NEW it signs its claim with it."""
+    import os
+    import subprocess
+    import sys
+
+    from coordinator import checkpoint as ckpt
+    from coordinator.config import RunConfig
+    from coordinator.leases import LeasePolicy
+    from helpers import free_port
+
+    key_file = tmp_path / "keys" / "run.key"
+    key = ckpt.create_state_key(key_file)
+    run_dir = tmp_path / "run"
+    cfg = RunConfig(task="quadratic", M=20, L=2, seed=11, max_iterations=2, bound_threshold=1e-9, certify_samples=40,
+                    run_id="km-" + os.urandom(3).hex(), run_dir=str(run_dir), listen=(endpoint,), local_workers=1,
+                    lease=LeasePolicy(min_deadline_s=3.0), link_lease_ms=1000, state_key=str(key_file))
+    assert run_in_thread(cfg).join(150)["certificate"]["claim"] == 1
+    moved = tmp_path / "vault" / "run.key"
+    moved.parent.mkdir()
+    key_file.rename(moved)
+    command = [sys.executable, "-m", "coordinator.cli", "certify", str(run_dir), "--gains", "mean", "-K", "40",
+               "--listen", f"tcp/127.0.0.1:{free_port()}", "--local-workers", "1"]
+    refused = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0 and str(key_file) in refused.stderr and "--state-key" in refused.stderr, refused.stderr
+    assert "Traceback" not in refused.stderr
+    done = subprocess.run([*command, "--state-key", str(moved)], capture_output=True, text=True, timeout=180)
+    assert done.returncode == 0, done.stderr[-2000:]
+    led = ledger.read(run_dir, key=ckpt.load_state_key(moved))  # checked against the key: signed with it
+    assert [e.number for e in led.claimed] == [1, 2]
+    assert json.loads((run_dir / ledger.LEDGER).read_text())["signature"]["key_id"] == key.id
+
+
 def test_the_ledger_finds_the_run_key_through_the_copy_of_a_damaged_config_and_refuses_when_neither_reads(tmp_path):
     from coordinator import checkpoint as ckpt
 

@@ -24,7 +24,7 @@ START_SETTINGS = ("task", "algorithm", "M", "batch_seconds", "L", "delta", "seed
                   "worker_zenoh_config", "local_workers", "coordinator_threads", "tensorboard", "tensorboard_figures_every",
                   "state_key", "certify_until")
 CERTIFY_SETTINGS = ("listen", "connect", "zenoh_config", "worker_zenoh_config", "local_workers", "certify_samples",
-                    "certify_until")
+                    "certify_until", "state_key")
 
 
 @app.command()
@@ -174,7 +174,7 @@ def closing_text(result: dict) -> str:
 def certify(
     run_dir: o.RunDir, certify_samples: o.CertifySamples = None, gains: o.Gains = "mean", listen: o.Listen = None,
     connect: o.Connect = None, zenoh_config: o.ZenohConfig = None, worker_zenoh_config: o.WorkerZenohConfig = None,
-    local_workers: o.LocalWorkers = None, certify_until: o.CertifyUntil = None,
+    local_workers: o.LocalWorkers = None, certify_until: o.CertifyUntil = None, state_key: o.StateKey = None,
 ) -> None:
     """Certify a finished run on held-out rollouts: its final Gaussian policy, and one gain vector
     (the controller a robot runs), each on K samples drawn after they were fixed, from seed blocks no
