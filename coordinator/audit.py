@@ -67,22 +67,23 @@ class Auditor:
     critical path). The picks: every accepted sample of an id on probation, and max(1, ceil(fraction
     x n)) of the n of any other submission, drawn from the OS's entropy, so that no worker can predict
     them (per submission, not per batch: a small lease is checked no less than a large one).
-    Each check is told at once: on_checked(it, worker, idx, right, every) from the auditor's thread
+    Batches are told apart by (it, rev): a run that rewound draws an iteration again (run.py, rewind).
+    Each check is told at once: on_checked(it, worker, idx, right, every, rev) from the auditor's thread
     (the run credits right samples, so an id leaves probation within the batch in which it proved
     itself, and counts a probation id's held results, or frees them, as soon as they are checked)."""
 
     def __init__(self, task, seed: int, fraction: float,
-                 on_checked: Callable[[int, str, np.ndarray, bool, bool], None] = lambda it, worker, idx, right, every: None):
+                 on_checked: Callable[..., None] = lambda it, worker, idx, right, every, rev=0: None):
         self.task, self.seed, self.fraction, self.on_checked = task, seed, fraction, on_checked
         self.rng = np.random.default_rng(secrets.randbits(128))
-        self.tallies: dict[int, _Tally] = {}
+        self.tallies: dict[tuple[int, int], _Tally] = {}  # by (rev, it): the order of batches
         self.cond = threading.Condition()
         self.jobs: queue.SimpleQueue = queue.SimpleQueue()
         self.error: BaseException | None = None
         threading.Thread(target=self._serve, name="auditor", daemon=True).start()
 
     def submitted(self, it: int, purpose: str, worker: str, idx: np.ndarray, xi: np.ndarray, costs: np.ndarray,
-                  collided: np.ndarray, every: bool) -> int:
+                  collided: np.ndarray, every: bool, rev: int = 0) -> int:
         """Queue the audit of the samples idx (batch indices) just accepted from `worker`, with the
         values stored for them; every: all of them (an id on probation). Called under the run's lock,
         so the coins are drawn by one thread at a time. Returns how many were picked."""
@@ -93,8 +94,8 @@ class Auditor:
             pick = np.sort(self.rng.choice(idx.size, size=k, replace=False))
             idx, xi, costs, collided = idx[pick], xi[pick], costs[pick], collided[pick]
         with self.cond:
-            self.tallies.setdefault(it, _Tally()).pending += 1
-        self.jobs.put((it, purpose, worker, idx, np.array(xi), np.array(costs), np.array(collided), every))
+            self.tallies.setdefault((rev, it), _Tally()).pending += 1
+        self.jobs.put(((rev, it), purpose, worker, idx, np.array(xi), np.array(costs), np.array(collided), every))
         return int(idx.size)
 
     def close(self) -> None:
@@ -108,12 +109,13 @@ class Auditor:
                 jobs.append(self.jobs.get())  # per-call cost is paid once, as by the audit of a whole batch)
             last = None in jobs
             jobs = [j for j in jobs if j is not None]
-            for (it, purpose), group in itertools.groupby(sorted(jobs, key=lambda j: (j[0], j[1])), key=lambda j: (j[0], j[1])):
-                self._audit(it, purpose, list(group))
+            for (batch, purpose), group in itertools.groupby(sorted(jobs, key=lambda j: (j[0], j[1])), key=lambda j: (j[0], j[1])):
+                self._audit(batch, purpose, list(group))
             if last:
                 return
 
-    def _audit(self, it: int, purpose: str, jobs: list) -> None:
+    def _audit(self, batch: tuple[int, int], purpose: str, jobs: list) -> None:
+        rev, it = batch
         try:
             cat = [np.concatenate([j[k] for j in jobs]) for k in range(3, 7)]  # idx, xi, costs, collided
             bad = np.split(wrong(self.task, self.seed, it, purpose, *cat), np.cumsum([j[3].size for j in jobs])[:-1])
@@ -121,9 +123,9 @@ class Auditor:
             bad, self.error = [np.zeros(j[3].size, dtype=bool) for j in jobs], e
         for (_, _, worker, idx, *_, every), b in zip(jobs, bad):
             if self.error is None:
-                self.on_checked(it, worker, idx, not b.any(), every)
+                self.on_checked(it, worker, idx, not b.any(), every, rev)
         with self.cond:
-            t = self.tallies.setdefault(it, _Tally())
+            t = self.tallies.setdefault(batch, _Tally())
             for (_, _, worker, idx, *_), b in zip(jobs, bad):
                 t.audited += int(idx.size)
                 t.checked[worker] += int(idx.size)
@@ -131,16 +133,18 @@ class Auditor:
                 t.pending -= 1
             self.cond.notify_all()
 
-    def verdict(self, it: int) -> Verdict:
-        """Every audit of batch `it` queued so far, once all are done (a batch is complete: each of its
-        results was queued before its completion was announced); the tally starts again."""
+    def verdict(self, it: int, rev: int = 0) -> Verdict:
+        """Every audit of batch `it` (of revision `rev`) queued so far, once all are done (a batch is
+        complete: each of its results was queued before its completion was announced); the tally
+        starts again."""
+        batch = (rev, it)
         with self.cond:
-            self.cond.wait_for(lambda: self.tallies.get(it, _Tally()).pending == 0 or self.error is not None)
+            self.cond.wait_for(lambda: self.tallies.get(batch, _Tally()).pending == 0 or self.error is not None)
             if self.error is not None:
                 raise self.error
-            t = self.tallies.pop(it, _Tally())
-            for old in [i for i in self.tallies if i < it and not self.tallies[i].pending]:
-                del self.tallies[old]  # a batch abandoned (the stopping rule fired on the one before)
+            t = self.tallies.pop(batch, _Tally())
+            for old in [b for b in self.tallies if b < batch and not self.tallies[b].pending]:
+                del self.tallies[old]  # a batch abandoned (the stopping rule fired on the one before, or a rewind)
         liars = tuple(sorted(w for w, n in t.mismatches.items() if n))
         return Verdict(t.audited, liars, {w: t.checked[w] for w in liars}, {w: t.mismatches[w] for w in liars},
                        {w: n for w, n in t.checked.items() if n and w not in liars})

@@ -216,7 +216,11 @@ def truncate_progress(path: Path, keep_below: int) -> None:
 
 
 def read_progress(run_dir: Path) -> list[dict]:
-    return read_jsonl(Path(run_dir) / PROGRESS)
+    """The run's progress records that stand (records.standing: a rewound run's superseded ones
+    left out); read_jsonl(RUN_DIR / progress.jsonl) has them all."""
+    from protocol.records import standing
+
+    return standing(read_jsonl(Path(run_dir) / PROGRESS))
 
 
 def read_jsonl(path: Path) -> list[dict]:
@@ -443,8 +447,11 @@ def batch_file(iteration: int, revision: int = 0) -> str:
 _BATCH_FILE = re.compile(re.escape(PARTS) + r"/batch-(\d{6,})(?:-r([1-9]\d*))?\.npz")
 
 
-def state_file(iteration: int) -> str:
-    return f"{PARTS}/state-{iteration:06d}.npz"
+def state_file(iteration: int, rev: int = 0) -> str:
+    """The algorithm state of a checkpoint; rev: the run's revision (a run that rewound, run.py,
+    checkpoints an iteration again with another state, under a new name: the kept generation's
+    file stays what its manifest says)."""
+    return f"{PARTS}/state-{iteration:06d}" + (f"-r{rev}" if rev else "") + ".npz"
 
 
 CONFIG_COPY = f"{PARTS}/config.copy.json"
@@ -611,7 +618,8 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
             store.batches[it] = part  # only now: a save that failed before the copy writes both again
     if store.config is None:
         raise RuntimeError(f"{run_dir}: config.json was not written (write_config) before the first checkpoint")
-    state = _write_part(run_dir, state_file(ck.iteration), npz_bytes(dict(ck.state_arrays)), kept, last)
+    state = _write_part(run_dir, state_file(ck.iteration, int(ck.run_state.get("rev", 0))), npz_bytes(dict(ck.state_arrays)),
+                        kept, last)
     if store.redundant:
         _restore(run_dir, store, last)
     with writing(run_dir, run_dir / PARTS, last):
@@ -711,6 +719,10 @@ def _run_state_to_data(rs: dict) -> dict:
         "predicted": opt(rs["predicted"]),
         "alpha_hints": [opt(a) for a in rs["alpha_hints"]],
         "elapsed_s": float_to_data(rs["elapsed_s"]),
+        # The run's revision (its rewinds, run.py) and each worker's first iteration with an accepted
+        # sample: after a --resume, a liar who delivered before it is known to be beyond any rewind.
+        "rev": int(rs.get("rev", 0)),
+        "first_seen": {str(k): int(v) for k, v in rs.get("first_seen", {}).items()},
     }
 
 
@@ -800,9 +812,10 @@ def _check_manifest(path: Path, body: dict) -> None:
     need(is_int(body["iteration"]) and isinstance(body["finished"], bool), "iteration must be an integer >= 0, finished a bool")
     need(part_ok(body["config"]) and body["config"]["file"] == CONFIG, f"config must name {CONFIG} with its sha256 and size")
     st = body["state"]
+    rev = body["run_state"].get("rev", 0) if isinstance(body["run_state"], dict) and is_int(body["run_state"].get("rev", 0)) else 0
     need(isinstance(st, dict) and set(st) == {"values", "arrays"} and isinstance(st["values"], dict) and part_ok(st["arrays"])
-         and st["arrays"]["file"] == state_file(body["iteration"]),
-         f"state must be {{values, arrays}}, its arrays in {state_file(body['iteration'])}")
+         and st["arrays"]["file"] == state_file(body["iteration"], rev),
+         f"state must be {{values, arrays}}, its arrays in {state_file(body['iteration'], rev)}")
     rp = body["replay"]
     need(isinstance(rp, dict) and set(rp) == {"L", "from"} and is_int(rp["L"], 1) and is_int(rp["from"]), "replay must be {L >= 1, from >= 0}")
     batches = body["batches"]
@@ -816,9 +829,11 @@ def _check_manifest(path: Path, body: dict) -> None:
     need(rp["from"] == max(0, end - rp["L"]) and (not its or rp["from"] >= its[0]),
          f"the replay window (from {rp['from']}, L = {rp['L']}) is not the last L of the {end} batches, or not listed")
     rs = body["run_state"]
-    need(isinstance(rs, dict) and set(rs) == {"rejected", "lease_counts", "predicted", "alpha_hints", "elapsed_s"},
-         "run_state must be {rejected, lease_counts, predicted, alpha_hints, elapsed_s}")
-    for name in ("rejected", "lease_counts"):
+    base = {"rejected", "lease_counts", "predicted", "alpha_hints", "elapsed_s"}
+    need(isinstance(rs, dict) and set(rs) in (base, base | {"rev", "first_seen"}),
+         "run_state must be {rejected, lease_counts, predicted, alpha_hints, elapsed_s[, rev, first_seen]}")
+    need(is_int(rs.get("rev", 0)), "run_state.rev must be a count")
+    for name in ("rejected", "lease_counts", *(("first_seen",) if "first_seen" in rs else ())):
         need(isinstance(rs[name], dict) and all(is_int(v) for v in rs[name].values()), f"run_state.{name} must map names to counts")
     need(isinstance(rs["alpha_hints"], list) and len(rs["alpha_hints"]) == 2, "run_state.alpha_hints must be [cost, collision]")
 
@@ -1035,6 +1050,7 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
             "predicted": opt(rs["predicted"], "run_state.predicted"),
             "alpha_hints": tuple(opt(a, "run_state.alpha_hints") for a in rs["alpha_hints"]),
             "elapsed_s": float_from_data(rs["elapsed_s"], "run_state.elapsed_s"),
+            "rev": int(rs.get("rev", 0)), "first_seen": dict(rs.get("first_seen", {})),
         }
     except ValueError as e:
         raise CheckpointError(path, str(e)) from None

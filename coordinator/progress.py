@@ -21,9 +21,11 @@ INRUN_NOTE = ("in-run bound: the paper's eq. (5) on the replay window that chose
 
 def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundResult, BoundResult],
                     predicted: float | None, policy: SamplingPlan, state: RunState, audited: int, wall: float,
-                    elapsed: float) -> dict:
+                    elapsed: float, rev: int = 0) -> dict:
     """The record of the batch just closed: its costs, the in-run bound (eq. 5 on the replay window)
-    of the policy that drew it, the bound the update predicted, and the run's counters."""
+    of the policy that drew it, the bound the update predicted, and the run's counters. rev: the
+    run's revision; a record of an iteration with a higher rev supersedes the earlier ones of that
+    iteration (the run rewound past a liar and drew it again: docs/protocol.md, "Rewinds")."""
     cost_bound, collision_bound = bounds
     w = state.workers
     return {
@@ -64,6 +66,7 @@ def progress_record(config: RunConfig, task, batch: Batch, bounds: tuple[BoundRe
         "elapsed_s": elapsed,
         "rejected": dict(state.rejected),
         "leases": dict(state.lease_counts),
+        "rev": rev,
     }
 
 

@@ -29,7 +29,7 @@ from protocol.messages import MAX_SAMPLES
 from protocol import records
 from rollout_worker.tasks import make_task, published_spec
 
-from . import audit, certification, certify_phase, update
+from . import audit, certification, certify_phase, rewind, update
 from . import checkpoint as ckpt
 from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig
 from .events import EventLog
@@ -62,10 +62,13 @@ class Coordinator:
         self.dir = RunDir(self.config, self.task, self.alg)
         self.run_dir = self.dir.path
         self.endpoint: CoordinatorEndpoint | None = None  # while run() is on the bus
-        # Who delivered each sample of the replay window's batches, by iteration: (source, names) as
-        # the LeaseBook had them. A worker caught later has its samples there recomputed. In memory
-        # only: batches from before a --resume are not attributed (docs/protocol.md, "Audits").
-        self.window_sources: dict[int, tuple[np.ndarray, list[str]]] = {}
+        # The closed batches a caught liar's rewind may return to, with who delivered each sample
+        # (rewind.py). In memory only: batches from before a --resume are not attributed
+        # (docs/protocol.md, "Audits").
+        self.history = rewind.History(rewind.horizon(self.config.M, self.config.L))
+        self.first_seen: dict[str, int] = {}  # each worker's first iteration with an accepted sample (checkpointed)
+        self.rewind_to: int | None = None  # set by an audit that caught a liar in a closed batch
+        self.rev = 0  # the run's revision: how many times it rewound (Policy.rev)
         self.previous_window: Replay | None = None  # the window tell_beside used (recompute_window replaces replay)
         self.audited = 0  # samples re-simulated by audits
         self.draws_ahead: ExpectedDraws | None = None  # the next training batch's, computed while this one is collected
@@ -90,6 +93,7 @@ class Coordinator:
             self.iteration, self.alg_state, self.replay = r.iteration, r.alg_state, r.replay
             rejected, lease_counts = r.rejected, r.lease_counts
             self.history_predicted, self.alpha_hints, self.elapsed_before = r.predicted, r.alpha_hints, r.elapsed_s
+            self.rev, self.first_seen = r.rev, dict(r.first_seen or {})
         else:
             mu0, sigma0 = self.task.default_policy()
             self.alg_state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
@@ -151,6 +155,8 @@ class Coordinator:
             "predicted": self.history_predicted,
             "alpha_hints": self.alpha_hints,
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
+            "rev": self.rev,
+            "first_seen": dict(self.first_seen),
         })
         if now:
             self.dir.save(*args, finished=finished)
@@ -212,7 +218,9 @@ class Coordinator:
             beside = self.tell_beside()
             if not self.collect(stop):
                 return None
-            done = self.close_batch()
+            # A liar caught with samples in a closed batch: back to the first such batch, drawn
+            # honestly, and on from there (rewind.py); else this batch joins the replay.
+            done = self.rewind() if self.rewind_to is not None else self.close_batch()
             ahead = self.tell(beside)
             if ahead is not None:
                 # Workers start on the next batch while this one is certified and reported. If
@@ -249,6 +257,7 @@ class Coordinator:
         sized = sizer.size(now, by_worker, self.state.workers.quarantined, self.config.M, cur.plan.antithetic)
         with lock:
             cur.book.shrink(sized.M)
+        self.history.horizon = rewind.horizon(sized.M, self.config.L)
         certify_samples = min(10 * sized.M, MAX_SAMPLES) if self.certify_default else self.config.certify_samples
         self.config = dataclasses.replace(self.config, M=sized.M, certify_samples=certify_samples)
         if not self.config.algorithm.startswith(CUSTOM_ALGORITHM):
@@ -286,7 +295,7 @@ class Coordinator:
         policy = Policy(
             run=self.keys.run, it=it, job=job, task=self.published_spec, algorithm=self.config.algorithm,
             M=M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
-            b=float(self.task.cost_bound),
+            b=float(self.task.cost_bound), rev=self.rev,
         )
         draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
         if self.draws_ahead is not None and self.draws_ahead.key == draws.key:
@@ -324,7 +333,7 @@ class Coordinator:
                     return False
                 self.expire(cur)
                 self.check_contract()
-            if not self.audit(cur):
+            if not self.audit(cur) or self.rewind_to is not None:
                 break
         self.events.flush()
         return True
@@ -354,7 +363,7 @@ class Coordinator:
         leased again, and its samples in the window recomputed. True when someone was caught (the
         batch is open again)."""
         book, s = cur.book, self.state
-        verdict = self.auditor.verdict(cur.it)
+        verdict = self.auditor.verdict(cur.it, cur.rev)
         self.audited += verdict.audited
         for liar in verdict.liars:
             with s.lock:
@@ -366,18 +375,35 @@ class Coordinator:
             log.warning("worker %s quarantined: %d of its audited samples differ from their re-simulation", liar,
                         verdict.mismatches[liar])
         if verdict.liars:
+            liars = set(verdict.liars)
+            # Lies in a batch already told move every policy after it: with the update beside the
+            # collection (pipeline_depth 1) the redo would differ, so there the window is patched.
+            at = None if cur.job != "train" or self.config.pipeline_depth else self.history.point(liars, self.first_seen, self.task, self.config.seed)
+            if at is not None:
+                self.rewind_to = at  # this batch is abandoned: the run draws it again later
+                return True
             with s.lock:
                 if not book.complete:  # (a probation liar's results never counted: the batch may be whole)
                     cur.done.clear()
-            self.recompute_window(set(verdict.liars))
+            self.recompute_window(liars)
         return bool(verdict.liars)
 
     def recompute_window(self, liars: set[str]) -> None:
         """The samples that quarantined workers delivered in the replay window's closed batches are
-        simulated again and replaced, before the next update and bound use them. Their batch files
-        get a new revision at the next checkpoint."""
+        simulated again and replaced, before the next update and bound use them (what a rewind cannot
+        undo: lies older than the rewind horizon or the last --resume, or pipeline_depth 1). Their
+        batch files get a new revision at the next checkpoint. The policies the lies moved stay
+        moved: the event says so, and no later rewind returns past this point."""
         self.replay, redone = audit.recompute_window(self.task, self.config.seed, self.replay, self.iteration,
-                                                     self.window_sources, liars)
+                                                     self.history.sources(), liars)
+        beyond = self.history.beyond(liars, self.first_seen)
+        if beyond or (self.config.pipeline_depth and any(r.changed for r in redone)):
+            why = ("the liar delivered samples before the oldest batch kept (the rewind horizon, or the last --resume)"
+                   if beyond else "pipeline_depth 1")
+            self.events.emit("rewind_impossible", it=self.iteration, workers=sorted(liars), why=why)
+            log.warning("iteration %d: %s cannot be rewound past (%s): its samples in the window are recomputed, the "
+                        "policies its lies moved stay moved", self.iteration, ", ".join(sorted(liars)), why)
+            self.history.forget(self.iteration)
         for r in redone:
             self.writer.submit(lambda it=r.it: self.dir.revise(it))  # in order with the saves (the writer's PartStore)
             self.events.emit("window_recomputed", it=r.it, workers=r.workers, samples=r.samples, changed=r.changed)
@@ -394,11 +420,36 @@ class Coordinator:
         cur.wall = time.monotonic() - cur.started
         batch = Batch(plan=cur.plan, xi=book.xi.copy(), costs=book.costs.copy(), collided=book.collided.copy(), b=float(self.task.cost_bound))
         self.previous_window = self.replay  # what tell_beside must have used (recompute_window replaces it)
+        source, names = book.source.copy(), tuple(book.sources)
+        if cur.job == "train":
+            self.history.add(rewind.Closed(cur.it, self.alg_state, self.history_predicted, self.alpha_hints, self.replay,
+                                           batch, source, names, cur.wall))
+            for k in np.unique(source[source >= 0]):
+                self.first_seen.setdefault(names[k], cur.it)
         self.replay = self.replay.push(batch)
-        self.window_sources[cur.it] = (book.source.copy(), list(book.sources))
-        for it in [i for i in self.window_sources if i <= cur.it - self.config.L]:
-            del self.window_sources[it]
         return cur
+
+    # rewind (rewind.py): a liar caught late leaves no trace
+    def rewind(self) -> rewind.Closed:
+        """Back to the state that drew batch rewind_to, that batch with the liars' samples simulated
+        here: what the run would have had without them. The batches after it are drawn again, under
+        a new revision; their files and progress records are superseded (docs/protocol.md, "Rewinds")."""
+        at, was = self.rewind_to, self.iteration
+        self.rewind_to = None
+        closed, redone = self.history.return_to(at, self.task, self.config.seed, set(self.state.workers.quarantined))
+        with self.state.lock:
+            self.state.phase = Phase.UPDATE
+        self.iteration, self.alg_state = at, closed.alg_state
+        self.history_predicted, self.alpha_hints = closed.predicted, closed.alpha_hints
+        self.replay = self.previous_window = closed.before.push(closed.batch)
+        self.rev += 1
+        for it in range(at, was):  # their batch files hold what the lies made: the next save writes new revisions
+            self.writer.submit(lambda it=it: self.dir.revise(it))
+        self.events.emit("rewound", it=at, abandoned=was, rev=self.rev, workers=sorted(self.state.workers.quarantined),
+                         samples=redone.samples if redone else 0, changed=redone.changed if redone else 0)
+        log.warning("rewound to iteration %d (from %d, rev %d): the batches after it are drawn again without the lies",
+                    at, was, self.rev)
+        return closed
 
     # tell (update.py): the next policy, ahead of the report or beside the collection (pipeline_depth 1)
     def tell_beside(self) -> update.Beside | None:
@@ -419,7 +470,7 @@ class Coordinator:
         self.alpha_hints = (bounds[0].alpha, bounds[1].alpha)
         record = progress_record(self.config, self.task, self.replay.newest, bounds, self.history_predicted,
                                  self.alg.policy(self.alg_state), self.state, self.audited, cur.wall,
-                                 self.elapsed_before + time.monotonic() - self.t0)
+                                 self.elapsed_before + time.monotonic() - self.t0, rev=self.rev)
         raw = records.encode_record(records.PROGRESS, self.keys.run, cur.it, record)
         self.writer.submit(lambda: ckpt.append_line(self.run_dir / ckpt.PROGRESS, raw))
         self.endpoint.publish_progress(raw)

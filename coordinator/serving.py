@@ -178,7 +178,7 @@ class Serving:
                 return Wait(run=self.run, it=cur.it, retry_s=0.1, reason="the lease budget of new (unproven) worker ids is in use"), True
             return Wait(run=self.run, it=cur.it, retry_s=0.1, reason="batch fully leased"), False
         return Lease(run=self.run, it=cur.it, lease=rec.lease, start=rec.start, stop=rec.stop,
-                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased, key=rec.key), False
+                     deadline_s=rec.deadline - rec.issued, last=cur.book.fully_leased, key=rec.key, rev=cur.rev), False
 
     def submission(self, sub: Submit) -> tuple[Ack | Reject, IterationState | None]:
         """(the answer, the batch this submission completed or None)."""
@@ -226,10 +226,10 @@ class Serving:
                     s.workers.delivered(sub.worker, sub.stop - sub.start, time.monotonic() - rec.issued)
                     if audited:
                         self.auditor.submitted(cur.it, cur.policy.purpose, sub.worker, sub.start + fresh, expected[fresh],
-                                               sub.costs[fresh], sub.collided[fresh], every=every)
+                                               sub.costs[fresh], sub.collided[fresh], every=every, rev=cur.rev)
         return Ack(run=self.run, it=sub.it, lease=sub.lease, accepted=accepted, duplicates=dup), cur if complete else None
 
-    def checked(self, it: int, worker: str, idx: np.ndarray, right: bool, every: bool) -> IterationState | None:
+    def checked(self, it: int, worker: str, idx: np.ndarray, right: bool, every: bool, rev: int = 0) -> IterationState | None:
         """The auditor checked `worker`'s samples idx of batch `it`: right ones credit the worker (an
         id on probation graduates on them). A probation id's results (every: all of them checked)
         were held pending: right, they count now; wrong, the id is quarantined at once and its
@@ -240,7 +240,7 @@ class Serving:
             if right:
                 s.workers.verified[worker] += int(idx.size)
             cur = s.current
-            if not every or cur.it != it or cur.job != "train":
+            if not every or (cur.it, cur.rev) != (it, rev) or cur.job != "train":
                 return None
             if right:
                 cur.book.confirm(worker, idx)
@@ -321,8 +321,8 @@ class Serving:
             if completed is not None:
                 completed.done.set()
 
-    def on_checked(self, it: int, worker: str, idx: np.ndarray, right: bool, every: bool) -> None:
-        completed = self.checked(it, worker, idx, right, every)
+    def on_checked(self, it: int, worker: str, idx: np.ndarray, right: bool, every: bool, rev: int = 0) -> None:
+        completed = self.checked(it, worker, idx, right, every, rev)
         if completed is not None:
             completed.done.set()
 

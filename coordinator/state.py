@@ -108,6 +108,11 @@ class IterationState:
     def job(self) -> str:
         return self.policy.job if self.policy is not None else "train"
 
+    @property
+    def rev(self) -> int:
+        """The run's revision when it was published (Policy.rev): (it, rev) names a batch."""
+        return self.policy.rev if self.policy is not None else 0
+
 
 @dataclass
 class Workers:

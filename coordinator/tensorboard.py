@@ -369,6 +369,7 @@ class _Run:
         self.times: dict[int, float | None] = {}  # iteration -> its record's time (the histograms' wall time)
         self.histograms: set[int] = set()  # iterations whose costs were written
         self.session_end = None  # the hparams' SessionEndInfo, written when the run finishes
+        self.rev = 0  # the revision of the records written (a run that rewound draws iterations again)
 
 
 class _Job:
@@ -489,6 +490,16 @@ class TensorBoardLog:
                 self._hparams(run, config["config"], record)
         self._current = run
         step, wall = int(record["iteration"]), record.get("time")
+        rev = int(record.get("rev", 0))
+        if rev > run.rev:
+            # The run rewound past a liar: what was written from this iteration on is superseded, and
+            # hidden as a resume's is (purge_step); the histograms of those iterations are drawn again.
+            run.writer.close()
+            run.writer = self._writer_class(log_dir=str(self.log_dir / run_id), purge_step=step, max_queue=1000,
+                                            flush_secs=self.flush_s)
+            run.rev = rev
+            run.histograms = {i for i in run.histograms if i < step}
+            run.figures = [i for i in run.figures if i < step]
         for tag, value in scalars(record).items():
             run.writer.add_scalar(tag, value, step, walltime=wall)
         reason = record["bound"].get("undefined_reason")

@@ -11,7 +11,8 @@ import math
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 4  # 3: policy.job names the seed streams (train, certify/policy, certify/gains); 4: a lease's key
+SCHEMA_VERSION = 5  # 3: policy.job names the seed streams (train, certify/policy, certify/gains); 4: a lease's key;
+# 5: a policy's and a lease's rev (the run rewound past a caught liar: an iteration drawn again)
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # far above a lease's results, far below zenoh's trouble zone
 MAX_ARRAY_ELEMENTS = 1 << 20
 MAX_STR = 4096

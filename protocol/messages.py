@@ -137,8 +137,13 @@ class Policy(Message):
     factor: Array  # (n,) sigma, or (n, n) lower-triangular
     antithetic: bool
     b: float  # the declared cost bound
+    # The run's revision: how many times it rewound past a liar caught late (docs/protocol.md,
+    # "Rewinds"). An iteration drawn again has a new rev and another policy; same seeds, same indices.
+    rev: int = 0
 
     def validate(self) -> None:
+        if self.rev < 0:
+            raise ProtocolError("bad_field", f"policy.rev must be >= 0, got {self.rev}")
         if not 1 <= self.M <= MAX_SAMPLES:
             raise ProtocolError("bad_field", f"policy.M must be in [1, {MAX_SAMPLES}], got {self.M}")
         if not 0 <= self.seed < 2**63:
@@ -195,8 +200,11 @@ class Lease(Message):
     deadline_s: float
     last: bool = False
     key: LeaseKey = ""  # the lease's key, to be sent back with its results (LEASE_KEY_HEX)
+    rev: int = 0  # the revision of the policy it is of (Policy.rev): work on that policy only
 
     def validate(self) -> None:
+        if self.rev < 0:
+            raise ProtocolError("bad_field", f"lease.rev must be >= 0, got {self.rev}")
         if not 0 <= self.start < self.stop <= MAX_SAMPLES:
             raise ProtocolError("bad_field", f"lease: need 0 <= start < stop <= {MAX_SAMPLES}, got [{self.start}, {self.stop})")
 

@@ -28,6 +28,8 @@ EVENT_KINDS = (
     "stop_requested",
     "worker_quarantined",
     "window_recomputed",
+    "rewound",  # a liar caught late: the run went back to the first batch it lied in (its records after it are superseded)
+    "rewind_impossible",  # ... or could not (lies older than the rewind horizon or the last --resume, or pipeline_depth 1)
     "certified",
     "run_finished",
 )
@@ -50,6 +52,19 @@ def encode_record(schema: str, run: str, iteration: int, body: dict) -> bytes:
     if schema not in SCHEMAS:
         raise ValueError(f"unknown record schema {schema!r}")
     return to_json({"schema": schema, "run": run, "iteration": int(iteration), "time": time.time(), **_clean(body)})
+
+
+def standing(progress: list[dict]) -> list[dict]:
+    """The progress records of one run that stand, in order: a run that rewound past a liar caught
+    late (event "rewound") reports the iteration it returned to again under a higher "rev", and
+    every record of a lower rev from that iteration on is superseded (its iterations were drawn
+    again, or never will be). Records without "rev" are of rev 0."""
+    first: dict[int, int] = {}  # rev -> the first iteration reported under it
+    for r in progress:
+        rev = int(r.get("rev", 0))
+        first[rev] = min(first.get(rev, r["iteration"]), r["iteration"])
+    return [r for r in progress
+            if not any(v > int(r.get("rev", 0)) and it <= r["iteration"] for v, it in first.items())]
 
 
 def event(run: str, iteration: int, kind: str, **detail) -> bytes:

@@ -78,8 +78,9 @@ def check_policy(policy: Policy, task: Task) -> str | None:
 
 def check_lease(lease: Lease, policy: Policy) -> str | None:
     """Why this worker will not simulate `lease` of `policy` (its batch is [0, M)), or None."""
-    if lease.run != policy.run or lease.it != policy.it:
-        return f"lease of run {lease.run!r} iteration {lease.it}, policy of {policy.run!r} iteration {policy.it}"
+    if lease.run != policy.run or (lease.it, lease.rev) != (policy.it, policy.rev):
+        return (f"lease of run {lease.run!r} iteration {lease.it} (rev {lease.rev}), policy of {policy.run!r} iteration "
+                f"{policy.it} (rev {policy.rev})")
     if not 0 <= lease.start < lease.stop <= policy.M:
         return f"lease [{lease.start}, {lease.stop}) is not inside the batch [0, {policy.M})"
     return None
@@ -117,7 +118,8 @@ def check_ack(ack: Ack, sub: Submit) -> str | None:
 def same_policy(a: Policy, b: Policy) -> bool:
     """Two policies that draw the same samples (and name the same run, iteration and task)."""
     return (
-        (a.run, a.it, a.job, a.algorithm, a.M, a.seed, a.antithetic, a.b) == (b.run, b.it, b.job, b.algorithm, b.M, b.seed, b.antithetic, b.b)
+        (a.run, a.it, a.rev, a.job, a.algorithm, a.M, a.seed, a.antithetic, a.b)
+        == (b.run, b.it, b.rev, b.job, b.algorithm, b.M, b.seed, b.antithetic, b.b)
         and a.mu.shape == b.mu.shape and a.factor.shape == b.factor.shape
         and np.array_equal(a.mu, b.mu) and np.array_equal(a.factor, b.factor)
         and _same_spec(a.task, b.task)

@@ -25,11 +25,11 @@ class PolicyKeeper:
         self.server = server
         self.trust, self.tasks, self.config = server.trust, server.tasks, server.config
 
-    def policy_for(self, it: int) -> bool:
-        """Make the believed policy iteration `it`'s, checked against its task and this worker's caps.
-        False when there is none to work on (the caller asks for a new lease)."""
+    def policy_for(self, it: int, rev: int = 0) -> bool:
+        """Make the believed policy iteration `it`'s (of revision `rev`), checked against its task and
+        this worker's caps. False when there is none to work on (the caller asks for a new lease)."""
         s = self.server
-        step = self.trust.next_step(it)
+        step = self.trust.next_step(it, rev)
         if step.act is Act.WORK:
             return True
         if step.act is Act.TAKE_PUSH:

@@ -184,7 +184,7 @@ class RunServer:
 
     # ---- a lease ------------------------------------------------------------------------------------
     def _work(self, lease: Lease) -> None:
-        if not self.keeper.policy_for(lease.it):
+        if not self.keeper.policy_for(lease.it, lease.rev):
             return
         belief, tasks = self.trust.belief, self.tasks
         why = check_lease(lease, belief.policy)

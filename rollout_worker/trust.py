@@ -83,6 +83,7 @@ class Act(Enum):
 class Step:
     act: Act
     it: int  # the lease's iteration
+    rev: int = 0  # and the revision of its policy (Policy.rev: an iteration drawn again after a rewind)
     push: Policy | None = None  # TAKE_PUSH: the push to take
     doubted: Policy | None = None  # ASK: the believed policy of this iteration that a push contradicted
 
@@ -194,24 +195,29 @@ class Trust:
                 del self._pushed[old]
 
     # ---- the policy of a lease ----------------------------------------------------------------------
-    def next_step(self, it: int) -> Step:
-        """Where iteration `it`'s policy comes from: the believed one, a push of that iteration nobody
-        contradicted, else the queryable."""
+    def next_step(self, it: int, rev: int = 0) -> Step:
+        """Where the policy of iteration `it` (revision `rev`) comes from: the believed one, a push of
+        that iteration nobody contradicted, else the queryable. A policy of another revision is
+        another policy: after a rewind the worker asks for the iteration's new one."""
         with self._lock:
             cached = self._belief.policy if self._belief is not None else None
             doubt = self._doubt is not None and self._doubt == it
-            if cached is not None and cached.it == it and cached.run == self._run and not doubt:
-                return Step(Act.WORK, it)
+            if cached is not None and (cached.it, cached.rev) == (it, rev) and cached.run == self._run and not doubt:
+                return Step(Act.WORK, it, rev)
             pushed = None if doubt else self._pushed.get(it)
-        if pushed is not None and pushed.run == self._run:
-            return Step(Act.TAKE_PUSH, it, push=pushed)
-        return Step(Act.ASK, it, doubted=cached if doubt else None)
+        if pushed is not None and pushed.run == self._run and pushed.rev == rev:
+            return Step(Act.TAKE_PUSH, it, rev, push=pushed)
+        return Step(Act.ASK, it, rev, doubted=cached if doubt else None)
 
     def answered(self, step: Step, policy: Policy) -> Answer:
         """The queryable's policy for `step` (an ASK): what to do with it."""
-        if policy.it != step.it:
+        if (policy.it, policy.rev) != (step.it, step.rev):
             return Answer.OTHER_ITERATION
         doubted = step.doubted
+        if doubted is not None and doubted.it == step.it and doubted.rev < policy.rev:
+            with self._lock:
+                self._doubt = None  # not two policies: the run rewound and drew this iteration again
+            return Answer.INSTALL
         if doubted is not None and doubted.it == step.it:
             with self._lock:
                 self._doubt = None
@@ -229,7 +235,8 @@ class Trust:
         """Work on `policy` from now on (checked by the caller against its task and caps)."""
         with self._lock:
             self._belief = Belief(policy, plan, source)
-            self._pushed = {i: p for i, p in self._pushed.items() if i > policy.it}
+            # Pushes of a revision before this policy's were of iterations the run drew again.
+            self._pushed = {i: p for i, p in self._pushed.items() if i > policy.it and (p is None or p.rev >= policy.rev)}
             if self._doubt is not None and self._doubt <= policy.it:
                 self._doubt = None
 

@@ -3,6 +3,7 @@ or the holder's, without the lease's key), or reports a collision below b, is re
 reason, counted, and changes nothing; liars are caught by audits, hoarders and ghosts cannot stall."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import threading
@@ -195,12 +196,13 @@ def test_a_lying_worker_is_caught_by_the_audit_quarantined_and_its_samples_recom
         np.testing.assert_array_equal(again.costs, z["policy_costs"])
 
 
-def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_path, endpoint, run_in_thread, client):
+def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_honest_run(tmp_path, endpoint, run_in_thread, client):
     """A worker that passes its probation honestly (iteration 0: every sample of a new id is audited),
     slips one lie into iteration 1 (1000 samples, one audited: it escapes with probability 0.999) and
-    is caught in iteration 2: its samples of iterations 0 and 1, still in the replay window, are
-    simulated again before the next update and certificate, and the checkpoint keeps the recomputed
-    batches (a new revision of their files)."""
+    is caught in iteration 2. Policy 2 was computed with the lie in the window: the run rewinds to
+    batch 1 (the first with a lie; its honest batch 0 needs no redo), simulates the liar's samples of
+    batch 1 here, and draws iterations 2 and 3 again under rev 1. The final policy, each iteration's
+    last progress record and the checkpoint equal those of a run without the liar."""
     from coordinator import checkpoint as ckpt
     from helpers import stop_all
     from rollout_worker.worker import WorkerConfig, start_processes
@@ -264,9 +266,30 @@ def test_a_liar_caught_late_has_its_older_samples_in_the_window_recomputed(tmp_p
     events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
     caught = [e for e in events if e["event"] == "worker_quarantined"]
     assert [e["iteration"] for e in caught] == [2], "the one lie of iteration 1 escaped its audit (probability 0.999)"
-    redo = [(e["iteration"], e["detail"]) for e in events if e["event"] == "window_recomputed"]
-    assert redo == [(0, {"workers": ["liar"], "samples": 1000, "changed": 0}),
-                    (1, {"workers": ["liar"], "samples": 1000, "changed": 1})], redo
+    rewound = [(e["iteration"], e["detail"]) for e in events if e["event"] == "rewound"]
+    assert rewound == [(1, {"abandoned": 2, "rev": 1, "workers": ["liar"], "samples": 1000, "changed": 1})], rewound
+    assert not [e for e in events if e["event"] in ("window_recomputed", "rewind_impossible")]
+
+    # The same run without the liar: one honest worker.
+    ref = dataclasses.replace(cfg, run_id=cfg.run_id + "-ref", run_dir=str(tmp_path / "ref"))
+    ref_run = run_in_thread(ref)
+    procs = start_processes(WorkerConfig(connect=(endpoint,), run=ref.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+    try:
+        expected = ref_run.join(90)
+    finally:
+        stop_all(procs)
+    assert (result["mu"], result["factor"], result["bound"]) == (expected["mu"], expected["factor"], expected["bound"])
+    final = json.loads((tmp_path / "run" / ckpt.FINAL).read_text())
+    assert final == {**json.loads((tmp_path / "ref" / ckpt.FINAL).read_text()), "run": cfg.run_id}
+    # Each iteration's last record (a record of a later rev supersedes) is the honest run's.
+    same = ("cost", "collision_rate", "bound", "predicted_bound", "policy")
+    last = {r["iteration"]: r for r in ckpt.read_progress(tmp_path / "run")}
+    honest = {r["iteration"]: r for r in ckpt.read_progress(tmp_path / "ref")}
+    assert sorted(last) == sorted(honest) == [0, 1, 2, 3]
+    assert [last[i]["rev"] for i in range(4)] == [0, 1, 1, 1]
+    assert all({k: last[i][k] for k in same} == {k: honest[i][k] for k in same} for i in range(4))
+    lied = [r for r in ckpt.read_jsonl(tmp_path / "run" / ckpt.PROGRESS) if r["iteration"] == 1 and r["rev"] == 0]
+    assert lied and lied[0]["cost"] != honest[1]["cost"]  # the lie was told, and superseded
     # Every cost the run kept, in the window and in the checkpoint, equals its re-simulation.
     task = make_task(policy.task)
     loaded = ckpt.read_checkpoint(tmp_path / "run", run=cfg.run_id, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,

@@ -100,9 +100,11 @@ HOLD_S = 0.5  # how long watch waits, with nothing arriving, before it shows an 
 
 class Shown:
     """What watch has shown, so that each record is shown once and in the run's order. A record is
-    (run, iteration, kind): the history and the live records overlap nowhere, but a coordinator
-    resumed while watch runs publishes again the iterations after its checkpoint (the same numbers:
-    a run is deterministic), and those are not shown twice. Progress and events come on two keys,
+    (run, iteration, rev, kind): a run that rewound past a liar draws iterations again under a new
+    rev, records that supersede the earlier ones, so they are shown too. The history and the live
+    records overlap nowhere, but a coordinator resumed while watch runs publishes again the
+    iterations after its checkpoint (the same numbers: a run is deterministic), and those are not
+    shown twice. Progress and events come on two keys,
     so the history of one may come before the other's: a run's certificate and its end wait until
     its progress line of their iteration is shown (or HOLD_S of quiet, for a run whose line never
     comes: it ended before a watcher --no-history joined)."""
@@ -119,16 +121,16 @@ class Shown:
 
         run, it = rec.get("run"), rec.get("iteration")
         if rec.get("schema") == records.PROGRESS:
-            ident = (run, it, "progress")
+            ident = (run, it, rec.get("rev", 0), "progress")
         elif rec.get("schema") == records.EVENT and rec.get("event") in ("certified", "run_finished"):
             claim = ((rec.get("detail") or {}).get("certificate") or {}).get("claim")
-            ident = (run, it, rec["event"], claim)
+            ident = (run, it, 0, rec["event"], claim)
         else:
             return []  # the events watch does not show (workers joining and leaving, refusals)
         if ident in self.seen:
             return []
         self.seen.add(ident)
-        if ident[2] != "progress":
+        if ident[3] != "progress":
             if isinstance(it, int) and self.last.get(run, -1) < it:
                 self.held.append(rec)
                 return []

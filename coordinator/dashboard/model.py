@@ -157,6 +157,11 @@ def _event_summary(rec: dict) -> str:
         return f"by {d.get('by')}" + (f": {d.get('reason')}" if d.get("reason") else "")
     if kind == "run_finished":
         return ", ".join(k for k, v in (d.get("reasons") or {}).items() if v)
+    if kind == "rewound":
+        return (f"back to iteration {rec.get('iteration')} (rev {d.get('rev')}) past {', '.join(d.get('workers') or [])}: "
+                f"iterations from {d.get('abandoned')} drawn again")
+    if kind == "rewind_impossible":
+        return f"{', '.join(d.get('workers') or [])}: {d.get('why', '')}"
     return ""
 
 
@@ -184,7 +189,14 @@ class RunView:
 
     def add_progress(self, rec: dict) -> bool:
         row = row_of(rec)
-        it = row["it"]
+        it, rev = row["it"], rec.get("rev", 0)
+        if any(r.get("rev", 0) > rev and i <= it for i, r in self.records.items()):
+            return False  # superseded already: the run rewound past it (protocol.records.standing)
+        stale = [i for i, r in self.records.items() if i >= it and r.get("rev", 0) < rev]
+        for i in stale:  # ... and this record supersedes them
+            del self.records[i], self.rows[i]
+        if stale:
+            self.epoch += 1
         old = self.records.get(it)
         if old is not None and (old == rec or old.get("time", 0) > rec["time"]):
             return False

@@ -169,7 +169,8 @@ class Algorithm(ABC):
 
     @abstractmethod
     def tell(self, state, replay: Replay) -> tuple[Any, dict]:
-        """(new state, info) from the replay whose newest batch was drawn from plan(state)."""
+        """(new state, info) from the replay whose newest batch was drawn from plan(state). `state`
+        itself is left as it was (states are values): a run that rewinds past a liar returns to it."""
 
     @abstractmethod
     def policy(self, state) -> SamplingPlan:

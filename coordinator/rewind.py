@@ -1,0 +1,121 @@
+"""A caught liar leaves no trace: the run goes back to the last batch before its first accepted
+lie and draws every iteration after it again (issue 22, docs/protocol.md "Rewinds").
+
+Sampling is deterministic, (seed, iteration, index) -> gains and context, and so is every update
+(a function of the state and the window). So the run, returned to the state that drew batch i0 (the
+first with a sample of a liar caught later), with the liar's samples of that batch simulated here,
+computes exactly what a run without the liar would have from there: the same policies, bounds,
+final policy and certificate. i0 is the first batch in which one of the liar's samples differs from
+its simulation here (its samples before are right: they need no redo). Batch i0's other samples are kept (their gains and contexts do not
+depend on who delivered them); batches after it were drawn from policies the lies moved, so they
+are drawn again, under a new revision (Policy.rev) that tells workers the iteration's policy changed.
+
+What is kept for this: for each of the last `horizon` closed training batches, the state that drew
+it, the hints its report started from, the replay before it, the batch, and who delivered each of
+its samples. In memory, bounded in samples (REWIND_SAMPLES). A liar whose first accepted sample is
+older than that, or was delivered before a --resume, cannot be rewound past: its samples in the
+window are recomputed instead (audit.recompute_window), and the event says so.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from props.replay import Batch, Replay
+
+from . import audit
+
+REWIND_SAMPLES = 500_000  # samples of closed batches kept to rewind over, beyond the replay window
+MAX_REWIND = 100  # and at most this many batches
+
+
+def horizon(M: int, L: int) -> int:
+    """How many closed batches a run keeps to rewind over: the window's L at least, then as many as
+    REWIND_SAMPLES allows, at most MAX_REWIND (M = 300: 100 batches; M = 30000: max(L, 16))."""
+    return max(L, min(MAX_REWIND, REWIND_SAMPLES // max(M, 1)))
+
+
+@dataclass(frozen=True)
+class Closed:
+    """A training batch as it closed, and what the run was when it drew it: what a rewind returns to."""
+
+    it: int
+    alg_state: object  # the state whose plan drew the batch (algorithms' tell never changes its input)
+    predicted: float | None  # the bound the update that made that state predicted
+    alpha_hints: tuple  # where the batch's report started its alpha searches
+    before: Replay  # the replay window before the batch joined it
+    batch: Batch
+    source: np.ndarray  # who delivered each sample: an index into names, -1 the coordinator itself
+    names: tuple[str, ...]
+    wall: float  # seconds from its publication to its last sample
+
+    def delivered_by(self, workers: set[str]) -> bool:
+        """Whether any of `workers` delivered a sample of this batch that still counts."""
+        ids = [k for k, name in enumerate(self.names) if name in workers]
+        return bool(ids) and bool(np.isin(self.source, ids).any())
+
+
+class History:
+    """The closed batches a rewind may return to, by iteration, the newest `horizon` of them."""
+
+    def __init__(self, horizon: int) -> None:
+        self.horizon = horizon
+        self.closed: dict[int, Closed] = {}
+        self.floor = 0  # no rewind returns before this iteration (the window was patched in place there)
+
+    def add(self, closed: Closed) -> None:
+        self.closed[closed.it] = closed
+        for it in [i for i in self.closed if i <= closed.it - self.horizon]:
+            del self.closed[it]
+
+    def sources(self) -> dict[int, tuple[np.ndarray, list[str]]]:
+        """Who delivered each sample, by iteration (what audit.recompute_window takes)."""
+        return {it: (c.source, list(c.names)) for it, c in self.closed.items()}
+
+    def forget(self, now: int) -> None:
+        """No rewind returns before iteration `now` (the window was patched in place instead)."""
+        self.floor = max(self.floor, now)
+
+    def start(self) -> int | None:
+        """The oldest iteration a rewind may return to, None when none is kept."""
+        kept = [i for i in self.closed if i >= self.floor]
+        return min(kept) if kept else None
+
+    def beyond(self, liars: set[str], first_seen: dict[str, int]) -> bool:
+        """Whether one of `liars` delivered samples before the oldest batch a rewind may return to."""
+        start = self.start()
+        return any(w in first_seen and (start is None or first_seen[w] < start) for w in liars)
+
+    def point(self, liars: set[str], first_seen: dict[str, int], task, seed: int) -> int | None:
+        """The iteration to return to: the first kept batch in which a sample of one of `liars`
+        differs from its simulation here (each of their samples in the kept batches is simulated
+        again to find it: a liar that was honest at first costs no redo of those batches). None when
+        none differs, or when one of them delivered a sample before the oldest batch a rewind may
+        return to (first_seen: each worker's first iteration with an accepted sample), which no
+        rewind can undo."""
+        if self.beyond(liars, first_seen):
+            return None
+        for it, c in sorted(self.closed.items()):
+            if it < self.floor or not c.delivered_by(liars):
+                continue
+            b = c.batch
+            redone = audit.recompute(task, seed, it, "train", b.xi, b.costs, b.collided, c.source.copy(), list(c.names), liars)
+            if redone is not None and redone[2].changed:
+                return it
+        return None
+
+    def return_to(self, it: int, task, seed: int, liars: set[str]) -> tuple[Closed, audit.Recomputed | None]:
+        """Batch `it` with the samples `liars` delivered simulated here, as the newest kept batch
+        (those after it are dropped: they will be drawn again), and what was recomputed."""
+        c = self.closed[it]
+        source = c.source.copy()
+        b = c.batch
+        redone = audit.recompute(task, seed, it, "train", b.xi, b.costs, b.collided, source, list(c.names), liars)
+        r = None
+        if redone is not None:
+            costs, collided, r = redone
+            c = replace(c, batch=Batch(plan=b.plan, xi=b.xi, costs=costs, collided=collided, b=b.b), source=source)
+        self.closed = {i: v for i, v in self.closed.items() if i < it}
+        self.closed[it] = c
+        return c, r

@@ -1,0 +1,123 @@
+"""The parts of a rewind past a liar caught late (coordinator/rewind.py), each on its own: where the
+run returns to, which progress records stand after it, how a worker takes the iteration's new
+policy, how the dashboard and watch show it. The whole of it, on a real bus against the run
+without the liar, is tests/test_hostile.py::test_a_liar_caught_late_leaves_no_trace...
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from coordinator import rewind
+from coordinator.cli.observe import Shown
+from coordinator.config import RunConfig
+from coordinator.dashboard.model import RunView
+from props.replay import Batch, Replay
+from props.sampling import SamplingPlan, context_seeds, draw_gains
+from protocol import Policy, records
+from rollout_worker.tasks import make_task
+from rollout_worker.trust import Act, Answer, Source, Trust
+
+SEED, M = 3, 16
+
+
+@pytest.fixture
+def task():
+    return make_task(RunConfig(task="quadratic").task_spec())
+
+
+def closed(task, it: int, names: tuple[str, ...], lie_at: int | None = None) -> rewind.Closed:
+    """Batch `it` simulated honestly, its samples delivered in halves by names[0] and names[1]; the
+    sample lie_at (if any) with a lowered cost."""
+    plan = SamplingPlan(mu=np.full(task.n, 0.3), factor=np.full(task.n, 0.2))
+    xi = draw_gains(plan, SEED, it, np.arange(M))
+    truth = task.simulate(xi, context_seeds(SEED, it, np.arange(M)))
+    costs = truth.costs.copy()
+    if lie_at is not None:
+        costs[lie_at] *= 0.5
+    batch = Batch(plan=plan, xi=xi, costs=costs, collided=truth.collided.copy(), b=float(task.cost_bound))
+    source = np.repeat(np.arange(len(names)), M // len(names))
+    return rewind.Closed(it, f"state {it}", None, (None, None), Replay(2), batch, source, names, 0.1)
+
+
+def test_the_run_returns_to_the_first_batch_with_a_lie_not_to_the_liars_first_sample(task):
+    h = rewind.History(horizon=10)
+    for it, lie in ((0, None), (1, None), (2, 3), (3, 2)):  # "liar" holds samples [0, 8) of each
+        h.add(closed(task, it, ("liar", "honest"), lie))
+    first_seen = {"liar": 0, "honest": 0}
+    assert h.point({"liar"}, first_seen, task, SEED) == 2  # batches 0 and 1 were honest: no redo of them
+    assert h.point({"honest"}, first_seen, task, SEED) is None  # honest everywhere: nothing to undo
+    back, redone = h.return_to(2, task, SEED, {"liar"})
+    assert sorted(h.closed) == [0, 1, 2] and redone.changed == 1 and redone.samples == 8
+    again = task.simulate(back.batch.xi, context_seeds(SEED, 2, np.arange(M)))
+    np.testing.assert_array_equal(back.batch.costs, again.costs)  # the lie is gone, the rest as it was
+    assert back.alg_state == "state 2" and list(back.source[:8]) == [-1] * 8  # those samples are the coordinator's now
+
+
+def test_no_rewind_past_the_horizon_a_patched_window_or_a_resume(task):
+    h = rewind.History(horizon=2)
+    for it in range(4):
+        h.add(closed(task, it, ("liar", "honest"), lie_at=None if it < 3 else 0))
+    assert sorted(h.closed) == [2, 3]  # the newest `horizon` batches
+    assert h.point({"liar"}, {"liar": 2}, task, SEED) == 3
+    # It delivered in batch 0, no longer kept (or before a --resume: first_seen is checkpointed).
+    assert h.beyond({"liar"}, {"liar": 0}) and h.point({"liar"}, {"liar": 0}, task, SEED) is None
+    h.forget(now=4)  # the window was patched in place at iteration 4: no return before it
+    assert h.beyond({"liar"}, {"liar": 2}) and h.point({"liar"}, {"liar": 2}, task, SEED) is None
+    assert rewind.horizon(300, 20) == rewind.MAX_REWIND and rewind.horizon(30_000, 20) == 20
+    assert rewind.horizon(30_000, 5) == rewind.REWIND_SAMPLES // 30_000
+
+
+def rec(it: int, rev: int | None = None, run: str = "r") -> dict:
+    out = {"schema": records.PROGRESS, "run": run, "iteration": it, "time": float(it)}
+    return out if rev is None else {**out, "rev": rev}
+
+
+def test_a_record_of_a_later_rev_supersedes_those_of_its_iteration_and_after():
+    # Drawn 0-5, rewound to 2 (rev 1) and on to 3, rewound again to 3 (rev 2) and on to 4.
+    drawn = [rec(i, 0) for i in range(6)] + [rec(2, 1), rec(3, 1), rec(3, 2), rec(4, 2)]
+    assert [(r["iteration"], r["rev"]) for r in records.standing(drawn)] == [(0, 0), (1, 0), (2, 1), (3, 2), (4, 2)]
+    plain = [rec(i) for i in range(3)]
+    assert records.standing(plain) == plain  # a run that never rewound (or wrote no rev)
+
+
+def test_the_dashboard_and_watch_show_the_records_that_stand():
+    view = RunView("r")
+    for r in [rec(i, 0) for i in range(5)]:
+        view.add_progress({**r, **body()})
+    epoch = view.epoch
+    assert view.add_progress({**rec(2, 1), **body()})
+    assert sorted(view.rows) == [0, 1, 2] and view.records[2]["rev"] == 1 and view.epoch > epoch
+    assert not view.add_progress({**rec(3, 0), **body()})  # a late copy of a superseded record
+    assert sorted(view.rows) == [0, 1, 2]
+    shown = Shown()
+    out = [x for r in (rec(0, 0), rec(1, 0), rec(2, 0), rec(1, 1), rec(1, 0), rec(2, 1)) for x in shown.take(r)]
+    assert [(r["iteration"], r["rev"]) for r in out] == [(0, 0), (1, 0), (2, 0), (1, 1), (2, 1)]
+
+
+def body() -> dict:
+    """What a progress record holds beyond its identity (what the dashboard's rows read)."""
+    return {"bound": {"cost": 1.0, "collision": 0.1}, "cost": {"mean": 0.5}, "collision_rate": 0.0,
+            "policy": {"mu": [0.0], "factor": [1.0]}}
+
+
+def policy(it: int, rev: int, mu: float) -> Policy:
+    spec = make_task(RunConfig(task="quadratic").task_spec()).spec
+    return Policy(run="r", it=it, job="train", task=spec, algorithm="props", M=M, seed=SEED, mu=np.full(4, mu),
+                  factor=np.full(4, 0.2), antithetic=False, b=50.0, rev=rev)
+
+
+def test_a_worker_takes_the_new_policy_of_an_iteration_drawn_again_without_distrust():
+    trust = Trust("r")
+    old = policy(2, 0, mu=0.1)
+    trust.believe(old, SamplingPlan(old.mu, old.factor), Source.QUERY)
+    assert trust.next_step(2, 0).act is Act.WORK
+    step = trust.next_step(2, 1)  # a lease of iteration 2 under rev 1: another policy
+    assert step.act is Act.ASK
+    assert trust.answered(step, policy(2, 0, mu=0.1)) is Answer.OTHER_ITERATION  # an old answer does not do
+    assert trust.answered(step, policy(2, 1, mu=0.2)) is Answer.INSTALL
+    # A push of the new policy first made the believed one doubtful: not "two policies", the new one.
+    trust.hear_push(policy(2, 1, mu=0.2).encode())
+    step = trust.next_step(2, 1)
+    assert step.act is Act.ASK and step.doubted == old
+    assert trust.answered(step, policy(2, 1, mu=0.2)) is Answer.INSTALL
