@@ -345,7 +345,8 @@ def load_state_key(path: Path | str) -> StateKey:
     try:
         fd = os.open(path, os.O_RDONLY)
     except FileNotFoundError:
-        raise StateKeyError(path, "no such file") from None
+        raise StateKeyError(path, "no such file; if the key was moved, give its new place with --state-key FILE "
+                                  "(props-coord start --resume, props-coord certify)") from None
     except OSError as e:
         raise StateKeyError(path, f"cannot be read ({e.strerror})") from None
     try:

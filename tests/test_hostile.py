@@ -241,7 +241,8 @@ def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_hone
         return costs
 
     def all_lie(costs, collided):
-        return np.where(collided, costs, 0.5 * costs)
+        # Each sample that did not collide off by 1 (halving missed a cost of 0, which the noise clips to).
+        return np.where(collided, costs, np.where(costs < 25.0, costs + 1.0, costs - 1.0))
 
     # Iteration 0: both new, on probation: all new ids together hold at most max(first lease, a
     # quarter of the batch) under lease, and every sample they deliver is audited. They deliver

@@ -277,7 +277,7 @@ def test_props_coord_certify_takes_a_state_key_moved_since_the_run(tmp_path, end
     moved = tmp_path / "vault" / "run.key"
     moved.parent.mkdir()
     key_file.rename(moved)
-    command = [sys.executable, "-m", "coordinator.cli", "certify", str(run_dir), "--gains", "mean", "-K", "40",
+    command = [sys.executable, "-m", "coordinator.cli", "certify", str(run_dir), "--gains", "mean", "--certify-samples", "60",
                "--listen", f"tcp/127.0.0.1:{free_port()}", "--local-workers", "1"]
     refused = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert refused.returncode != 0 and str(key_file) in refused.stderr and "--state-key" in refused.stderr, refused.stderr
