@@ -52,12 +52,15 @@ def test_a_resumed_run_keeps_writing_tensorboard_with_only_the_printed_hint(tmp_
     assert any(tag.startswith("certificate/") for tag in events.Tags()["scalars"])
 
 
-def test_a_first_run_says_what_it_waits_for_before_any_result(tmp_path):
+@pytest.mark.parametrize("display", ["--no-display", "live view into a log"])
+def test_a_first_run_says_what_it_waits_for_before_any_result(tmp_path, display):
     """A fresh host (empty numba cache): the terminal is not blank while the workers compile; the
-    first line says it is starting, what it waits for, and that a first run compiles its kernels."""
+    first line says it is starting, what it waits for, and that a first run compiles its kernels.
+    Also with the live view where stdout is a pipe or a file (`props-coord start > log`), which
+    draws nothing until the end: there the same notices go to stderr."""
     p = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "start", "--task", "car", "-M", "30", "--max-iterations", "2",
                           "--certify-samples", "0", "--local-workers", "1", "--listen", f"tcp/127.0.0.1:{free_port()}",
-                          "--run-dir", str(tmp_path / "run"), "--no-display"],
+                          "--run-dir", str(tmp_path / "run"), *([display] if display.startswith("--") else [])],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-cache")})
     progress = tmp_path / "run" / "progress.jsonl"

@@ -200,6 +200,24 @@ def _reseal(path, data, key=None) -> None:
     path.write_text(json.dumps(data))
 
 
+def _run_with_key_file(tmp_path, endpoint, run_in_thread, certify_samples: int):
+    """A short certified quadratic run whose state key is a file outside its run directory
+    (--state-key FILE): (the key's file, the key, the run directory, the run's final record)."""
+    import os
+
+    from coordinator import checkpoint as ckpt
+    from coordinator.config import RunConfig
+    from coordinator.leases import LeasePolicy
+
+    key_file = tmp_path / "keys" / "run.key"
+    key = ckpt.create_state_key(key_file)
+    run_dir = tmp_path / "run"
+    cfg = RunConfig(task="quadratic", M=20, L=2, seed=11, max_iterations=2, bound_threshold=1e-9, certify_samples=certify_samples,
+                    run_id="k-" + os.urandom(3).hex(), run_dir=str(run_dir), listen=(endpoint,), local_workers=1,
+                    lease=LeasePolicy(min_deadline_s=3.0), link_lease_ms=1000, state_key=str(key_file))
+    return key_file, key, run_dir, run_in_thread(cfg).join(150)
+
+
 @pytest.mark.timeout(180)
 def test_a_run_with_state_key_file_signs_its_ledger_with_that_key_and_a_ledger_resealed_without_it_is_refused(
         tmp_path, endpoint, run_in_thread):
@@ -207,20 +225,11 @@ def test_a_run_with_state_key_file_signs_its_ledger_with_that_key_and_a_ledger_r
     of claims too: before, the ledger looked for RUN_DIR/state.key only, found none, and was written
     unsigned, so anyone could rewrite it (move next_block back onto drawn seeds) and re-hash it."""
     import io
-    import os
 
     from coordinator import checkpoint as ckpt
     from coordinator import verify
-    from coordinator.config import RunConfig
-    from coordinator.leases import LeasePolicy
 
-    key_file = tmp_path / "keys" / "run.key"
-    key = ckpt.create_state_key(key_file)
-    run_dir = tmp_path / "run"
-    cfg = RunConfig(task="quadratic", M=20, L=2, seed=11, max_iterations=2, bound_threshold=1e-9, certify_samples=100,
-                    run_id="k-" + os.urandom(3).hex(), run_dir=str(run_dir), listen=(endpoint,), local_workers=1,
-                    lease=LeasePolicy(min_deadline_s=3.0), link_lease_ms=1000, state_key=str(key_file))
-    result = run_in_thread(cfg).join(150)
+    key_file, key, run_dir, result = _run_with_key_file(tmp_path, endpoint, run_in_thread, certify_samples=100)
     assert result["certificate"]["claim"] == 1
     assert not (run_dir / ckpt.STATE_KEY).exists()  # the key stays where it was given: none made in the run directory
     manifest = json.loads((run_dir / ckpt.CHECKPOINT).read_text())
@@ -258,22 +267,14 @@ def test_a_run_with_state_key_file_signs_its_ledger_with_that_key_and_a_ledger_r
 def test_props_coord_certify_takes_a_state_key_moved_since_the_run(tmp_path, endpoint, run_in_thread):
     """The run's --state-key FILE moved elsewhere: `props-coord certify` without the key is refused,
     naming the file it looked for and how to give it; with --state-key NEW it signs its claim with it."""
-    import os
     import subprocess
     import sys
 
     from coordinator import checkpoint as ckpt
-    from coordinator.config import RunConfig
-    from coordinator.leases import LeasePolicy
     from helpers import free_port
 
-    key_file = tmp_path / "keys" / "run.key"
-    key = ckpt.create_state_key(key_file)
-    run_dir = tmp_path / "run"
-    cfg = RunConfig(task="quadratic", M=20, L=2, seed=11, max_iterations=2, bound_threshold=1e-9, certify_samples=40,
-                    run_id="km-" + os.urandom(3).hex(), run_dir=str(run_dir), listen=(endpoint,), local_workers=1,
-                    lease=LeasePolicy(min_deadline_s=3.0), link_lease_ms=1000, state_key=str(key_file))
-    assert run_in_thread(cfg).join(150)["certificate"]["claim"] == 1
+    key_file, key, run_dir, result = _run_with_key_file(tmp_path, endpoint, run_in_thread, certify_samples=40)
+    assert result["certificate"]["claim"] == 1
     moved = tmp_path / "vault" / "run.key"
     moved.parent.mkdir()
     key_file.rename(moved)

@@ -131,7 +131,10 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
     with refusals(), stop_on_sigterm(stop):
         if view is not None:
             view.__enter__()
-        elif certify_only is None:
+        # The live view draws nothing until the end where stdout is no terminal (a log file, a pipe):
+        # there, as without the view, the starting notices go to stderr (measured: 18 s of silence
+        # from `props-coord start > log` on a fresh host while the workers compiled).
+        if certify_only is None and (view is None or not console.is_terminal):
             threading.Thread(target=notices, name="props-starting-notices", daemon=True).start()
         try:
             return runner.start(cfg, resume=resume, on_progress=on_progress, stop=stop, attach=attach,
