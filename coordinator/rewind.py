@@ -1,14 +1,14 @@
-"""A caught liar leaves no trace: the run goes back to the last batch before its first accepted
-lie and draws every iteration after it again (issue 22, docs/protocol.md "Rewinds").
+"""A caught liar leaves no trace: the run goes back to the first batch that holds one of its lies
+and draws every iteration after it again (issue 22, docs/protocol.md "Rewinds").
 
 Sampling is deterministic, (seed, iteration, index) -> gains and context, and so is every update
 (a function of the state and the window). So the run, returned to the state that drew batch i0 (the
-first with a sample of a liar caught later), with the liar's samples of that batch simulated here,
-computes exactly what a run without the liar would have from there: the same policies, bounds,
-final policy and certificate. i0 is the first batch in which one of the liar's samples differs from
-its simulation here (its samples before are right: they need no redo). Batch i0's other samples are kept (their gains and contexts do not
-depend on who delivered them); batches after it were drawn from policies the lies moved, so they
-are drawn again, under a new revision (Policy.rev) that tells workers the iteration's policy changed.
+first batch in which one of the liar's samples differs from its simulation here: its samples before
+are right and need no redo), with the liar's samples of that batch simulated here, computes exactly
+what a run without the liar would have from there: the same policies, bounds, final policy and
+certificate. Batch i0's other samples are kept (their gains and contexts do not depend on who
+delivered them); batches after it were drawn from policies the lies moved, so they are drawn
+again, under a new revision (Policy.rev) that tells workers the iteration's policy changed.
 
 What is kept for this: for each of the last `horizon` closed training batches, the state that drew
 it, the hints its report started from, the replay before it, the batch, and who delivered each of
