@@ -211,7 +211,7 @@ class Coordinator:
         self.publish(self.iteration, self.alg.plan(self.alg_state), M=MAX_SAMPLES if self.needs_sizing else None,
                      whole=not self.needs_sizing)
         set_threads(self.config.coordinator_threads)  # a resource, never a result (props/bound_kernel.py: fixed blocks)
-        warm_up()  # while the first batch is out: the first update would pay for it
+        warm_up(None if self.needs_sizing else self.config.L * self.config.M)  # while the first batch is out: the first update would pay for it
         if self.needs_sizing and not self.size_batch(stop):
             return None
         while True:

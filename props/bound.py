@@ -116,13 +116,16 @@ def _x_dpsi(lx: np.ndarray) -> np.ndarray:
     return np.where(lx > _LX_BIG, 2.0, x * (1.0 + x) / (1.0 + x * (1.0 + 0.5 * x)))
 
 
-def warm_up() -> None:
+def warm_up(window: int | None = None) -> None:
     """Load the compiled J+ kernels now (numba's cache), for the argument types a run passes them, and
     start the helper threads, so that the first update does not pay for them: the coordinator calls
-    this while its first batch is simulated (after set_threads)."""
-    bound_kernel.warm_up()
+    this while its first batch is simulated (after set_threads). `window`: the most samples the
+    run's window holds (L M), None if not known; a window of one block never takes the blocked
+    gradient, whose compile (2-3 s on a fresh host) is then left out."""
+    blocked = window is None or window > bound_kernel.BLOCK
+    bound_kernel.warm_up(blocked)
     plan = SamplingPlan(np.zeros(1), np.ones(1))
-    m = bound_kernel.BLOCK + 1  # two blocks: the blocked paths too
+    m = bound_kernel.BLOCK + 1 if blocked else 2  # two blocks: the blocked paths too
     xi = np.linspace(-1.0, 1.0, m)[:, None]
     data = BoundData(Replay(1).push(Batch(plan, xi, np.full(m, 0.5), np.zeros(m, bool), 1.0)), "cost")
     data.value_and_grad(np.zeros(1), np.ones(1), 0.0, 1.0)

@@ -46,6 +46,20 @@ _LX_BIG = 300.0  # as props.bound: above it psi(x) = 2 log x - log 2 to float64 
 BLOCK = 8192
 _MAX_THREADS = 1024  # a sanity cap: more threads than cores only oversubscribe them
 
+
+def _frozen(*arrays):
+    """Read-only views of a kernel's inputs. numba compiles a kernel once per argument type, and an
+    array's type includes whether it is writable: the replay hands the kernels frozen arrays, a
+    warm-up or a caller fresh ones, and each mix was one more compile of the same loop on a fresh
+    host (2-3 versions of each, seconds of a first run). Through these views every caller shares one."""
+    views = []
+    for a in arrays:
+        v = np.asarray(a).view()
+        v.flags.writeable = False
+        views.append(v)
+    return views
+
+
 # -- threads --------------------------------------------------------------------------------------
 
 
@@ -192,6 +206,7 @@ def psi_sums(xi, log_c, mu, sigma, log_alpha):
     (sum_u psi(x_u), sum_u x_u psi'(x_u), sum_u x_u psi'(x_u) z_u (n,), sum_u x_u psi'(x_u) z_u^2 (n,)).
 
     xi: (U, n) C-contiguous float64, log_c: (U,), mu, sigma: (n,), log_alpha: float."""
+    xi, log_c, mu, sigma = _frozen(xi, log_c, mu, sigma)
     U, n = xi.shape
     if U <= BLOCK:
         return psi_sums_serial(xi, log_c, mu, sigma, log_alpha)
@@ -232,6 +247,7 @@ def _log_l_blocks(xi, log_c, mu, sigma, b0, b1, out):
 def log_l_diag(xi, log_c, mu, sigma):
     """log_c_u - |z_u|^2/2 - sum log sigma for every sample, z_u = (xi_u - mu)/sigma: (U,).
     (log l_u(nu) of props.bound, whose log_c carries the -n/2 log(2 pi) of the density.)"""
+    xi, log_c, mu, sigma = _frozen(xi, log_c, mu, sigma)
     out = np.empty(xi.shape[0])
     nb = n_blocks(xi.shape[0])
     if _threads <= 1 or nb <= 1:
@@ -290,6 +306,7 @@ def psi_sum_at(log_l, l, log_alphas):
     """sum_u psi(alpha_g l_u) for each alpha_g: log_l (U,) C-contiguous float64 (entries may be
     -inf), l = exp(log_l) (U,) (its overflowed or subnormal entries are not used), log_alphas (G,)
     float64 -> (G,)."""
+    log_l, l, log_alphas = _frozen(log_l, l, log_alphas)
     nb = n_blocks(log_l.shape[0])
     part = np.zeros((nb, log_alphas.shape[0]))
     if _threads <= 1 or nb <= 1:
@@ -340,6 +357,7 @@ def _alpha_blocks(log_l, l, la, b0, b1, part):
 def psi_derivs_at(log_l, l, log_alpha: float) -> np.ndarray:
     """(sum_u psi(x_u), sum_u x_u psi'(x_u), sum_u x_u^2 psi''(x_u)) at x_u = alpha l_u: (3,), summed
     over the fixed blocks like psi_sum_at (the same value whatever the thread count)."""
+    log_l, l = _frozen(log_l, l)
     nb = n_blocks(log_l.shape[0])
     part = np.zeros((nb, 3))
     if _threads <= 1 or nb <= 1:
@@ -349,14 +367,17 @@ def psi_derivs_at(log_l, l, log_alpha: float) -> np.ndarray:
     return part.sum(axis=0)
 
 
-def warm_up() -> None:
-    """Load every kernel now from numba's cache (or compile it, ~2 s on the first run of an install),
-    and start the helper threads, so that the first update and certificate pay for neither."""
-    xi, c, mu, s = np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.ones(1)
-    psi_sums_serial(xi, c, mu, s, 0.0)
-    psi_sums_serial(xi[:0], c[:0], mu, s, 0.0)
-    _grad_blocks(xi, c, mu, s, 0.0, 0, 0, c, c, xi, xi)
-    _grad_combine(c, c, xi, xi)
+def warm_up(blocked: bool = True) -> None:
+    """Load every kernel now from numba's cache (or compile it, 3-6 s on the first run of an install),
+    and start the helper threads, so that the first update and certificate pay for neither. Without
+    `blocked`, the gradient over several blocks (psi_sums beyond BLOCK samples) is left to its first use."""
+    xi, c, mu, s = _frozen(np.zeros((1, 1)), np.zeros(1), np.zeros(1), np.ones(1))
+    psi_sums(xi, c, mu, s, 0.0)  # one block: psi_sums_serial
+    psi_sums(xi[:0], c[:0], mu, s, 0.0)
+    if blocked:
+        part, part_n = np.zeros(1), np.zeros((1, 1))  # as psi_sums's partials (writable)
+        _grad_blocks(xi, c, mu, s, 0.0, 0, 0, part, part.copy(), part_n, part_n.copy())
+        _grad_combine(part, part.copy(), part_n, part_n.copy())
     log_l_diag(xi, c, mu, s)
     psi_sum_at(c, s, c)
     psi_derivs_at(c, s, 0.0)

@@ -14,6 +14,7 @@ from protocol import Lease, Policy
 
 from .checks import lease_cap, spec_key
 from .config import WorkerConfig
+from .lifecycle import first_compile
 from .tasks import Task, make_task
 
 
@@ -35,7 +36,9 @@ class TaskCache:
         worker cannot run; whatever a task's constructor raises for one its validation let through."""
         spec_json = spec_key(spec)
         if spec_json != self.spec_json:
-            self.keep(make_task(spec), spec_json)
+            task = make_task(spec)
+            load_kernels(task)
+            self.keep(task, spec_json)
         return self.task
 
     def keep(self, task: Task, spec_json: str) -> None:
@@ -62,6 +65,19 @@ class TaskCache:
         slowed by a stall (or sped up by a cache) does not move this worker's share of the batch."""
         self._rates = (self._rates + [rate])[-3:]
         self.rate = float(np.median(self._rates))
+
+
+def load_kernels(task: Task) -> None:
+    """Simulate one rollout of the task's default policy, one process of this host at a time
+    (lifecycle.first_compile): on a fresh host the first process compiles the kernels into numba's
+    cache and the others load them, instead of each compiling the same code on shared cores. A
+    failure is left to the lease's own simulation, which reports it."""
+    with first_compile(task.name):
+        try:
+            mu, _ = task.default_policy()
+            task.simulate(np.asarray(mu, dtype=np.float64)[None, :], np.zeros(1, dtype=np.uint64))
+        except Exception:  # noqa: BLE001 - the lease's simulate raises it where it is reported
+            pass
 
 
 class PreparedKey(NamedTuple):

@@ -4,6 +4,8 @@ within 2 s of a signal or of its parent's death, whatever killed it, skipping th
 teardown (exit_process)."""
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import logging
 import multiprocessing as mp
@@ -11,12 +13,37 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
 from .config import WorkerConfig, default_worker_id
 
 log = logging.getLogger("props.worker")
+
+
+@contextlib.contextmanager
+def first_compile(task_name: str):
+    """Held while a process of this host loads (or compiles) a task's kernels: one at a time, so that
+    on a fresh host one process compiles them into numba's cache and the others load them from it
+    (measured, car, 2 local workers on 2 cores: each compiled its 5 s alone, and the coordinator's
+    own compile shared the cores with both). A host without flock, or a lock file that cannot be
+    opened, just compiles in parallel as before."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    cache = hashlib.sha256(os.environ.get("NUMBA_CACHE_DIR", "").encode()).hexdigest()[:12]  # processes of one cache
+    path = os.path.join(tempfile.gettempdir(), f"props-compile-{os.getuid()}-{cache}-{task_name}.lock")
+    try:
+        f = open(path, "a")
+    except OSError:
+        yield
+        return
+    with f:
+        fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes, or when the process dies
+        yield
 
 
 def exit_process(code) -> None:

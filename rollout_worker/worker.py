@@ -26,7 +26,7 @@ import numpy as np
 from protocol import keys
 from protocol.endpoints.worker import WorkerEndpoint
 
-from .batch import Lookahead, TaskCache
+from .batch import Lookahead, TaskCache, load_kernels
 from .checks import (  # noqa: F401  (the worker's checks, importable from here as before)
     GAIN_LIMIT, MAX_POLICY_BYTES, MAX_REPLY_BYTES, MAX_WAIT_S, SUBMIT_OVERHEAD, check_ack, check_lease, check_policy, lease_cap,
     read, same_policy, spec_key, wait_seconds,
@@ -147,7 +147,7 @@ class Worker:
             return
         mu, _ = task.default_policy()
         gains, seeds = np.tile(mu, (batch, 1)), np.arange(batch, dtype=np.uint64)
-        task.simulate(gains[:1], seeds[:1])
+        load_kernels(task)
         t = time.perf_counter()
         task.simulate(gains, seeds)
         self.tasks.keep(task, spec_key(task.spec))

@@ -73,3 +73,26 @@ def test_a_first_run_says_what_it_waits_for_before_any_result(tmp_path, display)
         p.communicate(timeout=60)
     assert line.startswith("starting, ") and "waiting for the first results" in line and "compiles its kernels" in line, line
     assert not results_before, results_before
+
+
+def test_a_fresh_host_compiles_each_kernel_once(tmp_path):
+    """On an empty numba cache, a run of the car with two local workers and a certificate writes each
+    compiled kernel into the cache once: one version per kernel (a read-only array is another type,
+    and a broadcast view of a one-sample batch was one, so the car's kernel compiled twice in every
+    worker and the bound's kernels two or three times), and one process compiling it while the others
+    wait and load it (both workers compiled it side by side on shared cores before). First progress
+    line on a quiet 2-core host: 15.5 s before, 7.5 s after (bench/bench_first_run.py)."""
+    cache = tmp_path / "empty-cache"
+    out = subprocess.run([sys.executable, "-m", "coordinator.cli", "start", "--task", "car", "-M", "40", "--max-iterations", "2",
+                          "--certify-samples", "200", "--local-workers", "2", "--listen", f"tcp/127.0.0.1:{free_port()}",
+                          "--run-dir", str(tmp_path / "run"), "--no-display"],
+                         capture_output=True, text=True, timeout=200,
+                         env={**os.environ, "NUMBA_CACHE_DIR": str(cache), "NUMBA_DEBUG_CACHE": "1"})
+    assert out.returncode == 0, out.stderr[-3000:]
+    # numba's cache debug lines: "[cache] data saved to '<dir>/<module>.<kernel>-<line>.py311.<k>.nbc'"
+    saved = [line.rsplit("/", 1)[-1].strip("'") for line in out.stdout.splitlines() if "data saved to" in line]
+    kernels = {name.rsplit(".", 2)[0] for name in saved}
+    assert any("car_model.run_rollouts" in k for k in kernels) and any("bound_kernel" in k for k in kernels), saved
+    assert len(saved) == len(set(saved)), sorted(n for n in set(saved) if saved.count(n) > 1)  # each compiled once
+    versions = sorted(n for n in set(saved) if not n.endswith(".1.nbc"))
+    assert not versions, versions  # one version of each kernel

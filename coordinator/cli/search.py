@@ -119,14 +119,14 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
         # tens of ms (measured in the workers: 35 ms, every ~75 batches).
         gc.freeze()
 
-    def notices():  # without the live view: a line on stderr after 1 s, then every 5 s, until results come
-        t0, wait = time.monotonic(), 1.0
+    def notices():  # without the live view: a line on stderr after 0.5 s, then every 4 s, until results come
+        t0, wait = time.monotonic(), 0.5
         while not first.wait(wait):
             from ..display import starting_line
 
             tokens = len(coordinators[0].workers) if coordinators else 0
             err_console.print(f"[dim]{starting_line(time.monotonic() - t0, tokens)}[/]", soft_wrap=True, highlight=False)
-            wait = 5.0
+            wait = 4.0
 
     with refusals(), stop_on_sigterm(stop):
         if view is not None:

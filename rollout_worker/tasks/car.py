@@ -22,6 +22,7 @@ from .base import SimResult, Task
 from .collision import Shape, collide, rotation_z
 from .contexts import BOX, CYLINDER, STATIC_SET_NAMES, Context, ContextBatch, ObstacleBatch, ObstacleSampler, \
     ObstacleSet, generators, rejection_sample, rejection_sample_streams, seeded_states, static_obstacle_set
+from .streams import frozen
 
 STATE_NAMES = ("px", "py", "v", "psi", "psidot", "beta")
 
@@ -300,6 +301,7 @@ class CarTask(Task):
         if trajectories:
             traj[:, 0] = x
         kg = self.controller_gains(gains)
+        kg, goal, okind, cx, cy, hx, hy, ocos, osin, orad, keys = frozen(kg, goal, okind, cx, cy, hx, hy, ocos, osin, orad, keys)
         collided = np.zeros(b, dtype=bool)
         while cm.run_rollouts(x, k, status, skip, cost_u, kg, goal, okind, cx, cy, hx, hy, ocos, osin, orad,
                               keys, P, n, traj, trajectories, cand):

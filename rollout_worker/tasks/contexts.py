@@ -313,9 +313,11 @@ class ObstacleSampler:
             (r0, r1), (e0, e1), (z0, z1) = self.radius, self.half_extent, self.half_height
             # The spans as the reference computes them (Python or numpy arithmetic), then used alike.
             shape = np.array([r0, r1 - r0, e0, e1 - e0, z0, z1 - z0], dtype=np.float64)
-            failed = _obstacle_rows(states, count, tries, max_rounds, np.ascontiguousarray(cum, dtype=np.float64),
-                                    np.asarray(self.kinds, dtype=np.int8), lo, np.ascontiguousarray(hi - lo, dtype=np.float64),
-                                    shape, self.random_yaw, planar, points, clearance, kind, center, size, yaw, sure)
+            cum, kinds, lo, span, shape, points, clearance = streams.frozen(
+                np.ascontiguousarray(cum, dtype=np.float64), np.asarray(self.kinds, dtype=np.int8), lo,
+                np.ascontiguousarray(hi - lo, dtype=np.float64), shape, points, clearance)
+            failed = _obstacle_rows(states, count, tries, max_rounds, cum, kinds, lo, span, shape, self.random_yaw,
+                                    planar, points, clearance, kind, center, size, yaw, sure)
             if failed:
                 raise RuntimeError(f"could not place {count} obstacles clear of the keep-clear points in {max_rounds} rounds")
         return ObstacleBatch(kind, center, size, yaw), sure

@@ -293,6 +293,18 @@ def uniform_rows(states, out):  # pragma: no cover - compiled
             flat[b, i], st = next_double(st)
 
 
+def frozen(*arrays) -> list[np.ndarray]:
+    """Read-only views of a kernel's inputs. numba compiles a kernel once per argument type, and an
+    array's type includes whether it is writable: a broadcast view is read-only, and for a batch of
+    one np.ascontiguousarray hands it through uncopied, so a worker's first lease (one sample) and
+    its next (many) compiled the car's kernel twice, 5 s each on a fresh host. Through these views
+    every call of a kernel passes one type (no copy is made)."""
+    views = [np.asarray(a).view() for a in arrays]
+    for v in views:
+        v.flags.writeable = False
+    return views
+
+
 def standard_normals(seeds, extra, shape, scale: float = 1.0) -> np.ndarray:
     """(B, *shape): row b is scale * np.random.default_rng([int(seeds[b]), *extra]).standard_normal(shape), bit for bit."""
     seeds = np.ascontiguousarray(seeds, dtype=np.uint64).reshape(-1)
@@ -314,4 +326,4 @@ def uniforms(seeds, shape, extra=()) -> np.ndarray:
 
 
 __all__ = ["TIE", "seed_states", "next_uint64", "next_double", "first_integer", "standard_normal",
-           "standard_normals", "uniforms"]
+           "standard_normals", "uniforms", "frozen"]
