@@ -724,6 +724,7 @@ def _run_state_to_data(rs: dict) -> dict:
         # sample: after a --resume, a liar who delivered before it is known to be beyond any rewind.
         "rev": int(rs.get("rev", 0)),
         "first_seen": {str(k): int(v) for k, v in rs.get("first_seen", {}).items()},
+        "redone": int(rs.get("redone", 0)),  # iterations drawn again by rewinds: the redo budget spent (rewind.py)
     }
 
 
@@ -831,9 +832,10 @@ def _check_manifest(path: Path, body: dict) -> None:
          f"the replay window (from {rp['from']}, L = {rp['L']}) is not the last L of the {end} batches, or not listed")
     rs = body["run_state"]
     base = {"rejected", "lease_counts", "predicted", "alpha_hints", "elapsed_s"}
-    need(isinstance(rs, dict) and set(rs) in (base, base | {"rev", "first_seen"}),
-         "run_state must be {rejected, lease_counts, predicted, alpha_hints, elapsed_s[, rev, first_seen]}")
+    need(isinstance(rs, dict) and set(rs) in (base, base | {"rev", "first_seen"}, base | {"rev", "first_seen", "redone"}),
+         "run_state must be {rejected, lease_counts, predicted, alpha_hints, elapsed_s[, rev, first_seen[, redone]]}")
     need(is_int(rs.get("rev", 0)), "run_state.rev must be a count")
+    need(is_int(rs.get("redone", 0)) and rs.get("redone", 0) >= 0, "run_state.redone must be a count")
     for name in ("rejected", "lease_counts", *(("first_seen",) if "first_seen" in rs else ())):
         need(isinstance(rs[name], dict) and all(is_int(v) for v in rs[name].values()), f"run_state.{name} must map names to counts")
     need(isinstance(rs["alpha_hints"], list) and len(rs["alpha_hints"]) == 2, "run_state.alpha_hints must be [cost, collision]")
@@ -1052,6 +1054,7 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
             "alpha_hints": tuple(opt(a, "run_state.alpha_hints") for a in rs["alpha_hints"]),
             "elapsed_s": float_from_data(rs["elapsed_s"], "run_state.elapsed_s"),
             "rev": int(rs.get("rev", 0)), "first_seen": dict(rs.get("first_seen", {})),
+            "redone": int(rs.get("redone", 0)),
         }
     except ValueError as e:
         raise CheckpointError(path, str(e)) from None

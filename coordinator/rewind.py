@@ -14,7 +14,9 @@ What is kept for this: for each of the last `horizon` closed training batches, t
 it, the hints its report started from, the replay before it, the batch, and who delivered each of
 its samples. In memory, bounded in samples (REWIND_SAMPLES). A liar whose first accepted sample is
 older than that, or was delivered before a --resume, cannot be rewound past: its samples in the
-window are recomputed instead (audit.recompute_window), and the event says so.
+window are recomputed instead (audit.recompute_window), and the event says so; so is a rewind that
+would overdraw the redo budget (within_budget: the iterations drawn again never exceed the run's
+progress, whatever number of liars is caught).
 """
 from __future__ import annotations
 
@@ -28,6 +30,17 @@ from . import audit
 
 REWIND_SAMPLES = 500_000  # samples of closed batches kept to rewind over, beyond the replay window
 MAX_REWIND = 100  # and at most this many batches
+
+
+def within_budget(redone: int, now: int, at: int) -> bool:
+    """Whether a rewind from iteration `now` back to `at` keeps the iterations the run has drawn again
+    (redone, over all its rewinds) at most its progress (now). Each caught liar costs the run the
+    iterations since its first lie, and ids are free: liars that pass probation and lie once in a
+    while would otherwise be caught, rewound and replaced forever. Within the budget at least half of
+    all batches drawn are new iterations (an honest worker keeps half the honest iteration rate);
+    beyond it the window is patched instead (recompute_window) and the event says so. The first
+    rewind of a run is always within it (now - at <= now)."""
+    return redone + (now - at) <= now
 
 
 def horizon(M: int, L: int) -> int:

@@ -69,6 +69,7 @@ class Coordinator:
         self.first_seen: dict[str, int] = {}  # each worker's first iteration with an accepted sample (checkpointed)
         self.rewind_to: int | None = None  # set by an audit that caught a liar in a closed batch
         self.rev = 0  # the run's revision: how many times it rewound (Policy.rev)
+        self.redone = 0  # iterations drawn again by rewinds (checkpointed): rewind.within_budget
         self.previous_window: Replay | None = None  # the window tell_beside used (recompute_window replaces replay)
         self.audited = 0  # samples re-simulated by audits
         self.draws_ahead: ExpectedDraws | None = None  # the next training batch's, computed while this one is collected
@@ -93,7 +94,7 @@ class Coordinator:
             self.iteration, self.alg_state, self.replay = r.iteration, r.alg_state, r.replay
             rejected, lease_counts = r.rejected, r.lease_counts
             self.history_predicted, self.alpha_hints, self.elapsed_before = r.predicted, r.alpha_hints, r.elapsed_s
-            self.rev, self.first_seen = r.rev, dict(r.first_seen or {})
+            self.rev, self.first_seen, self.redone = r.rev, dict(r.first_seen or {}), r.redone
         else:
             mu0, sigma0 = self.task.default_policy()
             self.alg_state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
@@ -157,6 +158,7 @@ class Coordinator:
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
             "rev": self.rev,
             "first_seen": dict(self.first_seen),
+            "redone": self.redone,
         })
         if now:
             self.dir.save(*args, finished=finished)
@@ -379,26 +381,30 @@ class Coordinator:
             # Lies in a batch already told move every policy after it: with the update beside the
             # collection (pipeline_depth 1) the redo would differ, so there the window is patched.
             at = None if cur.job != "train" or self.config.pipeline_depth else self.history.point(liars, self.first_seen, self.task, self.config.seed)
-            if at is not None:
+            over = at is not None and not rewind.within_budget(self.redone, cur.it, at)
+            if at is not None and not over:
                 self.rewind_to = at  # this batch is abandoned: the run draws it again later
                 return True
             with s.lock:
                 if not book.complete:  # (a probation liar's results never counted: the batch may be whole)
                     cur.done.clear()
-            self.recompute_window(liars)
+            self.recompute_window(liars, over_budget=(cur.it - at) if over else 0)
         return bool(verdict.liars)
 
-    def recompute_window(self, liars: set[str]) -> None:
+    def recompute_window(self, liars: set[str], over_budget: int = 0) -> None:
         """The samples that quarantined workers delivered in the replay window's closed batches are
         simulated again and replaced, before the next update and bound use them (what a rewind cannot
         undo: lies older than the rewind horizon or the last --resume, or pipeline_depth 1). Their
         batch files get a new revision at the next checkpoint. The policies the lies moved stay
-        moved: the event says so, and no later rewind returns past this point."""
+        moved: the event says so, and no later rewind returns past this point. over_budget: the
+        iterations the rewind would have drawn again, beyond the redo budget (rewind.within_budget)."""
         self.replay, redone = audit.recompute_window(self.task, self.config.seed, self.replay, self.iteration,
                                                      self.history.sources(), liars)
         beyond = self.history.beyond(liars, self.first_seen)
-        if beyond or (self.config.pipeline_depth and any(r.changed for r in redone)):
-            why = ("the liar delivered samples before the oldest batch kept (the rewind horizon, or the last --resume)"
+        if over_budget or beyond or (self.config.pipeline_depth and any(r.changed for r in redone)):
+            why = (f"the redo budget: {over_budget} more iterations drawn again would exceed the run's progress "
+                   f"(iteration {self.iteration}, {self.redone} already redone)" if over_budget else
+                   "the liar delivered samples before the oldest batch kept (the rewind horizon, or the last --resume)"
                    if beyond else "pipeline_depth 1")
             self.events.emit("rewind_impossible", it=self.iteration, workers=sorted(liars), why=why)
             log.warning("iteration %d: %s cannot be rewound past (%s): its samples in the window are recomputed, the "
@@ -443,9 +449,10 @@ class Coordinator:
         self.history_predicted, self.alpha_hints = closed.predicted, closed.alpha_hints
         self.replay = self.previous_window = closed.before.push(closed.batch)
         self.rev += 1
+        self.redone += was - at
         for it in range(at, was):  # their batch files hold what the lies made: the next save writes new revisions
             self.writer.submit(lambda it=it: self.dir.revise(it))
-        self.events.emit("rewound", it=at, abandoned=was, rev=self.rev, workers=sorted(self.state.workers.quarantined),
+        self.events.emit("rewound", it=at, abandoned=was, rev=self.rev, redone=self.redone, workers=sorted(self.state.workers.quarantined),
                          samples=redone.samples if redone else 0, changed=redone.changed if redone else 0)
         log.warning("rewound to iteration %d (from %d, rev %d): the batches after it are drawn again without the lies",
                     at, was, self.rev)

@@ -32,6 +32,7 @@ class Restored:
     skipped: tuple[str, ...] = ()  # what a damaged newest checkpoint made the resume skip, and why
     rev: int = 0  # the run's revision (its rewinds)
     first_seen: dict | None = None  # each worker's first iteration with an accepted sample
+    redone: int = 0  # iterations drawn again by rewinds (the redo budget spent)
 
 
 class RunDir:
@@ -103,7 +104,7 @@ class RunDir:
         rs = loaded.run_state
         return Restored(manifest["iteration"], loaded.checked, Replay(cfg.L, tuple(loaded.window)), Counter(rs["rejected"]),
                         Counter(rs["lease_counts"]), rs["predicted"], rs["alpha_hints"], rs["elapsed_s"],
-                        loaded.path.name, tuple(str(x) for x in loaded.skipped), rs["rev"], dict(rs["first_seen"]))
+                        loaded.path.name, tuple(str(x) for x in loaded.skipped), rs["rev"], dict(rs["first_seen"]), rs["redone"])
 
     def save(self, run: str, iteration: int, alg_state, replay: Replay, run_state: dict, finished: bool = False) -> None:
         """A checkpoint of `iteration` (its state, and the replay of the iterations just before it and,

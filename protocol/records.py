@@ -29,7 +29,7 @@ EVENT_KINDS = (
     "worker_quarantined",
     "window_recomputed",
     "rewound",  # a liar caught late: the run went back to the first batch it lied in (its records after it are superseded)
-    "rewind_impossible",  # ... or could not (lies older than the rewind horizon or the last --resume, or pipeline_depth 1)
+    "rewind_impossible",  # ... or could not (lies older than the rewind horizon or the last --resume, pipeline_depth 1, the redo budget)
     "certified",
     "run_finished",
 )

@@ -268,7 +268,7 @@ def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_hone
     caught = [e for e in events if e["event"] == "worker_quarantined"]
     assert [e["iteration"] for e in caught] == [2], "the one lie of iteration 1 escaped its audit (probability 0.999)"
     rewound = [(e["iteration"], e["detail"]) for e in events if e["event"] == "rewound"]
-    assert rewound == [(1, {"abandoned": 2, "rev": 1, "workers": ["liar"], "samples": 1000, "changed": 1})], rewound
+    assert rewound == [(1, {"abandoned": 2, "rev": 1, "redone": 1, "workers": ["liar"], "samples": 1000, "changed": 1})], rewound
     assert not [e for e in events if e["event"] in ("window_recomputed", "rewind_impossible")]
 
     # The same run without the liar: one honest worker.
@@ -303,6 +303,90 @@ def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_hone
             again = task.simulate(batch.xi, context_seeds(cfg.seed, it, np.arange(cfg.M)))
             np.testing.assert_array_equal(again.costs, batch.costs)
     assert result["iteration"] == 3
+
+
+def test_rewinds_draw_again_at_most_as_many_iterations_as_the_run_has_made(tmp_path, endpoint, run_in_thread, client):
+    """Ids are free, and every caught liar costs a rewind the iterations since its first lie: liars
+    that pass probation and lie once could make the run redo its work forever. Two of them slip a lie
+    into iteration 1 and are caught one after the other. The first catch (iteration 3) rewinds to
+    batch 1: 2 iterations drawn again, within the budget (redone <= the iteration reached). The second
+    (iteration 4, its lie still in batch 1) would draw 3 more: 2 + 3 > 4, so the window is patched
+    instead, the run goes on, and rewind_impossible names the budget. Before, it rewound again."""
+    from coordinator import checkpoint as ckpt
+
+    cfg = quick(tmp_path, endpoint, M=2000, L=3, max_iterations=5, audit_fraction=1e-6, certify_samples=0,
+                task_params={"target": 0.0, "collision_radius": 5.0},
+                lease=LeasePolicy(first_size=1000, max_size=1000, min_deadline_s=30.0))
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in "ABH"]  # noqa: F841
+
+    def honest(costs, collided):
+        return costs
+
+    def one_lie(costs, collided):  # one sample that did not collide, off by 1 (a collision must cost b)
+        costs[np.argmax(~collided)] += 1.0
+        return costs
+
+    def all_lie(costs, collided):
+        return np.where(collided, costs, np.where(costs < 25.0, costs + 1.0, costs - 1.0))
+
+    # Who takes each lease of an iteration (and rev), in order; the others go to whichever id not
+    # quarantined gets one (a lease may be kept for the id that held the same range last), honestly.
+    plan = {(0, 0): [("A", honest), ("B", honest)], (1, 0): [("A", one_lie), ("B", one_lie)],
+            (2, 0): [("A", honest), ("B", honest)], (3, 0): [("A", all_lie)],
+            (2, 1): [("B", honest)], (3, 1): [("B", honest)], (4, 1): [("B", all_lie)]}
+    deadline = time.monotonic() + 45  # the run takes a few seconds
+    policies: dict[tuple[int, int], Policy] = {}
+
+    def current() -> Policy | None:
+        got = bus.request(session, keys.policy, b"", 2.0)
+        p = decode(got[1], Policy) if got and got[0] else None
+        if p is not None:
+            policies[(p.it, p.rev)] = p
+        return p
+
+    while run.thread.is_alive() and time.monotonic() < deadline:
+        policy = current()
+        if policy is None:
+            time.sleep(0.02)
+            continue
+        todo = plan.get((policy.it, policy.rev), [])
+        for worker in [w for w, _ in todo[:1]] or [w for w in "HBA" if w not in run.coordinator.state.workers.quarantined]:
+            reply = decode(bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=policy.it, worker=worker, rate=1e6).encode(), 5.0)[1])
+            if isinstance(reply, Lease):
+                break
+        else:
+            time.sleep(0.02)
+            continue
+        # The lease is of the iteration being drawn, which may have moved on since the policy was read.
+        while (reply.it, reply.rev) not in policies and time.monotonic() < deadline:
+            current()
+        policy, todo = policies[(reply.it, reply.rev)], plan.get((reply.it, reply.rev), [])
+        lie = todo.pop(0)[1] if todo and todo[0][0] == worker else honest
+        idx = np.arange(reply.start, reply.stop)
+        xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, policy.it, idx)
+        truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, policy.it, idx))
+        bus.request(session, keys.submit, Submit(run=cfg.run_id, it=policy.it, lease=reply.lease, worker=worker, key=reply.key,
+                    start=reply.start, stop=reply.stop, xi=xi, costs=lie(truth.costs.copy(), truth.collided),
+                    collided=truth.collided, sim_s=0.01).encode(), 5.0)
+    result = run.join(20)
+    assert result["iteration"] == 4
+    c = run.coordinator
+    assert c.state.workers.quarantined == {"A", "B"}
+    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    assert [(e["iteration"], e["detail"]["worker"]) for e in events if e["event"] == "worker_quarantined"] == [(3, "A"), (4, "B")], \
+        "a lie of iteration 1 escaped its audit (probability 0.999 each)"
+    rewound = [(e["iteration"], e["detail"]["abandoned"], e["detail"]["redone"]) for e in events if e["event"] == "rewound"]
+    assert rewound == [(1, 3, 2)], rewound  # the second catch did not rewind
+    refused = [e for e in events if e["event"] == "rewind_impossible"]
+    assert [(e["iteration"], e["detail"]["workers"]) for e in refused] == [(4, ["B"])], refused
+    assert refused[0]["detail"]["why"].startswith("the redo budget: 3 more iterations"), refused[0]["detail"]["why"]
+    # The lies are gone from the window all the same, and the budget spent is kept for a --resume.
+    task = c.task
+    for it, batch in zip(range(2, 5), c.replay.batches):
+        np.testing.assert_array_equal(task.simulate(batch.xi, context_seeds(cfg.seed, it, np.arange(cfg.M))).costs, batch.costs)
+    assert json.loads((tmp_path / "run" / ckpt.CHECKPOINT).read_text())["run_state"]["redone"] == 2
 
 
 @pytest.mark.slow
