@@ -1,4 +1,4 @@
-"""A lease flood from made-up ids on a real bus: before the defences, 20,000 lease requests under
+"""A lease flood from made-up ids, and a churn of their liveliness tokens, on a real bus: before the defences, 20,000 lease requests under
 made-up ids got 1170 leases and no iteration completed during the flood's 108 s (iteration 0 took
 116 s against 8.5 s). Now leases go only to ids with a live liveliness token and all ids on probation
 share one lease budget: the flood gets no lease for an id off the bus, and the run goes on.
@@ -25,14 +25,19 @@ from coordinator.leases import LeasePolicy
 from helpers import RunInThread, free_port, stop_all
 
 REQUESTS, TOKENS, IN_FLIGHT = 20_000, 200, 512
+CHURN_S = 10.0  # seconds of liveliness-token churn
+EVENTS_BYTES_PER_S = 4000  # the bound on events.jsonl's growth under any flood (coordinator/events.py)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
-@pytest.fixture(scope="module")
-def flood(tmp_path_factory) -> dict:
-    """The honest worker's batch wall times before the flood (after probation and compiles) and of
-    the batches that ran wholly within it, in the same run, and the attacker's report."""
+def under_attack(tmp_path_factory, attack: list[str], seconds: float | None = None, nice: int = 0) -> dict:
+    """The honest worker's batch wall times before the attack (after probation and compiles) and of
+    the batches that ran wholly within it, in the same run, the attacker's report, and the bytes
+    events.jsonl grew by during it. The attack (tests/attackers.py) ends by itself (its report line
+    says so) or, with `seconds`, when its stdin closes after that long; `nice`: the attacker's
+    niceness (one that runs flat out on this machine's cores takes them from the run under test,
+    which a real one, on its own host, does not)."""
     from rollout_worker.worker import WorkerConfig, start_processes
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -46,6 +51,7 @@ def flood(tmp_path_factory) -> dict:
                     listen=(endpoint,), local_workers=0, lease=LeasePolicy(first_size=4, max_size=256), link_lease_ms=1000)
     run = RunInThread(cfg)
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+    events = Path(cfg.run_dir) / "events.jsonl"
 
     def wait_records(count: int, timeout: float = 120) -> None:
         deadline = time.monotonic() + timeout
@@ -57,23 +63,41 @@ def flood(tmp_path_factory) -> dict:
     try:
         wait_records(3 + 6)
         honest = [r["batch_wall_s"] for r in run.records[3:9]]
-        attacker = subprocess.Popen(
-            [sys.executable, str(Path(__file__).with_name("attackers.py")), "flood", endpoint, cfg.run_id, str(REQUESTS),
-             str(TOKENS), str(IN_FLIGHT)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-        assert json.loads(attacker.stdout.readline()) == {"flood": "started"}
-        first = len(run.records) + 1  # the batch under way when the flood began is not wholly within it
-        report = json.loads(attacker.stdout.readline())  # every request answered (or timed out): the flood is over
-        flooded = [r["batch_wall_s"] for r in run.records[first:len(run.records)]]
+        attacker = subprocess.Popen([sys.executable, str(Path(__file__).with_name("attackers.py")), attack[0], endpoint,
+                                     cfg.run_id, *attack[1:]], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                    preexec_fn=(lambda: os.nice(nice)) if nice else None)
+        assert json.loads(attacker.stdout.readline()) == {attack[0]: "started"}
+        first, size0, t0 = len(run.records) + 1, events.stat().st_size, time.monotonic()  # (the batch under way is not wholly within it)
+        if seconds is not None:
+            time.sleep(seconds)
+            attacker.stdin.close()
+        report = json.loads(attacker.stdout.readline())  # the attack is over
+        grown, elapsed = events.stat().st_size - size0, time.monotonic() - t0
+        attacked = [r["batch_wall_s"] for r in run.records[first:len(run.records)]]
     finally:
+        if attacker is not None and not attacker.stdin.closed:
+            attacker.stdin.close()  # its tokens go and it leaves
         if attacker is not None:
-            attacker.communicate("", timeout=30)  # stdin closes: its tokens go and it leaves
+            attacker.wait(30)
         run.stop.set()
         stop_all(procs)
         run.thread.join(15)
-    print(f"flood: {report['sent']} requests in {report['seconds']:.1f} s, {report['leases_with_token']} leases to "
-          f"ids with a token, {report['leases_without_token']} without; honest batch {statistics.median(honest):.3f} s "
-          f"(median), {len(flooded)} batches within the flood, median {statistics.median(flooded or [float('nan')]):.3f} s")
-    return {"honest": honest, "flooded": flooded, "report": report}
+    print(f"{attack[0]}: {report}; honest batch {statistics.median(honest):.3f} s (median), {len(attacked)} batches "
+          f"within the attack, median {statistics.median(attacked or [float('nan')]):.3f} s; events.jsonl "
+          f"{grown / elapsed:.0f} B/s")
+    return {"honest": honest, "flooded": attacked, "report": report, "events_bytes_per_s": grown / elapsed}
+
+
+@pytest.fixture(scope="module")
+def flood(tmp_path_factory) -> dict:
+    return under_attack(tmp_path_factory, ["flood", str(REQUESTS), str(TOKENS), str(IN_FLIGHT)])
+
+
+@pytest.fixture(scope="module")
+def churn(tmp_path_factory) -> dict:
+    # Flat out, the churn process alone kept a core busy (1060 tokens/s): at nice 19 it takes what the
+    # run leaves, still thousands of tokens (asserted), and the honest rate measures the coordinator.
+    return under_attack(tmp_path_factory, ["churn"], seconds=CHURN_S, nice=19)
 
 
 def test_a_lease_flood_from_made_up_ids_gets_no_lease_off_the_bus_and_does_not_freeze_the_run(flood):
@@ -95,3 +119,14 @@ def test_a_lease_flood_from_made_up_ids_keeps_the_honest_rate_above_half(flood):
     the batches wholly within it, in this same run."""
     honest, attacked = statistics.median(flood["honest"]), statistics.median(flood["flooded"])
     assert honest / attacked > 0.5, (honest, attacked, flood["report"])
+
+
+def test_liveliness_token_churn_keeps_the_log_small_and_the_honest_rate_above_half(churn):
+    """Tokens of new ids declared and dropped 200 at a time for 10 s (the churn measured before:
+    14,000 tokens in 62 s wrote 28,001 events, 58 KB/s): joins and leaves beyond a few a second are
+    counted in one summary a second, and the honest worker's batches go on."""
+    assert churn["report"]["tokens"] >= 2000, churn["report"]  # the churn was real
+    assert churn["events_bytes_per_s"] < EVENTS_BYTES_PER_S, churn
+    assert len(churn["flooded"]) >= 3, churn
+    honest, attacked = statistics.median(churn["honest"]), statistics.median(churn["flooded"])
+    assert honest / attacked > 0.5, (honest, attacked, churn["report"])
