@@ -3,6 +3,8 @@ worker's measured rate), and the seed-only work of the lease expected next, done
 would otherwise wait (Lookahead)."""
 from __future__ import annotations
 
+import logging
+import threading
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -16,6 +18,9 @@ from .checks import lease_cap, spec_key
 from .config import WorkerConfig
 from .lifecycle import first_compile
 from .tasks import Task, make_task
+
+log = logging.getLogger("props.worker")
+SLOW_LOAD_S = 1.0  # a task's kernels not loaded by then are being compiled: say so
 
 
 class TaskCache:
@@ -71,13 +76,23 @@ def load_kernels(task: Task) -> None:
     """Simulate one rollout of the task's default policy, one process of this host at a time
     (lifecycle.first_compile): on a fresh host the first process compiles the kernels into numba's
     cache and the others load them, instead of each compiling the same code on shared cores. A
-    failure is left to the lease's own simulation, which reports it."""
+    failure is left to the lease's own simulation, which reports it. Slower than SLOW_LOAD_S, it
+    says what it does and, done, how long it took: a fresh host's first minute is not silent."""
+    t0 = time.monotonic()
+    said = threading.Timer(SLOW_LOAD_S, lambda: log.info(
+        "loading the %s task's kernels (a host's first run compiles them into numba's cache, once; "
+        "props-worker --warm-cache does it ahead)", task.name))
+    said.daemon = True
+    said.start()
     with first_compile(task.name):
         try:
             mu, _ = task.default_policy()
             task.simulate(np.asarray(mu, dtype=np.float64)[None, :], np.zeros(1, dtype=np.uint64))
         except Exception:  # noqa: BLE001 - the lease's simulate raises it where it is reported
             pass
+    said.cancel()
+    if time.monotonic() - t0 >= SLOW_LOAD_S:
+        log.info("the %s task's kernels are ready (%.1f s)", task.name, time.monotonic() - t0)
 
 
 class PreparedKey(NamedTuple):

@@ -42,7 +42,11 @@ def first_compile(task_name: str):
         yield
         return
     with f:
-        fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes, or when the process dies
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            log.info("another process of this host is loading the %s task's kernels; waiting to load what it compiles", task_name)
+            fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes, or when the process dies
         yield
 
 

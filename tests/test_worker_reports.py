@@ -127,3 +127,23 @@ def test_the_periodic_line_comes_once_a_minute_by_default():
     finally:
         logger.removeHandler(handler)
         logger.level = old
+
+
+def test_a_slow_first_load_of_a_tasks_kernels_says_what_it_does_and_how_long_it_took(caplog, monkeypatch):
+    """A fresh host's first lease waits seconds on numba compiling the task's kernels: the worker
+    says so while it happens and when it is done (the quadratic task's `work` stands in for the
+    compile: a fixed busy loop per simulate call), and says nothing for a load that is quick."""
+    from rollout_worker import batch
+    from rollout_worker.tasks.quadratic import QuadraticParams, QuadraticTask
+
+    monkeypatch.setattr(batch, "SLOW_LOAD_S", 0.05)
+    caplog.set_level(logging.INFO, logger="props.worker")
+    slow = QuadraticTask(QuadraticParams(work=20_000_000))
+    batch.load_kernels(slow)
+    said = [r.getMessage() for r in caplog.records if r.name == "props.worker"]
+    assert len(said) == 2 and said[0].startswith("loading the quadratic task's kernels"), said
+    assert re.fullmatch(r"the quadratic task's kernels are ready \(\d+\.\d s\)", said[1]), said
+    caplog.clear()
+    monkeypatch.setattr(batch, "SLOW_LOAD_S", 60.0)
+    batch.load_kernels(QuadraticTask())
+    assert not [r for r in caplog.records if r.name == "props.worker"]
