@@ -136,9 +136,9 @@ def test_a_slow_first_load_of_a_tasks_kernels_says_what_it_does_and_how_long_it_
     from rollout_worker import batch
     from rollout_worker.tasks.quadratic import QuadraticParams, QuadraticTask
 
-    monkeypatch.setattr(batch, "SLOW_LOAD_S", 0.05)
+    monkeypatch.setattr(batch, "SLOW_LOAD_S", 0.02)
     caplog.set_level(logging.INFO, logger="props.worker")
-    slow = QuadraticTask(QuadraticParams(work=20_000_000))
+    slow = QuadraticTask(QuadraticParams(work=200_000))  # one small numpy sum each: 0.3-1 s in all
     batch.load_kernels(slow)
     said = [r.getMessage() for r in caplog.records if r.name == "props.worker"]
     assert len(said) == 2 and said[0].startswith("loading the quadratic task's kernels"), said
