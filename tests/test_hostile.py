@@ -353,7 +353,8 @@ def test_rewinds_draw_again_at_most_as_many_iterations_as_the_run_has_made(tmp_p
             continue
         todo = plan.get((policy.it, policy.rev), [])
         for worker in [w for w, _ in todo[:1]] or [w for w in "HBA" if w not in run.coordinator.state.workers.quarantined]:
-            reply = decode(bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=policy.it, worker=worker, rate=1e6).encode(), 5.0)[1])
+            got = bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=policy.it, worker=worker, rate=1e6).encode(), 5.0)
+            reply = decode(got[1]) if got and got[0] else None  # (no answer: the run may have just ended)
             if isinstance(reply, Lease):
                 break
         else:
