@@ -247,6 +247,7 @@ def test_a_forged_finished_beside_the_coordinator_does_not_send_a_worker_away(ro
     assert worker.exitcode == 0  # it left when the run really finished
 
 
+@pytest.mark.timeout(300)  # 80 iterations of forged replies: 105-115 s in CI, past 120 on a loaded one
 def test_a_forged_unrunnable_spec_beside_the_coordinator_does_not_make_a_worker_exit(router, tmp_path, run_in_thread, spawn):
     """Plain profile, for longer than SPEC_REFUSAL_S, a forger pushes the coordinator's current
     iteration with a spec no worker can run (so the worker asks the queryable) and answers every
@@ -283,7 +284,7 @@ def test_a_forged_unrunnable_spec_beside_the_coordinator_does_not_make_a_worker_
     try:
         t0 = time.monotonic()
         worker = spawn(worker_config(router, run_id))
-        final = run.join(120)
+        final = run.join(260)
         assert time.monotonic() - t0 > 2 * SPEC_REFUSAL_S, "the run must outlast the refusal period"
         assert worker.is_alive(), f"the worker exited (status {worker.exitcode})"
         assert final["stopped_by"]["max_iterations"] and asked["policy"] >= 3
