@@ -41,9 +41,9 @@ class TaskCache:
         worker cannot run; whatever a task's constructor raises for one its validation let through."""
         spec_json = spec_key(spec)
         if spec_json != self.spec_json:
-            task = make_task(spec)
-            load_kernels(task)
-            self.keep(task, spec_json)
+            # Not load_kernels: its rollout would run before the lease's time and memory budget
+            # checks, on a spec from the bus (a forged one can make a rollout take forever).
+            self.keep(make_task(spec), spec_json)
         return self.task
 
     def keep(self, task: Task, spec_json: str) -> None:
@@ -73,7 +73,8 @@ class TaskCache:
 
 
 def load_kernels(task: Task) -> None:
-    """Simulate one rollout of the task's default policy, one process of this host at a time
+    """Simulate one rollout of the task's default policy (the worker's warm-up of a task it was told
+    to expect, built here, never from a spec off the bus), one process of this host at a time
     (lifecycle.first_compile): on a fresh host the first process compiles the kernels into numba's
     cache and the others load them, instead of each compiling the same code on shared cores. A
     failure is left to the lease's own simulation, which reports it. Slower than SLOW_LOAD_S, it
