@@ -29,10 +29,11 @@ collided. It prints {"liar": "started"}, and when its stdin closes {"ids", "leas
 "lies_acked" (lies in submissions acknowledged with samples accepted), "caught" (its ids it learnt were
 quarantined), "not_leased" (the other answers, by reason)}.
 
-    python tests/attackers.py churn ENDPOINT RUN_ID
+    python tests/attackers.py churn ENDPOINT RUN_ID [TOKENS [SECONDS]]
 
-declares and drops worker tokens under new ids as fast as it can, 200 at a time; prints
-{"churn": "started"}, and {"tokens": n, "seconds": s} when its stdin closes.
+declares and drops worker tokens under new ids as fast as it can, 200 at a time, until it has made
+TOKENS (2000) of them and SECONDS (10) have passed, or its stdin closes; prints {"churn": "started"},
+and {"tokens": n, "seconds": s} when it stops.
 """
 from __future__ import annotations
 
@@ -253,15 +254,19 @@ def liar(endpoint: str, run: str, stop: threading.Event, phase: str = "certify",
         session.close()
 
 
-def churn(endpoint: str, run: str, stop: threading.Event, on_start=None) -> dict:
-    """Worker tokens under new ids declared and dropped, 200 at a time, until `stop`."""
+def churn(endpoint: str, run: str, stop: threading.Event, tokens: int = 2000, seconds: float = 10.0,
+          on_start=None) -> dict:
+    """Worker tokens under new ids declared and dropped, 200 at a time, until `tokens` of them and
+    `seconds` have passed, or `stop`. A count as well as a time: at nice 19 the same 10 s made 1800
+    tokens in one loaded CI run and 20,000 on a quiet machine, and a churn too short to span several
+    of the coordinator's summary windows measures no rate."""
     session = bus.open_session(bus.make_config("client", connect=[endpoint]))
     keys, n = RunKeys(run), 0
     if on_start is not None:
         on_start()
     t0 = time.monotonic()
     try:
-        while not stop.is_set():
+        while (n < tokens or time.monotonic() - t0 < seconds) and not stop.is_set():
             handles = [bus.token(session, keys.alive_worker(f"churn-{n + i}")) for i in range(200)]
             bus.undeclare(handles)
             n += len(handles)
@@ -284,8 +289,8 @@ def main() -> None:
         print(json.dumps(liar(endpoint, run, stop, phase, *map(int, numbers),
                               on_start=lambda: print(json.dumps({"liar": "started"}), flush=True))), flush=True)
     elif what == "churn":
-        print(json.dumps(churn(endpoint, run, stop, on_start=lambda: print(json.dumps({"churn": "started"}), flush=True))),
-              flush=True)
+        print(json.dumps(churn(endpoint, run, stop, *(kind(x) for kind, x in zip((int, float), rest)),
+                               on_start=lambda: print(json.dumps({"churn": "started"}), flush=True))), flush=True)
     else:
         raise SystemExit(f"unknown attack {what!r}: hoard, flood, liar or churn")
 

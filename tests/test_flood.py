@@ -25,19 +25,18 @@ from coordinator.leases import LeasePolicy
 from helpers import RunInThread, free_port, stop_all
 
 REQUESTS, TOKENS, IN_FLIGHT = 20_000, 200, 512
-CHURN_S = 10.0  # seconds of liveliness-token churn
+CHURN_TOKENS, CHURN_S = 3000, 10.0  # the churn declares and drops at least this many tokens of new ids, for at least this long
 EVENTS_BYTES_PER_S = 4000  # the bound on events.jsonl's growth under any flood (coordinator/events.py)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
-def under_attack(tmp_path_factory, attack: list[str], seconds: float | None = None, nice: int = 0) -> dict:
+def under_attack(tmp_path_factory, attack: list[str], nice: int = 0) -> dict:
     """The honest worker's batch wall times before the attack (after probation and compiles) and of
     the batches that ran wholly within it, in the same run, the attacker's report, and the bytes
     events.jsonl grew by during it. The attack (tests/attackers.py) ends by itself (its report line
-    says so) or, with `seconds`, when its stdin closes after that long; `nice`: the attacker's
-    niceness (one that runs flat out on this machine's cores takes them from the run under test,
-    which a real one, on its own host, does not)."""
+    says so); `nice`: the attacker's niceness (one that runs flat out on this machine's cores takes
+    them from the run under test, which a real one, on its own host, does not)."""
     from rollout_worker.worker import WorkerConfig, start_processes
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -68,9 +67,6 @@ def under_attack(tmp_path_factory, attack: list[str], seconds: float | None = No
                                     preexec_fn=(lambda: os.nice(nice)) if nice else None)
         assert json.loads(attacker.stdout.readline()) == {attack[0]: "started"}
         first, size0, t0 = len(run.records) + 1, events.stat().st_size, time.monotonic()  # (the batch under way is not wholly within it)
-        if seconds is not None:
-            time.sleep(seconds)
-            attacker.stdin.close()
         report = json.loads(attacker.stdout.readline())  # the attack is over
         grown, elapsed = events.stat().st_size - size0, time.monotonic() - t0
         attacked = [r["batch_wall_s"] for r in run.records[first:len(run.records)]]
@@ -96,8 +92,8 @@ def flood(tmp_path_factory) -> dict:
 @pytest.fixture(scope="module")
 def churn(tmp_path_factory) -> dict:
     # Flat out, the churn process alone kept a core busy (1060 tokens/s): at nice 19 it takes what the
-    # run leaves, still thousands of tokens (asserted), and the honest rate measures the coordinator.
-    return under_attack(tmp_path_factory, ["churn"], seconds=CHURN_S, nice=19)
+    # run leaves (180-300 tokens/s), and the honest rate measures the coordinator, not the contention.
+    return under_attack(tmp_path_factory, ["churn", str(CHURN_TOKENS), str(CHURN_S)], nice=19)
 
 
 def test_a_lease_flood_from_made_up_ids_gets_no_lease_off_the_bus_and_does_not_freeze_the_run(flood):
@@ -122,10 +118,11 @@ def test_a_lease_flood_from_made_up_ids_keeps_the_honest_rate_above_half(flood):
 
 
 def test_liveliness_token_churn_keeps_the_log_small_and_the_honest_rate_above_half(churn):
-    """Tokens of new ids declared and dropped 200 at a time for 10 s (the churn measured before:
-    14,000 tokens in 62 s wrote 28,001 events, 58 KB/s): joins and leaves beyond a few a second are
-    counted in one summary a second, and the honest worker's batches go on."""
-    assert churn["report"]["tokens"] >= 2000, churn["report"]  # the churn was real
+    """At least 3000 tokens of new ids declared and dropped 200 at a time over at least 10 s (the
+    churn measured before: 14,000 tokens in 62 s wrote 28,001 events, 58 KB/s): joins and leaves
+    beyond a few a second are counted in one summary a second, and the honest worker's batches go on."""
+    report = churn["report"]
+    assert report["tokens"] >= CHURN_TOKENS and report["seconds"] >= CHURN_S, report  # the churn was real
     assert churn["events_bytes_per_s"] < EVENTS_BYTES_PER_S, churn
     assert len(churn["flooded"]) >= 3, churn
     honest, attacked = statistics.median(churn["honest"]), statistics.median(churn["flooded"])

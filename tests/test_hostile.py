@@ -506,8 +506,9 @@ def test_a_hoarder_taking_a_new_id_for_every_lease_keeps_the_honest_rate_above_h
     # The car, whose simulation costs by the rollout as a vehicle's does: the honest worker backs up
     # the quarter the hoarder holds with one more lease a batch, a round trip's cost. (The quadratic
     # task's `work` is a cost per simulate call: there any second lease doubles a batch's time, the
-    # hoarder or not.)
-    cfg = quick(tmp_path, endpoint, task="car", M=256, L=2, max_iterations=10_000, lease=LeasePolicy(first_size=4, max_size=256))
+    # hoarder or not.) M = 1024, a batch of 0.25 s here: at M = 256 (64 ms) the backup's round trip
+    # on a loaded CI machine was itself half a batch (ratio 0.499 once, 0.8 quiet).
+    cfg = quick(tmp_path, endpoint, task="car", M=1024, L=2, max_iterations=10_000, lease=LeasePolicy(first_size=4, max_size=1024))
     run = run_in_thread(cfg)
     procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
 
