@@ -132,3 +132,71 @@ class History:
         self.closed = {i: v for i, v in self.closed.items() if i < it}
         self.closed[it] = c
         return c, r
+
+
+class Rewinds:
+    """What the run knows for its rewinds and decides with it: who delivered each kept batch's
+    samples (History), each worker's first iteration with an accepted sample, the run's revision
+    (Policy.rev: how many times it rewound), the iterations drawn again (the redo budget), and the
+    rewind an audit has asked for. The run's shell does the rewind itself (its state, files, events);
+    this room decides whether and where to."""
+
+    def __init__(self, M: int, L: int, rev: int = 0, first_seen: dict[str, int] | None = None, redone: int = 0) -> None:
+        self.history = History(horizon(M, L))
+        self.first_seen: dict[str, int] = dict(first_seen or {})  # checkpointed
+        self.rev = rev  # checkpointed
+        self.redone = redone  # checkpointed: within_budget
+        self.to: int | None = None  # the iteration an audit that caught a liar in a closed batch returns to
+
+    def resize(self, M: int, L: int) -> None:
+        """The batch was sized (--batch-seconds): the horizon follows M."""
+        self.history.horizon = horizon(M, L)
+
+    def saved(self) -> dict:
+        """What a checkpoint keeps of this (run_state's rev, first_seen, redone)."""
+        return {"rev": self.rev, "first_seen": dict(self.first_seen), "redone": self.redone}
+
+    def closed(self, closed: Closed) -> None:
+        """A training batch closed: kept to return to, and its workers seen."""
+        self.history.add(closed)
+        for k in np.unique(closed.source[closed.source >= 0]):
+            self.first_seen.setdefault(closed.names[k], closed.it)
+
+    def ask(self, liars: set[str], now: int, task, seed: int) -> int:
+        """Liars caught in training batch `now`: the run rewinds when a kept batch holds one of their
+        lies and the redo budget allows it (self.to is set, 0 returned); otherwise the window is
+        patched, and this returns the iterations the rewind would have drawn again beyond the
+        budget (0 when none was possible)."""
+        at = self.history.point(liars, self.first_seen, task, seed)
+        if at is None:
+            return 0
+        if not within_budget(self.redone, now, at):
+            return now - at
+        self.to = at
+        return 0
+
+    def impossible(self, liars: set[str], now: int, over_budget: int, patched_lag: bool) -> str | None:
+        """Why the lies of `liars`, patched in the window at iteration `now`, could not be rewound
+        past (None when nothing they moved is left moved); past this point no rewind returns.
+        over_budget: from ask; patched_lag: pipeline_depth 1 changed samples a tell already used."""
+        beyond = self.history.beyond(liars, self.first_seen)
+        if over_budget:
+            why = (f"the redo budget: {over_budget} more iterations drawn again would exceed the run's progress "
+                   f"(iteration {now}, {self.redone} already redone)")
+        elif beyond:
+            why = "the liar delivered samples before the oldest batch kept (the rewind horizon, or the last --resume)"
+        elif patched_lag:
+            why = "pipeline_depth 1"
+        else:
+            return None
+        self.history.forget(now)
+        return why
+
+    def go_back(self, now: int, task, seed: int, liars: set[str]) -> tuple[int, Closed, audit.Recomputed | None]:
+        """The asked-for rewind from iteration `now`: (where to, the batch there with the liars'
+        samples simulated here, what was recomputed), under the next revision."""
+        at, self.to = self.to, None
+        closed, redone = self.history.return_to(at, task, seed, liars)
+        self.rev += 1
+        self.redone += now - at
+        return at, closed, redone

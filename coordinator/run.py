@@ -62,14 +62,10 @@ class Coordinator:
         self.dir = RunDir(self.config, self.task, self.alg)
         self.run_dir = self.dir.path
         self.endpoint: CoordinatorEndpoint | None = None  # while run() is on the bus
-        # The closed batches a caught liar's rewind may return to, with who delivered each sample
-        # (rewind.py). In memory only: batches from before a --resume are not attributed
-        # (docs/protocol.md, "Audits").
-        self.history = rewind.History(rewind.horizon(self.config.M, self.config.L))
-        self.first_seen: dict[str, int] = {}  # each worker's first iteration with an accepted sample (checkpointed)
-        self.rewind_to: int | None = None  # set by an audit that caught a liar in a closed batch
-        self.rev = 0  # the run's revision: how many times it rewound (Policy.rev)
-        self.redone = 0  # iterations drawn again by rewinds (checkpointed): rewind.within_budget
+        # The closed batches a caught liar's rewind may return to, with who delivered each sample, the
+        # revision and the redo budget (rewind.py). The batches in memory only: those from before a
+        # --resume are not attributed (docs/protocol.md, "Audits").
+        self.rewinds = rewind.Rewinds(self.config.M, self.config.L)
         self.previous_window: Replay | None = None  # the window tell_beside used (recompute_window replaces replay)
         self.audited = 0  # samples re-simulated by audits
         self.draws_ahead: ExpectedDraws | None = None  # the next training batch's, computed while this one is collected
@@ -94,7 +90,7 @@ class Coordinator:
             self.iteration, self.alg_state, self.replay = r.iteration, r.alg_state, r.replay
             rejected, lease_counts = r.rejected, r.lease_counts
             self.history_predicted, self.alpha_hints, self.elapsed_before = r.predicted, r.alpha_hints, r.elapsed_s
-            self.rev, self.first_seen, self.redone = r.rev, dict(r.first_seen or {}), r.redone
+            self.rewinds = rewind.Rewinds(self.config.M, self.config.L, r.rev, r.first_seen, r.redone)
         else:
             mu0, sigma0 = self.task.default_policy()
             self.alg_state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
@@ -156,9 +152,7 @@ class Coordinator:
             "predicted": self.history_predicted,
             "alpha_hints": self.alpha_hints,
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
-            "rev": self.rev,
-            "first_seen": dict(self.first_seen),
-            "redone": self.redone,
+            **self.rewinds.saved(),
         })
         if now:
             self.dir.save(*args, finished=finished)
@@ -222,7 +216,7 @@ class Coordinator:
                 return None
             # A liar caught with samples in a closed batch: back to the first such batch, drawn
             # honestly, and on from there (rewind.py); else this batch joins the replay.
-            done = self.rewind() if self.rewind_to is not None else self.close_batch()
+            done = self.rewind() if self.rewinds.to is not None else self.close_batch()
             ahead = self.tell(beside)
             if ahead is not None:
                 # Workers start on the next batch while this one is certified and reported. If
@@ -259,7 +253,7 @@ class Coordinator:
         sized = sizer.size(now, by_worker, self.state.workers.quarantined, self.config.M, cur.plan.antithetic)
         with lock:
             cur.book.shrink(sized.M)
-        self.history.horizon = rewind.horizon(sized.M, self.config.L)
+        self.rewinds.resize(sized.M, self.config.L)
         certify_samples = min(10 * sized.M, MAX_SAMPLES) if self.certify_default else self.config.certify_samples
         self.config = dataclasses.replace(self.config, M=sized.M, certify_samples=certify_samples)
         if not self.config.algorithm.startswith(CUSTOM_ALGORITHM):
@@ -297,7 +291,7 @@ class Coordinator:
         policy = Policy(
             run=self.keys.run, it=it, job=job, task=self.published_spec, algorithm=self.config.algorithm,
             M=M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
-            b=float(self.task.cost_bound), rev=self.rev,
+            b=float(self.task.cost_bound), rev=self.rewinds.rev,
         )
         draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
         if self.draws_ahead is not None and self.draws_ahead.key == draws.key:
@@ -325,19 +319,25 @@ class Coordinator:
         if pending:
             self.draws_ahead = ExpectedDraws(self.config.seed, cur.it + 1, self.config.M, cur.plan.n, cur.plan.antithetic)
         while True:
-            if stop.is_set():  # also between batches that fill faster than the wait below
+            if stop.is_set() or not self.wait_batch(cur, stop, pending):  # (stop: also between batches that fill fast)
                 return False
-            while not cur.done.wait(0.0 if pending else 0.05):
-                if pending:
-                    pending = not self.draws_ahead.advance(DRAWS_STEP)
-                self.events.flush()
-                if stop.is_set():
-                    return False
-                self.expire(cur)
-                self.check_contract()
-            if not self.audit(cur) or self.rewind_to is not None:
+            pending = pending and not self.draws_ahead.ready.all()  # a batch reopened by an audit: go on with them
+            if not self.audit(cur) or self.rewinds.to is not None:
                 break
         self.events.flush()
+        return True
+
+    def wait_batch(self, cur: IterationState, stop: threading.Event, draws_pending: bool = False) -> bool:
+        """Until every sample index of `cur` is in, expiring leases and flushing events meanwhile,
+        and computing the next batch's draws while draws_pending; False when stopped."""
+        while not cur.done.wait(0.0 if draws_pending else 0.05):
+            if draws_pending:
+                draws_pending = not self.draws_ahead.advance(DRAWS_STEP)
+            self.events.flush()
+            if stop.is_set():
+                return False
+            self.expire(cur)
+            self.check_contract()  # a task that breaks [0, b] stops the run, in certification too
         return True
 
     def check_contract(self) -> None:
@@ -364,31 +364,25 @@ class Coordinator:
         a worker caught is quarantined for the run and every sample it delivered is discarded and
         leased again, and its samples in the window recomputed. True when someone was caught (the
         batch is open again)."""
-        book, s = cur.book, self.state
         verdict = self.auditor.verdict(cur.it, cur.rev)
         self.audited += verdict.audited
         for liar in verdict.liars:
-            with s.lock:
-                s.workers.quarantined.add(liar)
-                discarded = book.discard(liar) + s.workers.freed.pop(liar, 0)
-                dropped = book.drop_worker(liar)
+            discarded, dropped = self.state.quarantine(liar, discard=True)
             self.events.emit("worker_quarantined", worker=liar, audited=verdict.checked[liar],
-                             mismatches=verdict.mismatches[liar], discarded=discarded, leases_dropped=len(dropped))
+                             mismatches=verdict.mismatches[liar], discarded=discarded, leases_dropped=dropped)
             log.warning("worker %s quarantined: %d of its audited samples differ from their re-simulation", liar,
                         verdict.mismatches[liar])
         if verdict.liars:
             liars = set(verdict.liars)
             # Lies in a batch already told move every policy after it: with the update beside the
             # collection (pipeline_depth 1) the redo would differ, so there the window is patched.
-            at = None if cur.job != "train" or self.config.pipeline_depth else self.history.point(liars, self.first_seen, self.task, self.config.seed)
-            over = at is not None and not rewind.within_budget(self.redone, cur.it, at)
-            if at is not None and not over:
-                self.rewind_to = at  # this batch is abandoned: the run draws it again later
-                return True
-            with s.lock:
-                if not book.complete:  # (a probation liar's results never counted: the batch may be whole)
+            over = 0 if cur.job != "train" or self.config.pipeline_depth else self.rewinds.ask(liars, cur.it, self.task, self.config.seed)
+            if self.rewinds.to is not None:
+                return True  # this batch is abandoned: the run draws it again later
+            with self.state.lock:
+                if not cur.book.complete:  # (a probation liar's results never counted: the batch may be whole)
                     cur.done.clear()
-            self.recompute_window(liars, over_budget=(cur.it - at) if over else 0)
+            self.recompute_window(liars, over_budget=over)
         return bool(verdict.liars)
 
     def recompute_window(self, liars: set[str], over_budget: int = 0) -> None:
@@ -399,17 +393,13 @@ class Coordinator:
         moved: the event says so, and no later rewind returns past this point. over_budget: the
         iterations the rewind would have drawn again, beyond the redo budget (rewind.within_budget)."""
         self.replay, redone = audit.recompute_window(self.task, self.config.seed, self.replay, self.iteration,
-                                                     self.history.sources(), liars)
-        beyond = self.history.beyond(liars, self.first_seen)
-        if over_budget or beyond or (self.config.pipeline_depth and any(r.changed for r in redone)):
-            why = (f"the redo budget: {over_budget} more iterations drawn again would exceed the run's progress "
-                   f"(iteration {self.iteration}, {self.redone} already redone)" if over_budget else
-                   "the liar delivered samples before the oldest batch kept (the rewind horizon, or the last --resume)"
-                   if beyond else "pipeline_depth 1")
+                                                     self.rewinds.history.sources(), liars)
+        lag = bool(self.config.pipeline_depth) and any(r.changed for r in redone)
+        why = self.rewinds.impossible(liars, self.iteration, over_budget, lag)
+        if why is not None:
             self.events.emit("rewind_impossible", it=self.iteration, workers=sorted(liars), why=why)
             log.warning("iteration %d: %s cannot be rewound past (%s): its samples in the window are recomputed, the "
                         "policies its lies moved stay moved", self.iteration, ", ".join(sorted(liars)), why)
-            self.history.forget(self.iteration)
         for r in redone:
             self.writer.submit(lambda it=r.it: self.dir.revise(it))  # in order with the saves (the writer's PartStore)
             self.events.emit("window_recomputed", it=r.it, workers=r.workers, samples=r.samples, changed=r.changed)
@@ -428,34 +418,29 @@ class Coordinator:
         self.previous_window = self.replay  # what tell_beside must have used (recompute_window replaces it)
         source, names = book.source.copy(), tuple(book.sources)
         if cur.job == "train":
-            self.history.add(rewind.Closed(cur.it, self.alg_state, self.history_predicted, self.alpha_hints, self.replay,
-                                           batch, source, names, cur.wall))
-            for k in np.unique(source[source >= 0]):
-                self.first_seen.setdefault(names[k], cur.it)
+            self.rewinds.closed(rewind.Closed(cur.it, self.alg_state, self.history_predicted, self.alpha_hints, self.replay,
+                                              batch, source, names, cur.wall))
         self.replay = self.replay.push(batch)
         return cur
 
     # rewind (rewind.py): a liar caught late leaves no trace
     def rewind(self) -> rewind.Closed:
-        """Back to the state that drew batch rewind_to, that batch with the liars' samples simulated
+        """Back to the state that drew batch rewinds.to, that batch with the liars' samples simulated
         here: what the run would have had without them. The batches after it are drawn again, under
         a new revision; their files and progress records are superseded (docs/protocol.md, "Rewinds")."""
-        at, was = self.rewind_to, self.iteration
-        self.rewind_to = None
-        closed, redone = self.history.return_to(at, self.task, self.config.seed, set(self.state.workers.quarantined))
+        was = self.iteration
+        at, closed, redone = self.rewinds.go_back(was, self.task, self.config.seed, set(self.state.workers.quarantined))
         with self.state.lock:
             self.state.phase = Phase.UPDATE
         self.iteration, self.alg_state = at, closed.alg_state
         self.history_predicted, self.alpha_hints = closed.predicted, closed.alpha_hints
         self.replay = self.previous_window = closed.before.push(closed.batch)
-        self.rev += 1
-        self.redone += was - at
         for it in range(at, was):  # their batch files hold what the lies made: the next save writes new revisions
             self.writer.submit(lambda it=it: self.dir.revise(it))
-        self.events.emit("rewound", it=at, abandoned=was, rev=self.rev, redone=self.redone, workers=sorted(self.state.workers.quarantined),
+        self.events.emit("rewound", it=at, abandoned=was, rev=self.rewinds.rev, redone=self.rewinds.redone, workers=sorted(self.state.workers.quarantined),
                          samples=redone.samples if redone else 0, changed=redone.changed if redone else 0)
         log.warning("rewound to iteration %d (from %d, rev %d): the batches after it are drawn again without the lies",
-                    at, was, self.rev)
+                    at, was, self.rewinds.rev)
         return closed
 
     # tell (update.py): the next policy, ahead of the report or beside the collection (pipeline_depth 1)
@@ -477,7 +462,7 @@ class Coordinator:
         self.alpha_hints = (bounds[0].alpha, bounds[1].alpha)
         record = progress_record(self.config, self.task, self.replay.newest, bounds, self.history_predicted,
                                  self.alg.policy(self.alg_state), self.state, self.audited, cur.wall,
-                                 self.elapsed_before + time.monotonic() - self.t0, rev=self.rev)
+                                 self.elapsed_before + time.monotonic() - self.t0, rev=self.rewinds.rev)
         raw = records.encode_record(records.PROGRESS, self.keys.run, cur.it, record)
         self.writer.submit(lambda: ckpt.append_line(self.run_dir / ckpt.PROGRESS, raw))
         self.endpoint.publish_progress(raw)
@@ -518,30 +503,18 @@ class Coordinator:
         def batch(it, plan, job, M):
             self.publish(it, plan, job=job, M=M)
             cur = self.state.current
-            while not cur.done.wait(0.05):
-                self.events.flush()
-                if stop.is_set():
-                    return None
-                self.expire(cur)
-                self.check_contract()  # a task that breaks [0, b] stops the run, in certification too
+            done = self.wait_batch(cur, stop)
             self.events.flush()
-            return None if stop.is_set() else cur.book
+            return cur.book if done and not stop.is_set() else None
 
         def quarantine(worker, mismatches):
-            with self.state.lock:
-                self.state.workers.quarantined.add(worker)
-                dropped = self.state.current.book.drop_worker(worker)
+            _, dropped = self.state.quarantine(worker, discard=False)
             self.events.emit("worker_quarantined", worker=worker, audited=None, mismatches=mismatches, discarded=0,
-                             leases_dropped=len(dropped))
+                             leases_dropped=dropped)
             log.warning("worker %s quarantined: a certification sample it sent differs from its re-simulation", worker)
 
-        def verified(right):
-            with self.state.lock:
-                for worker, n in right.items():
-                    self.state.workers.verified[worker] += n
-
         cert = certify_phase.certify(batch, targets, final["iteration"], self.task, self.published_spec, self.config,
-                                     self.run_dir, self.keys.run, quarantine, self.events.emit, verified=verified)
+                                     self.run_dir, self.keys.run, quarantine, self.events.emit, verified=self.state.credit)
         if cert is None:
             return False
         self.endpoint.publish_certificate(records.to_json(cert))

@@ -249,3 +249,19 @@ class RunState:
     def between_batches(self) -> bool:
         """The batch is in (or being updated from): a lease request is worth holding for the next one."""
         return self.phase == Phase.UPDATE or (self.phase == Phase.COLLECT and self.current.book.complete)
+
+    def quarantine(self, worker: str, discard: bool) -> tuple[int, int]:
+        """An audit caught `worker`: refused for the rest of the run, its leases of the current batch
+        dropped and, with discard (training), every sample it delivered in it discarded to be leased
+        again. Returns (samples discarded, leases dropped)."""
+        with self.lock:
+            self.workers.quarantined.add(worker)
+            book = self.current.book
+            discarded = book.discard(worker) + self.workers.freed.pop(worker, 0) if discard else 0
+            return discarded, len(book.drop_worker(worker))
+
+    def credit(self, right: dict[str, int]) -> None:
+        """Audited samples each worker got right (an id on probation graduates with enough)."""
+        with self.lock:
+            for worker, n in right.items():
+                self.workers.verified[worker] += n

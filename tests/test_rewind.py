@@ -68,6 +68,30 @@ def test_no_rewind_past_the_horizon_a_patched_window_or_a_resume(task):
     assert rewind.horizon(30_000, 5) == rewind.REWIND_SAMPLES // 30_000
 
 
+def test_the_runs_rewinds_decide_where_to_within_the_redo_budget_and_say_why_not(task):
+    """coordinator.rewind.Rewinds, the room the run's shell asks: where to return, whether the redo
+    budget allows it, why not, and what a checkpoint keeps of it."""
+    r = rewind.Rewinds(M, L=2, rev=0, first_seen={}, redone=0)
+    for it in range(4):
+        r.closed(closed(task, it, ("liar", "honest"), lie_at=0 if it == 2 else None))
+    assert r.first_seen == {"liar": 0, "honest": 0}  # each worker's first batch, and only its first
+    assert r.ask({"honest"}, 4, task, SEED) == 0 and r.to is None  # no lie of its kept: nothing to return to
+    assert r.ask({"liar"}, 4, task, SEED) == 0 and r.to == 2  # within the budget: 2 redone <= 4 made
+    at, back, redone = r.go_back(4, task, SEED, {"liar"})
+    assert (at, back.it, redone.changed, r.to) == (2, 2, 1, None)
+    assert r.saved() == {"rev": 1, "first_seen": {"liar": 0, "honest": 0}, "redone": 2}
+    # Another liar caught at iteration 3 with a lie in batch 1: 2 + 2 redone > 3 made, so the window is patched.
+    r.history.add(closed(task, 1, ("liar", "honest"), lie_at=1))
+    over = r.ask({"liar"}, 3, task, SEED)
+    assert over == 2 and r.to is None
+    why = r.impossible({"liar"}, 3, over, patched_lag=False)
+    assert why.startswith("the redo budget: 2 more iterations") and "2 already redone" in why
+    assert r.history.start() is None  # patched in place at 3: no rewind returns before it
+    assert r.impossible({"honest"}, 3, 0, patched_lag=False).startswith("the liar delivered samples before")
+    assert r.impossible({"newcomer"}, 3, 0, patched_lag=False) is None  # all its samples patched: nothing left moved
+    assert r.impossible({"newcomer"}, 3, 0, patched_lag=True) == "pipeline_depth 1"
+
+
 def rec(it: int, rev: int | None = None, run: str = "r") -> dict:
     out = {"schema": records.PROGRESS, "run": run, "iteration": it, "time": float(it)}
     return out if rev is None else {**out, "rev": rev}
