@@ -1,7 +1,8 @@
 """One PROPS run on the bus: publish, collect, tell, report, checkpoint, until a stopping rule fires.
 
 The shell of the run. The main thread runs the iteration as a short sequence of named steps; the
-rooms it calls are functions of the run's state (state.py): serving.py answers the bus's queries on
+rooms it calls are functions of the run's state (state.py) and of the search's (search.py: the
+window, the algorithm's state, the rewinds): serving.py answers the bus's queries on
 zenoh threads under the state's one short-held lock, audit.py re-simulates, sizing.py measures M,
 events.py queues what callbacks saw so that no callback ever blocks on the bus, progress.py builds
 the records, rundir.py keeps the run directory, certification.py the held-out certificates; the
@@ -20,7 +21,7 @@ from threadpoolctl import threadpool_limits
 
 from props.algorithms import make_algorithm
 from props.bound import set_threads, warm_up
-from props.replay import Batch, Replay
+from props.replay import Replay
 from props.sampling import FixedGains, SamplingPlan
 from props.termination import TerminationConfig, check_termination
 from protocol import Policy, RunKeys
@@ -29,13 +30,14 @@ from protocol.messages import MAX_SAMPLES
 from protocol import records
 from rollout_worker.tasks import make_task, published_spec
 
-from . import audit, certification, certify_phase, rewind, update
+from . import audit, certification, certify_phase, rewind
 from . import checkpoint as ckpt
 from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig
 from .events import EventLog
 from .leases import LeaseBook
 from .progress import final_record, progress_record
 from .rundir import RunDir
+from .search import Search
 from .serving import Serving
 from . import sizing
 from .sizing import Sizer
@@ -62,24 +64,21 @@ class Coordinator:
         self.dir = RunDir(self.config, self.task, self.alg)
         self.run_dir = self.dir.path
         self.endpoint: CoordinatorEndpoint | None = None  # while run() is on the bus
-        # The closed batches a caught liar's rewind may return to, with who delivered each sample, the
-        # revision and the redo budget (rewind.py). The batches in memory only: those from before a
-        # --resume are not attributed (docs/protocol.md, "Audits").
-        self.rewinds = rewind.Rewinds(self.config.M, self.config.L)
-        self.previous_window: Replay | None = None  # the window tell_beside used (recompute_window replaces replay)
         self.audited = 0  # samples re-simulated by audits
         self.draws_ahead: ExpectedDraws | None = None  # the next training batch's, computed while this one is collected
-        self.alpha_hints: tuple = (None, None)  # the last in-run bound's (cost, collision) alphas
-        self.history_predicted: float | None = None
         self.elapsed_before = 0.0
         self.t0 = time.monotonic()
         # --batch-seconds on a fresh run: M is measured while iteration 0 is drawn (size_batch).
         self.needs_sizing = bool(self.config.batch_seconds) and certify_only is None and not resume
         self.certify_default = self.config.certify_samples == -1  # "10 M" of the M found, once sized (resolved keeps -1)
-        self.iteration, self.alg_state, self.replay = 0, None, Replay(self.config.L)
+        # The closed batches a caught liar's rewind may return to, with who delivered each sample, the
+        # revision and the redo budget (rewind.py). The batches in memory only: those from before a
+        # --resume are not attributed (docs/protocol.md, "Audits").
+        self.search = Search(self.alg, self.config, self.task, 0, None, Replay(self.config.L),
+                             rewind.Rewinds(self.config.M, self.config.L))
         rejected = lease_counts = None
         if certify_only is not None:
-            self.iteration = int(certify_only[0]["iteration"])
+            self.search.iteration = int(certify_only[0]["iteration"])
         elif resume:
             r = self.dir.load(self.keys.run)
             for line in r.skipped:
@@ -87,15 +86,15 @@ class Coordinator:
             if r.skipped:
                 log.warning("--resume %s: resuming from %s (iteration %d), the newest whole checkpoint", self.run_dir,
                             r.generation, r.iteration)
-            self.iteration, self.alg_state, self.replay = r.iteration, r.alg_state, r.replay
-            rejected, lease_counts = r.rejected, r.lease_counts
-            self.history_predicted, self.alpha_hints, self.elapsed_before = r.predicted, r.alpha_hints, r.elapsed_s
-            self.rewinds = rewind.Rewinds(self.config.M, self.config.L, r.rev, r.first_seen, r.redone)
+            self.search = Search(self.alg, self.config, self.task, r.iteration, r.alg_state, r.replay,
+                                 rewind.Rewinds(self.config.M, self.config.L, r.rev, r.first_seen, r.redone),
+                                 r.predicted, r.alpha_hints)
+            rejected, lease_counts, self.elapsed_before = r.rejected, r.lease_counts, r.elapsed_s
         else:
             mu0, sigma0 = self.task.default_policy()
-            self.alg_state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
+            self.search.alg_state = self.alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
             self.dir.create()
-        self.state = RunState(IterationState.nothing(self.iteration, self.task.n))
+        self.state = RunState(IterationState.nothing(self.search.iteration, self.task.n))
         if certify_only is not None:
             self.state.finished_reason = certify_only[0].get("stopped_by") or {}
         if rejected is not None:
@@ -118,7 +117,19 @@ class Coordinator:
             return algorithm
         return make_algorithm(self.config.algorithm, self.config.algorithm_hyperparameters())
 
-    # What tools and tests read of a live run (the state itself is self.state).
+    # What tools and tests read of a live run (the state itself is self.state, the search self.search).
+    @property
+    def iteration(self) -> int:
+        return self.search.iteration
+
+    @property
+    def alg_state(self):
+        return self.search.alg_state
+
+    @property
+    def replay(self) -> Replay:
+        return self.search.replay
+
     @property
     def current(self) -> IterationState:
         return self.state.current
@@ -146,13 +157,14 @@ class Coordinator:
     def checkpoint(self, finished: bool = False, now: bool = False) -> None:
         """The run as it is, saved by the writer thread (in order after the writes before it), or at
         once (now: before the run is on the bus)."""
-        args = (self.keys.run, self.iteration, self.alg_state, self.replay, {
+        search = self.search
+        args = (self.keys.run, search.iteration, search.alg_state, search.replay, {
             "rejected": dict(self.state.rejected),
             "lease_counts": dict(self.state.lease_counts),
-            "predicted": self.history_predicted,
-            "alpha_hints": self.alpha_hints,
+            "predicted": search.predicted,
+            "alpha_hints": search.alpha_hints,
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
-            **self.rewinds.saved(),
+            **search.rewinds.saved(),
         })
         if now:
             self.dir.save(*args, finished=finished)
@@ -210,14 +222,15 @@ class Coordinator:
         warm_up(None if self.needs_sizing else self.config.L * self.config.M)  # while the first batch is out: the first update would pay for it
         if self.needs_sizing and not self.size_batch(stop):
             return None
+        search = self.search
         while True:
-            beside = self.tell_beside()
+            beside = search.tell_beside()
             if not self.collect(stop):
                 return None
             # A liar caught with samples in a closed batch: back to the first such batch, drawn
             # honestly, and on from there (rewind.py); else this batch joins the replay.
-            done = self.rewind() if self.rewinds.to is not None else self.close_batch()
-            ahead = self.tell(beside)
+            done = self.rewind() if search.rewinds.to is not None else self.close_batch()
+            ahead = search.tell(beside)
             if ahead is not None:
                 # Workers start on the next batch while this one is certified and reported. If
                 # the stopping rule then fires, that batch is abandoned: wasted, never wrong.
@@ -231,9 +244,7 @@ class Coordinator:
                 reasons["stop_requested"] = True
             if any(reasons.values()) or ahead is None:
                 return self.conclude(done, record, reasons)
-            self.alg_state, info = ahead
-            self.history_predicted = info.get("bound") if isinstance(info, dict) else None
-            self.iteration += 1
+            search.advance(ahead)
             self.checkpoint()
 
     # size the batch (--batch-seconds, sizing.py): M measured on iteration 0 itself
@@ -253,12 +264,12 @@ class Coordinator:
         sized = sizer.size(now, by_worker, self.state.workers.quarantined, self.config.M, cur.plan.antithetic)
         with lock:
             cur.book.shrink(sized.M)
-        self.rewinds.resize(sized.M, self.config.L)
+        self.search.rewinds.resize(sized.M, self.config.L)
         certify_samples = min(10 * sized.M, MAX_SAMPLES) if self.certify_default else self.config.certify_samples
-        self.config = dataclasses.replace(self.config, M=sized.M, certify_samples=certify_samples)
+        self.config = self.search.config = dataclasses.replace(self.config, M=sized.M, certify_samples=certify_samples)
         if not self.config.algorithm.startswith(CUSTOM_ALGORITHM):
-            self.alg = self.dir.alg = make_algorithm(self.config.algorithm, self.config.algorithm_hyperparameters())
-            self.alg_state = sizing.same_first_policy(self.alg, self.task, cur.plan)
+            self.alg = self.dir.alg = self.search.alg = make_algorithm(self.config.algorithm, self.config.algorithm_hyperparameters())
+            self.search.alg_state = sizing.same_first_policy(self.alg, self.task, cur.plan)
         self.dir.write_config(self.config)
         self.checkpoint()
         self.events.emit("batch_sized", it=0, M=sized.M, batch_seconds=sizer.seconds, rollouts_per_s=sized.rollouts_per_s,
@@ -291,7 +302,7 @@ class Coordinator:
         policy = Policy(
             run=self.keys.run, it=it, job=job, task=self.published_spec, algorithm=self.config.algorithm,
             M=M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
-            b=float(self.task.cost_bound), rev=self.rewinds.rev,
+            b=float(self.task.cost_bound), rev=self.search.rewinds.rev,
         )
         draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
         if self.draws_ahead is not None and self.draws_ahead.key == draws.key:
@@ -322,7 +333,7 @@ class Coordinator:
             if stop.is_set() or not self.wait_batch(cur, stop, pending):  # (stop: also between batches that fill fast)
                 return False
             pending = pending and not self.draws_ahead.ready.all()  # a batch reopened by an audit: go on with them
-            if not self.audit(cur) or self.rewinds.to is not None:
+            if not self.audit(cur) or self.search.rewinds.to is not None:
                 break
         self.events.flush()
         return True
@@ -376,8 +387,9 @@ class Coordinator:
             liars = set(verdict.liars)
             # Lies in a batch already told move every policy after it: with the update beside the
             # collection (pipeline_depth 1) the redo would differ, so there the window is patched.
-            over = 0 if cur.job != "train" or self.config.pipeline_depth else self.rewinds.ask(liars, cur.it, self.task, self.config.seed)
-            if self.rewinds.to is not None:
+            rewinds = self.search.rewinds
+            over = 0 if cur.job != "train" or self.config.pipeline_depth else rewinds.ask(liars, cur.it, self.task, self.config.seed)
+            if rewinds.to is not None:
                 return True  # this batch is abandoned: the run draws it again later
             with self.state.lock:
                 if not cur.book.complete:  # (a probation liar's results never counted: the batch may be whole)
@@ -392,14 +404,12 @@ class Coordinator:
         batch files get a new revision at the next checkpoint. The policies the lies moved stay
         moved: the event says so, and no later rewind returns past this point. over_budget: the
         iterations the rewind would have drawn again, beyond the redo budget (rewind.within_budget)."""
-        self.replay, redone = audit.recompute_window(self.task, self.config.seed, self.replay, self.iteration,
-                                                     self.rewinds.history.sources(), liars)
-        lag = bool(self.config.pipeline_depth) and any(r.changed for r in redone)
-        why = self.rewinds.impossible(liars, self.iteration, over_budget, lag)
+        redone, why = self.search.patch(liars, over_budget)
+        it = self.search.iteration
         if why is not None:
-            self.events.emit("rewind_impossible", it=self.iteration, workers=sorted(liars), why=why)
+            self.events.emit("rewind_impossible", it=it, workers=sorted(liars), why=why)
             log.warning("iteration %d: %s cannot be rewound past (%s): its samples in the window are recomputed, the "
-                        "policies its lies moved stay moved", self.iteration, ", ".join(sorted(liars)), why)
+                        "policies its lies moved stay moved", it, ", ".join(sorted(liars)), why)
         for r in redone:
             self.writer.submit(lambda it=r.it: self.dir.revise(it))  # in order with the saves (the writer's PartStore)
             self.events.emit("window_recomputed", it=r.it, workers=r.workers, samples=r.samples, changed=r.changed)
@@ -410,17 +420,10 @@ class Coordinator:
         cur = self.state.current
         with self.state.lock:
             self.state.phase = Phase.UPDATE
-            book = cur.book
-            for name, v in book.counts.items():
+            for name, v in cur.book.counts.items():
                 self.state.lease_counts[name] += v
         cur.wall = time.monotonic() - cur.started
-        batch = Batch(plan=cur.plan, xi=book.xi.copy(), costs=book.costs.copy(), collided=book.collided.copy(), b=float(self.task.cost_bound))
-        self.previous_window = self.replay  # what tell_beside must have used (recompute_window replaces it)
-        source, names = book.source.copy(), tuple(book.sources)
-        if cur.job == "train":
-            self.rewinds.closed(rewind.Closed(cur.it, self.alg_state, self.history_predicted, self.alpha_hints, self.replay,
-                                              batch, source, names, cur.wall))
-        self.replay = self.replay.push(batch)
+        self.search.close(cur.it, cur.job, cur.plan, cur.book, cur.wall)
         return cur
 
     # rewind (rewind.py): a liar caught late leaves no trace
@@ -428,41 +431,25 @@ class Coordinator:
         """Back to the state that drew batch rewinds.to, that batch with the liars' samples simulated
         here: what the run would have had without them. The batches after it are drawn again, under
         a new revision; their files and progress records are superseded (docs/protocol.md, "Rewinds")."""
-        was = self.iteration
-        at, closed, redone = self.rewinds.go_back(was, self.task, self.config.seed, set(self.state.workers.quarantined))
         with self.state.lock:
             self.state.phase = Phase.UPDATE
-        self.iteration, self.alg_state = at, closed.alg_state
-        self.history_predicted, self.alpha_hints = closed.predicted, closed.alpha_hints
-        self.replay = self.previous_window = closed.before.push(closed.batch)
-        for it in range(at, was):  # their batch files hold what the lies made: the next save writes new revisions
+            quarantined = set(self.state.workers.quarantined)
+        back, rewinds = self.search.go_back(quarantined), self.search.rewinds
+        for it in range(back.at, back.was):  # their batch files hold what the lies made: the next save writes new revisions
             self.writer.submit(lambda it=it: self.dir.revise(it))
-        self.events.emit("rewound", it=at, abandoned=was, rev=self.rewinds.rev, redone=self.rewinds.redone, workers=sorted(self.state.workers.quarantined),
-                         samples=redone.samples if redone else 0, changed=redone.changed if redone else 0)
+        self.events.emit("rewound", it=back.at, abandoned=back.was, rev=rewinds.rev, redone=rewinds.redone,
+                         workers=sorted(quarantined), samples=back.redone.samples if back.redone else 0,
+                         changed=back.redone.changed if back.redone else 0)
         log.warning("rewound to iteration %d (from %d, rev %d): the batches after it are drawn again without the lies",
-                    at, was, self.rewinds.rev)
-        return closed
-
-    # tell (update.py): the next policy, ahead of the report or beside the collection (pipeline_depth 1)
-    def tell_beside(self) -> update.Beside | None:
-        if not self.config.pipeline_depth:
-            return None
-        return update.tell_beside(self.alg, self.alg_state, self.replay, self.iteration, self.config.max_iterations)
-
-    def tell(self, beside: update.Beside | None):
-        if beside is not None:
-            return update.beside_result(self.alg, beside, self.previous_window)
-        return update.tell_ahead(self.alg, self.alg_state, self.replay, self.iteration, self.config.max_iterations)
+                    back.at, back.was, rewinds.rev)
+        return back.closed
 
     # report: the in-run bound of the policy that drew the batch, published and written
     def report(self, cur: IterationState) -> dict:
-        # The searches for alpha start from the last iteration's (checkpointed, so a resumed run
-        # computes exactly as an uninterrupted one). The algorithm's own inrun_bound: a custom one is honoured.
-        bounds = self.alg.inrun_bound(self.alg_state, self.replay, self.config.delta, alpha_hints=self.alpha_hints)
-        self.alpha_hints = (bounds[0].alpha, bounds[1].alpha)
-        record = progress_record(self.config, self.task, self.replay.newest, bounds, self.history_predicted,
-                                 self.alg.policy(self.alg_state), self.state, self.audited, cur.wall,
-                                 self.elapsed_before + time.monotonic() - self.t0, rev=self.rewinds.rev)
+        search = self.search
+        record = progress_record(self.config, self.task, search.replay.newest, search.inrun_bound(), search.predicted,
+                                 self.alg.policy(search.alg_state), self.state, self.audited, cur.wall,
+                                 self.elapsed_before + time.monotonic() - self.t0, rev=search.rewinds.rev)
         raw = records.encode_record(records.PROGRESS, self.keys.run, cur.it, record)
         self.writer.submit(lambda: ckpt.append_line(self.run_dir / ckpt.PROGRESS, raw))
         self.endpoint.publish_progress(raw)

@@ -334,3 +334,53 @@ def test_a_new_ids_lie_never_counts_its_results_wait_for_their_audit(room, task)
         rest = serving.lease_reply(LeaseRequest(run=RUN, it=0, worker="old", rate=0.0), time.monotonic())
         _, completed = serving.submission(results(task, cur, rest, "old"))
     assert completed is cur and not np.any(cur.book.source == cur.book.sources.index("new-liar"))  # none of its results
+
+
+def delivered_book(task, plan, it: int, workers: tuple[str, ...], lie: str | None = None) -> LeaseBook:
+    """A complete LeaseBook of batch `it`, its samples delivered by `workers` in turn (the real grant
+    and accept), those of `lie` with halved costs."""
+    book, turn = LeaseBook(M, task.n, LeasePolicy(first_size=4, max_size=4)), 0
+    while not book.complete:
+        worker, turn = workers[turn % len(workers)], turn + 1
+        rec = book.grant(worker, rate=0.0, workers=len(workers), now=0.0)
+        idx = np.arange(rec.start, rec.stop)
+        xi = draw_gains(plan, SEED, it, idx)
+        sim = task.simulate(xi, context_seeds(SEED, it, idx))
+        book.accept(rec, rec.start, xi, sim.costs * (0.5 if worker == lie else 1.0), sim.collided)
+    return book
+
+
+def test_the_search_closes_tells_and_rewinds_without_a_bus_and_a_rewound_search_retraces_the_honest_one(task):
+    """coordinator.search.Search, the iteration's algorithm side: batches close into the window, the
+    next policy is told, the in-run bound taken; a liar caught in batch 1 at batch 3 sends the search
+    back to the state that drew batch 1, whose next steps are those of a search that never met it."""
+    from coordinator import rewind
+    from coordinator.search import Search
+    from props.algorithms import make_algorithm
+    from props.replay import Replay
+
+    cfg = RunConfig(task="quadratic", M=M, L=2, seed=SEED, max_iterations=100).resolved()
+
+    def search() -> Search:
+        alg = make_algorithm(cfg.algorithm, cfg.algorithm_hyperparameters())
+        mu0, sigma0 = task.default_policy()
+        return Search(alg, cfg, task, 0, alg.init(np.asarray(mu0, float), np.asarray(sigma0, float)), Replay(cfg.L),
+                      rewind.Rewinds(cfg.M, cfg.L))
+
+    def step(s: Search, lie: str | None) -> tuple:
+        plan = s.alg.plan(s.alg_state)
+        s.close(s.iteration, "train", plan, delivered_book(task, plan, s.iteration, ("a", "b"), lie), wall=0.1)
+        bounds = s.inrun_bound()
+        s.advance(s.tell(s.tell_beside()))
+        return plan.mu.tobytes(), bounds[0].value
+
+    honest, lied = search(), search()
+    path = [step(honest, None) for _ in range(4)]
+    assert [step(lied, lie) for lie in (None, "b", None)] != path[:3]  # the lie moved the policies after it
+    assert lied.rewinds.ask({"b"}, lied.iteration, task, SEED) == 0 and lied.rewinds.to == 1
+    back = lied.go_back({"b"})
+    assert (back.at, back.was, lied.iteration, lied.rewinds.rev) == (1, 3, 1, 1) and back.redone.changed > 0
+    # Batch 1 is in the window as an honest run has it (the liar's samples simulated here): the
+    # search told from it retraces the honest one, policy for policy and bound for bound.
+    lied.advance(lied.tell(lied.tell_beside()))
+    assert [step(lied, None) for _ in range(2)] == path[2:4]
