@@ -187,6 +187,15 @@ def targets(final: dict, gains=None, until: Until | None = None) -> Targets:
     return Targets([("policy", plan), ("controller", FixedGains(plan.mu if gains is None else np.asarray(gains, float)))], until)
 
 
+def of_run(config, final: dict) -> list:
+    """What `props-coord start` certifies: the final Gaussian policy, and its mean gains (the
+    controller a robot runs), under --certify-until when set; none with certify_samples = 0."""
+    if config.certify_samples == 0:
+        return []
+    until = getattr(config, "certify_until", None)  # RunConfig's --certify-until, where it has one
+    return targets(final, gains=None, until=parse_until(until) if isinstance(until, str) else until)
+
+
 # ---- the request, its blocks and its deltas ----------------------------------------------------------
 
 

@@ -24,7 +24,7 @@ from props.bound import set_threads, warm_up
 from props.replay import Replay
 from props.sampling import FixedGains, SamplingPlan
 from props.termination import TerminationConfig, check_termination
-from protocol import Policy, RunKeys
+from protocol import RunKeys
 from protocol.endpoints.coordinator import CoordinatorEndpoint, CoordinatorHandlers
 from protocol.messages import MAX_SAMPLES
 from protocol import records
@@ -32,20 +32,19 @@ from rollout_worker.tasks import make_task, published_spec
 
 from . import audit, certification, certify_phase, rewind
 from . import checkpoint as ckpt
+from .batches import Batches
 from .config import CUSTOM_ALGORITHM, ConfigError, RunConfig
 from .events import EventLog
-from .leases import LeaseBook
 from .progress import final_record, progress_record
 from .rundir import RunDir
 from .search import Search
 from .serving import Serving
 from . import sizing
 from .sizing import Sizer
-from .state import ExpectedDraws, IterationState, Phase, RunState
+from .state import IterationState, Phase, RunState
 from .writer import Writer
 
 log = logging.getLogger("props.coordinator")
-DRAWS_STEP = 4096  # rows of the next batch's draws computed at a time (~1.6 ms holding the interpreter lock)
 
 
 class Coordinator:
@@ -65,7 +64,6 @@ class Coordinator:
         self.run_dir = self.dir.path
         self.endpoint: CoordinatorEndpoint | None = None  # while run() is on the bus
         self.audited = 0  # samples re-simulated by audits
-        self.draws_ahead: ExpectedDraws | None = None  # the next training batch's, computed while this one is collected
         self.elapsed_before = 0.0
         self.t0 = time.monotonic()
         # --batch-seconds on a fresh run: M is measured while iteration 0 is drawn (size_batch).
@@ -105,6 +103,9 @@ class Coordinator:
         self.serving = Serving(self.state, self.keys.run, float(self.task.cost_bound), self.events,
                                lambda: {"config": self.config.to_dict(), "task_spec": self.task.spec},
                                probation=self.config.audit_fraction > 0, auditor=self.auditor)
+        c = self.config
+        self.batches = Batches(self.keys.run, c.seed, c.algorithm, c.lease, self.task, self.published_spec, self.state,
+                               self.events, self.serving)
         self.writer = Writer()  # progress lines and checkpoints, in order, off the critical path
         if certify_only is None and not resume and not self.needs_sizing:
             self.checkpoint(now=True)  # so that a run killed during its first batch resumes too (sized runs: once M is known)
@@ -181,6 +182,7 @@ class Coordinator:
             lease=s.on_lease, submit=s.on_submit, policy=s.on_policy, status=s.on_status, stop=s.on_stop,
             worker=s.worker_seen))
         self.events.publish = self.endpoint.publish_event
+        self.batches.endpoint = self.endpoint
         # One BLAS thread for the whole run: L-BFGS-B's small products gain nothing from threads, an
         # OpenBLAS thread spinning beside the local workers made updates 5-8x slower on 2 cores, and
         # setting the limit per update cost 0.5-4 ms each time (threadpoolctl scans the libraries).
@@ -189,7 +191,7 @@ class Coordinator:
             if self.certify_only is None:
                 self.events.emit("run_started", config=self.config.to_dict(), resumed_at=self.iteration)
                 final = self.train(stop)
-                targets = self.certification_targets(final) if final is not None else []
+                targets = certification.of_run(self.config, final) if final is not None else []
             else:
                 final, targets = self.certify_only
             # Held out: certification samples come after the policy is fixed, from streams no
@@ -202,7 +204,7 @@ class Coordinator:
             blas.restore_original_limits()
             self.writer.close()  # what is queued lands (a failure after the last flush stays unraised: it was not needed)
             if self.state.finished_reason:
-                self.linger(stop)
+                self.batches.linger(stop)
             self.endpoint.close()
             # After the queryables are gone (and a callback already running has finished), so that no
             # refusal is counted but never published or written, and no lease request is left held.
@@ -253,7 +255,8 @@ class Coordinator:
         --resume keeps) and checkpoint. False when stopped meanwhile (nothing checkpointed: the run
         starts again)."""
         cur, sizer, lock = self.state.current, Sizer(self.config.batch_seconds), self.state.lock
-        now = sizing.measure(sizer, cur, lock, stop, lambda: (self.events.flush(), self.expire(cur), self.check_contract()))
+        b = self.batches
+        now = sizing.measure(sizer, cur, lock, stop, lambda: (self.events.flush(), b.expire(cur), b.check_contract()))
         if now is None:
             return False
         # Audited before they count: a liar caught is quarantined, its samples discarded and
@@ -281,93 +284,24 @@ class Coordinator:
                 cur.done.set()
         return True
 
-    def linger(self, stop: threading.Event, grace_s: float = 5.0) -> None:
-        """Keep answering "finished" for a moment so workers learn the run ended and leave cleanly."""
-        end = time.monotonic() + grace_s
-        while time.monotonic() < end and not stop.is_set():
-            with self.state.lock:
-                if not self.state.workers.tokens:
-                    return
-            self.events.flush()
-            time.sleep(0.05)
-
-    # publish: a new lease book and the policy of iteration `it`
+    # publish (batches.py): a new lease book and the policy of iteration `it`, of the run's M by default
     def publish(self, it: int, plan: SamplingPlan | FixedGains, job: str = "train", M: int | None = None,
                 whole: bool = True) -> None:
-        """A batch of M samples (default the run's M) of `plan`; job "train", or a certification job
-        (protocol.messages.JOBS) whose samples come from the certification streams. whole: the
-        expected gains of every index now (False: as submissions arrive, for the sizing batch of
-        MAX_SAMPLES, most of which is never leased)."""
-        M = M or self.config.M
-        policy = Policy(
-            run=self.keys.run, it=it, job=job, task=self.published_spec, algorithm=self.config.algorithm,
-            M=M, seed=self.config.seed, mu=plan.mu, factor=plan.factor, antithetic=plan.antithetic,
-            b=float(self.task.cost_bound), rev=self.search.rewinds.rev,
-        )
-        draws = ExpectedDraws(self.config.seed, it, M, plan.n, plan.antithetic, policy.purpose)
-        if self.draws_ahead is not None and self.draws_ahead.key == draws.key:
-            draws = self.draws_ahead
-        self.draws_ahead = None
-        if whole:
-            draws.publish(plan)
-        s = self.state
-        with s.lock:
-            # Workers are offered their previous range again: they prepared its seed-only work.
-            book = LeaseBook(M, self.task.n, self.config.lease, s.current.book.first_ranges())
-            s.current = IterationState(it, plan, policy, book, time.monotonic(), draws)
-            s.workers.new_batch()
-            s.phase = Phase.COLLECT
-        self.endpoint.publish_policy(policy.encode())
-        self.serving.answer_parked()
+        self.batches.publish(it, plan, M or self.config.M, self.search.rewinds.rev, job=job, whole=whole)
 
-    # collect: wait until every sample index is in, expiring leases meanwhile
+    # collect: wait until every sample index is in and audited, expiring leases meanwhile (batches.py)
     def collect(self, stop: threading.Event) -> bool:
         """Until every sample index is in and the audit of the batch found no liar; False when stopped."""
-        cur = self.state.current
-        # The next batch's draws, while the workers simulate this one (off the critical path; a
-        # batch published with other parameters, after a certification or a resize, computes its own).
-        pending = cur.job == "train" and cur.plan is not None
-        if pending:
-            self.draws_ahead = ExpectedDraws(self.config.seed, cur.it + 1, self.config.M, cur.plan.n, cur.plan.antithetic)
+        cur, batches = self.state.current, self.batches
+        drawing = batches.draw_ahead(cur, self.config.M)  # the next batch's draws, while the workers simulate this one
         while True:
-            if stop.is_set() or not self.wait_batch(cur, stop, pending):  # (stop: also between batches that fill fast)
+            if stop.is_set() or not batches.wait(cur, stop, drawing):  # (stop: also between batches that fill fast)
                 return False
-            pending = pending and not self.draws_ahead.ready.all()  # a batch reopened by an audit: go on with them
+            drawing = drawing and batches.drawing()  # a batch reopened by an audit: go on with them
             if not self.audit(cur) or self.search.rewinds.to is not None:
                 break
         self.events.flush()
         return True
-
-    def wait_batch(self, cur: IterationState, stop: threading.Event, draws_pending: bool = False) -> bool:
-        """Until every sample index of `cur` is in, expiring leases and flushing events meanwhile,
-        and computing the next batch's draws while draws_pending; False when stopped."""
-        while not cur.done.wait(0.0 if draws_pending else 0.05):
-            if draws_pending:
-                draws_pending = not self.draws_ahead.advance(DRAWS_STEP)
-            self.events.flush()
-            if stop.is_set():
-                return False
-            self.expire(cur)
-            self.check_contract()  # a task that breaks [0, b] stops the run, in certification too
-        return True
-
-    def check_contract(self) -> None:
-        """Samples refused as outside the cost contract, simulated here: if the task itself breaks it,
-        no worker can deliver the batch, and the run stops (TaskContractError) instead of waiting."""
-        with self.state.lock:
-            suspects, self.state.suspects = self.state.suspects, []
-        for it, j, xi, purpose in suspects:
-            why = audit.contract_breach(self.task, self.config.seed, it, j, xi, purpose)
-            if why is not None:
-                raise audit.TaskContractError(why)
-
-    def expire(self, cur: IterationState) -> None:
-        """Leases past their deadline closed: their indices are free again, their holders struck."""
-        with self.state.lock:
-            expired = cur.book.expire(time.monotonic())
-        for rec in expired:
-            self.state.workers.strikes[rec.worker] += 1
-            self.events.emit("lease_expired", lease=rec.lease, worker=rec.worker, start=rec.start, stop=rec.stop, why="deadline")
 
     # audit (audit.py): re-simulate an unpredictable share of every worker's samples before the batch is used
     def audit(self, cur: IterationState) -> bool:
@@ -468,14 +402,6 @@ class Coordinator:
         ckpt.save_arrays(self.run_dir / ckpt.FINAL_BATCH, xi=last.xi, costs=last.costs, collided=last.collided)
         return final
 
-    def certification_targets(self, final: dict) -> list:
-        """What `start` certifies: the final Gaussian policy, and its mean gains (the controller a
-        robot runs), under --certify-until when set; none with certify_samples = 0."""
-        if self.config.certify_samples == 0:
-            return []
-        until = getattr(self.config, "certify_until", None)  # RunConfig's --certify-until, where it has one
-        return certification.targets(final, gains=None, until=certification.parse_until(until) if isinstance(until, str) else until)
-
     # certify: the next claim of the run's ledger, its blocks through the same leases, acks and backups as a batch
     def certify(self, stop: threading.Event, final: dict, targets: list) -> bool:
         """Certificates of `targets` (certification.Targets, or [(name, plan or FixedGains)]) as the next
@@ -488,11 +414,7 @@ class Coordinator:
         targets = targets if isinstance(targets, certification.Targets) else certification.Targets(targets)
 
         def batch(it, plan, job, M):
-            self.publish(it, plan, job=job, M=M)
-            cur = self.state.current
-            done = self.wait_batch(cur, stop)
-            self.events.flush()
-            return cur.book if done and not stop.is_set() else None
+            return self.batches.job(stop, it, plan, job, M, self.search.rewinds.rev)
 
         def quarantine(worker, mismatches):
             _, dropped = self.state.quarantine(worker, discard=False)
