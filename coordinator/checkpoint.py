@@ -1263,6 +1263,72 @@ def _final_report(run_dir: Path, name: str) -> FileReport:
     return FileReport(name, "ok", "readable (no manifest vouches for it)", sha256(data), len(data))
 
 
+def _doctor_key(run_dir: Path, key, files: list) -> tuple:
+    """doctor's state key: the run directory's (FROM_RUN_DIR) or the one given, reported in `files`;
+    (the key or None, why the run directory's was refused or None)."""
+    if key is FROM_RUN_DIR:
+        if not os.path.lexists(run_dir / STATE_KEY):
+            files.append(FileReport(STATE_KEY, "absent", "no state key: checkpoints are not signed"))
+            return None, None
+        try:
+            key = load_state_key(run_dir / STATE_KEY)
+        except StateKeyError as e:
+            files.append(FileReport(STATE_KEY, "damaged", e.reason))
+            return None, e
+        files.append(FileReport(STATE_KEY, "ok", f"{SIGNATURE_ALG} key id {key.id}, mode 0600 or narrower"))
+    elif key is not None:
+        files.append(FileReport(str(key.path), "ok", f"{SIGNATURE_ALG} key id {key.id} (given)"))
+    return key, None
+
+
+def _doctor_config(run_dir: Path, files: list):
+    """config.json and its copy reported in `files`; the config of the first that parses (None: neither)."""
+    config = None
+    for name in (CONFIG, CONFIG_COPY):
+        f = _file_report(run_dir, name)
+        if f.status == "ok":
+            try:
+                parsed = json.loads((run_dir / name).read_bytes())
+                config = config or (parsed.get("config") if isinstance(parsed, dict) else None)
+            except (OSError, ValueError) as e:
+                f = FileReport(name, "damaged", f"not valid JSON ({e})", f.sha256, f.size)
+        files.append(f)
+    return config
+
+
+def _doctor_generation(run_dir: Path, g: str, key, key_error, expect, check) -> tuple:
+    """One checkpoint generation examined: (its GenerationReport, the checkpoint when loadable, else
+    what a resume passes over in it, or None for a second generation not written yet)."""
+    path = run_dir / g
+    if not path.exists():
+        first = g == PREVIOUS and (run_dir / CHECKPOINT).exists()  # a second generation comes with the second checkpoint
+        found = GenerationReport(g, "absent" if first else "missing", reason="not written yet" if first else "")
+        return found, None, None if first else Skipped(path, "missing", path)
+    try:
+        if key_error is not None:
+            raise CheckpointError(key_error.path, f"the state key is refused: {key_error.reason}")
+        body, _ = _read_manifest_file(path, key)
+    except CheckpointError as e:
+        return GenerationReport(g, "refused", reason=f"{e.path}: {e.reason}"), None, Skipped(e.path, e.reason, path)
+    parts = []
+    for e in [body["config"], body["state"]["arrays"], *body["batches"]]:
+        parts.append(_file_report(run_dir, e["file"], e))
+        if has_copy(e["file"]):
+            copy = _file_report(run_dir, copy_file(e["file"]), e)
+            if copy.status == "missing" and body["version"] < 3:
+                copy = FileReport(copy.file, "absent", "format 2 wrote no copies")
+            parts.append(copy)
+    base = dict(iteration=body["iteration"], finished=body["finished"], version=body["version"],
+                signed_by=(body.get("signature") or {}).get("key_id"), parts=tuple(parts))
+    try:
+        loaded = _load_generation(run_dir, g, key, expect, lenient=True)
+        if check is not None:
+            _run_check(check, loaded)
+    except CheckpointError as e:
+        return GenerationReport(g, "refused", reason=f"{e.path}: {e.reason}", **base), None, Skipped(e.path, e.reason, path)
+    return GenerationReport(g, "recoverable" if loaded.skipped else "intact", **base), loaded, None
+
+
 def doctor(run_dir: Path, *, key=FROM_RUN_DIR, check: Callable[[LoadedCheckpoint], object] | None = None) -> DoctorReport:
     """What in the run directory is intact and what --resume could recover: config.json and its copy,
     the state key, each checkpoint generation with each part (and copy) against its hash, the logs,
@@ -1285,30 +1351,8 @@ def doctor(run_dir: Path, *, key=FROM_RUN_DIR, check: Callable[[LoadedCheckpoint
         files.append(FileReport(OLD_CHECKPOINT, "damaged", "checkpoint format 1 (a pickle) of an older version: never "
                                                            "loaded; start a new run in another directory"))
         return report(files, [], code=EXIT_DATAERR, summary="an older version's checkpoint: nothing this version can resume")
-    key_error = None
-    if key is FROM_RUN_DIR:
-        if os.path.lexists(run_dir / STATE_KEY):
-            try:
-                key = load_state_key(run_dir / STATE_KEY)
-                files.append(FileReport(STATE_KEY, "ok", f"{SIGNATURE_ALG} key id {key.id}, mode 0600 or narrower"))
-            except StateKeyError as e:
-                key, key_error = None, e
-                files.append(FileReport(STATE_KEY, "damaged", e.reason))
-        else:
-            key = None
-            files.append(FileReport(STATE_KEY, "absent", "no state key: checkpoints are not signed"))
-    elif key is not None:
-        files.append(FileReport(str(key.path), "ok", f"{SIGNATURE_ALG} key id {key.id} (given)"))
-    config = None
-    for name in (CONFIG, CONFIG_COPY):
-        f = _file_report(run_dir, name)
-        if f.status == "ok":
-            try:
-                parsed = json.loads((run_dir / name).read_bytes())
-                config = config or (parsed.get("config") if isinstance(parsed, dict) else None)
-            except (OSError, ValueError) as e:
-                f = FileReport(name, "damaged", f"not valid JSON ({e})", f.sha256, f.size)
-        files.append(f)
+    key, key_error = _doctor_key(run_dir, key, files)
+    config = _doctor_config(run_dir, files)
     files += [_log_report(run_dir, PROGRESS), _log_report(run_dir, EVENTS)]
     files += [_final_report(run_dir, n) for n in (FINAL, FINAL_BATCH, CERTIFICATE, CERTIFICATE_BATCH)]
     c = config if isinstance(config, dict) else {}
@@ -1319,45 +1363,13 @@ def doctor(run_dir: Path, *, key=FROM_RUN_DIR, check: Callable[[LoadedCheckpoint
     expect = _Expect(want("run_id", str), want("algorithm", str), want("L", int), want("M", int), None, None)
     gens, resume, skipped = [], None, []  # skipped: what the resume passes over (all, when none is loadable)
     for g in GENERATIONS:
-        path = run_dir / g
-        if not path.exists():
-            first = g == PREVIOUS and (run_dir / CHECKPOINT).exists()  # a second generation comes with the second checkpoint
-            gens.append(GenerationReport(g, "absent" if first else "missing", reason="not written yet" if first else ""))
-            if resume is None and not first:
-                skipped.append(Skipped(path, "missing", path))
-            continue
-        try:
-            if key_error is not None:
-                raise CheckpointError(key_error.path, f"the state key is refused: {key_error.reason}")
-            body, _ = _read_manifest_file(path, key)
-        except CheckpointError as e:
-            gens.append(GenerationReport(g, "refused", reason=f"{e.path}: {e.reason}"))
-            if resume is None:
-                skipped.append(Skipped(e.path, e.reason, path))
-            continue
-        parts = []
-        for e in [body["config"], body["state"]["arrays"], *body["batches"]]:
-            parts.append(_file_report(run_dir, e["file"], e))
-            if has_copy(e["file"]):
-                copy = _file_report(run_dir, copy_file(e["file"]), e)
-                if copy.status == "missing" and body["version"] < 3:
-                    copy = FileReport(copy.file, "absent", "format 2 wrote no copies")
-                parts.append(copy)
-        base = dict(iteration=body["iteration"], finished=body["finished"], version=body["version"],
-                    signed_by=(body.get("signature") or {}).get("key_id"), parts=tuple(parts))
-        try:
-            loaded = _load_generation(run_dir, g, key, expect, lenient=True)
-            if check is not None:
-                _run_check(check, loaded)
-        except CheckpointError as e:
-            gens.append(GenerationReport(g, "refused", reason=f"{e.path}: {e.reason}", **base))
-            if resume is None:
-                skipped.append(Skipped(e.path, e.reason, path))
-            continue
-        gens.append(GenerationReport(g, "recoverable" if loaded.skipped else "intact", **base))
-        if resume is None:
+        examined, loaded, passed_over = _doctor_generation(run_dir, g, key, key_error, expect, check)
+        gens.append(examined)
+        if resume is None and loaded is not None:
             resume = loaded
             skipped += loaded.skipped
+        elif resume is None and passed_over is not None:
+            skipped.append(passed_over)
     if not any(g.version == 3 for g in gens):  # format 2 (or no manifest readable): no copy of config.json expected
         files = [FileReport(f.file, "absent", "format 2 wrote no copies") if f.file == CONFIG_COPY and f.status == "missing"
                  else f for f in files]
