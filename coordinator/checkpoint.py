@@ -1041,14 +1041,21 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
 
     state_entry = body["state"]["arrays"]
     state_arrays = read_npz(run_dir / state_entry["file"], _read_part(run_dir, state_entry, path))
-    rs = body["run_state"]
+    run_state = _run_state_of(body["run_state"], path)
+    store = _store_of(body, raw, name, key, repairs, path)
+    return LoadedCheckpoint(body, path, list(window.values()), body["state"]["values"], state_arrays, run_state, store,
+                            history, skipped if skipped is not None else [], config)
+
+
+def _run_state_of(rs: dict, path: Path) -> dict:
+    """The manifest's run_state (validated already) as the run takes it back."""
     from props.algorithms.base import float_from_data
 
-    try:
-        def opt(v, where):
-            return None if v is None else float_from_data(v, where)
+    def opt(v, where):
+        return None if v is None else float_from_data(v, where)
 
-        run_state = {
+    try:
+        return {
             "rejected": dict(rs["rejected"]), "lease_counts": dict(rs["lease_counts"]),
             "predicted": opt(rs["predicted"], "run_state.predicted"),
             "alpha_hints": tuple(opt(a, "run_state.alpha_hints") for a in rs["alpha_hints"]),
@@ -1058,9 +1065,14 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
         }
     except ValueError as e:
         raise CheckpointError(path, str(e)) from None
-    batches = {e["iteration"]: Part(e["file"], e["sha256"], e["size"]) for e in entries}
+
+
+def _store_of(body: dict, raw: bytes, name: str, key, repairs: dict, path: Path) -> "PartStore":
+    """The parts a loaded generation holds, as the next save starts from (unchanged parts are not written again)."""
+    state_entry = body["state"]["arrays"]
+    batches = {e["iteration"]: Part(e["file"], e["sha256"], e["size"]) for e in body["batches"]}
     state = Part(state_entry["file"], state_entry["sha256"], state_entry["size"])
-    store = PartStore(
+    return PartStore(
         batches=batches,
         config=Part(CONFIG, body["config"]["sha256"], body["config"]["size"]),
         state=state,
@@ -1073,8 +1085,6 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
         repairs=repairs,
         manifest_stat=st if (st := _stat_of(path)) is not None and st[2] == len(raw) else None,
     )
-    return LoadedCheckpoint(body, path, list(window.values()), body["state"]["values"], state_arrays, run_state, store,
-                            history, skipped if skipped is not None else [], config)
 
 
 def read_config(run_dir: Path, *, key=FROM_RUN_DIR) -> tuple[dict, list[Skipped]]:
