@@ -141,79 +141,9 @@ def check_task(task: Task, *, samples: int = 64, seed: int = 0, time_budget_s: f
 
 
 # -- the checks -------------------------------------------------------------------------------------
-class _Checker:
-    def __init__(self, task: Task, samples: int, seed: int, time_budget_s: float, max_rollout_s: float | None):
-        self.task, self.S, self.seed = task, samples, seed
-        self.budget, self.max_rollout_s = time_budget_s, max_rollout_s
-        self.results: dict[str, Check] = {}
-        self.t0 = time.perf_counter()
-        self.n: int | None = None
-        self.b: float | None = None
-        self.steps: int | None = None
-        self.policy: tuple[np.ndarray, np.ndarray] | None = None
-        self.A: SimResult | None = None  # all S rows at once: the reference every grouping is held to
-        self.again_differs: str | None = None  # how the same batch simulated again differed from A
-        self.timings: list[float] = []
-        self.k = samples
-
-    def run(self) -> ConformanceReport:
-        self.attributes()
-        self.default_policy()
-        if self.policy is not None:
-            self.draw()
-            self.outputs()
-        else:
-            self.set("outputs", SKIP, f"not run: {self.missing('outputs')}")
-        self.spec()
-        for name, step in (("bounds", self.bounds), ("collisions", self.collisions), ("determinism", self.determinism),
-                           ("row_independence", self.row_independence), ("prepare", self.prepare),
-                           ("trajectories", self.trajectories), ("speed", self.speed)):
-            why = self.missing(name)
-            if why:
-                self.set(name, SKIP, f"not run: {why}")
-            else:
-                self.guard(name, step)
-        checks = tuple(self.results[c] for c in CHECKS)
-        speed = self.speed_figure() if self.timings else None
-        return ConformanceReport(task=str(_safe(lambda: self.task.name, type(self.task).__name__)),
-                                 version=_safe(lambda: self.task.version, None), samples=self.S, rows=self.k, seed=self.seed,
-                                 checks=checks, speed=speed, seconds=time.perf_counter() - self.t0)
-
-    def missing(self, name: str) -> str | None:
-        """Why check `name` cannot run (a check it builds on failed), or None."""
-        if self.policy is None:
-            return "no gains to simulate (default_policy failed)" if self.n is not None else "the gain count is unknown (attributes failed)"
-        if self.A is None:
-            return "simulate gave no usable result for a batch (outputs failed)"
-        if name in ("bounds", "collisions") and self.b is None:
-            return "cost_bound is not a valid b (attributes failed)"
-        if name in ("row_independence", "prepare", "trajectories") and self.again_differs:
-            return "simulate does not even repeat itself on the same batch (see determinism); fix that first"
-        return None
-
-    def set(self, name: str, status: str, message: str) -> None:
-        self.results[name] = Check(name, status, message)
-
-    def guard(self, name: str, step: Callable[[], str | None]) -> None:
-        """Run one check: it returns its pass message or raises _Fail; anything else the task raises fails it."""
-        try:
-            self.set(name, PASS, step() or "ok")
-        except _Fail as e:
-            self.set(name, FAIL, str(e))
-        except _Skip as e:
-            self.set(name, SKIP, str(e))
-        except Exception as e:  # the task's own code: say what it raised, and where
-            self.set(name, FAIL, f"raised {self.raised(e)}")
-
-    def raised(self, e: BaseException) -> str:
-        """An exception as 'Type: message at file:line', the line in the task's module where there is one."""
-        frames = traceback.extract_tb(e.__traceback__)
-        try:
-            mine = inspect.getsourcefile(type(self.task))
-        except (TypeError, OSError):  # a class without a source file (built in a notebook, exec'd)
-            mine = None
-        at = next((f for f in reversed(frames) if f.filename == mine), frames[-1] if frames else None)
-        return f"{type(e).__name__}: {e}" + (f" (at {at.filename}:{at.lineno})" if at else "")
+class _InterfaceChecks:
+    """The checks of what a task declares and returns: its attributes, default policy, outputs and
+    spec (each records its Check on the _Checker that runs it)."""
 
     # attributes ---------------------------------------------------------------------------------
     def attributes(self) -> None:
@@ -427,6 +357,12 @@ class _Checker:
 
         self.guard("spec", step)
 
+
+
+class _BehaviourChecks:
+    """The checks of how a task behaves on the rows drawn: cost bounds, collisions, determinism, row
+    independence, prepare, trajectories and speed (each returns its pass message or raises _Fail)."""
+
     # bounds and collisions ---------------------------------------------------------------------------
     def bounds(self) -> str:
         b, A = self.b, self.A
@@ -579,6 +515,83 @@ class _Checker:
                         "expires before it is done; shorten the rollout (fewer n_steps, a cheaper model) or give the "
                         "run longer leases ([lease] min_deadline_s)")
         return text
+
+
+class _Checker(_InterfaceChecks, _BehaviourChecks):
+    """One check of a task: the state the checks share, the order they run in, and how a failure is recorded."""
+
+    def __init__(self, task: Task, samples: int, seed: int, time_budget_s: float, max_rollout_s: float | None):
+        self.task, self.S, self.seed = task, samples, seed
+        self.budget, self.max_rollout_s = time_budget_s, max_rollout_s
+        self.results: dict[str, Check] = {}
+        self.t0 = time.perf_counter()
+        self.n: int | None = None
+        self.b: float | None = None
+        self.steps: int | None = None
+        self.policy: tuple[np.ndarray, np.ndarray] | None = None
+        self.A: SimResult | None = None  # all S rows at once: the reference every grouping is held to
+        self.again_differs: str | None = None  # how the same batch simulated again differed from A
+        self.timings: list[float] = []
+        self.k = samples
+
+    def run(self) -> ConformanceReport:
+        self.attributes()
+        self.default_policy()
+        if self.policy is not None:
+            self.draw()
+            self.outputs()
+        else:
+            self.set("outputs", SKIP, f"not run: {self.missing('outputs')}")
+        self.spec()
+        for name, step in (("bounds", self.bounds), ("collisions", self.collisions), ("determinism", self.determinism),
+                           ("row_independence", self.row_independence), ("prepare", self.prepare),
+                           ("trajectories", self.trajectories), ("speed", self.speed)):
+            why = self.missing(name)
+            if why:
+                self.set(name, SKIP, f"not run: {why}")
+            else:
+                self.guard(name, step)
+        checks = tuple(self.results[c] for c in CHECKS)
+        speed = self.speed_figure() if self.timings else None
+        return ConformanceReport(task=str(_safe(lambda: self.task.name, type(self.task).__name__)),
+                                 version=_safe(lambda: self.task.version, None), samples=self.S, rows=self.k, seed=self.seed,
+                                 checks=checks, speed=speed, seconds=time.perf_counter() - self.t0)
+
+    def missing(self, name: str) -> str | None:
+        """Why check `name` cannot run (a check it builds on failed), or None."""
+        if self.policy is None:
+            return "no gains to simulate (default_policy failed)" if self.n is not None else "the gain count is unknown (attributes failed)"
+        if self.A is None:
+            return "simulate gave no usable result for a batch (outputs failed)"
+        if name in ("bounds", "collisions") and self.b is None:
+            return "cost_bound is not a valid b (attributes failed)"
+        if name in ("row_independence", "prepare", "trajectories") and self.again_differs:
+            return "simulate does not even repeat itself on the same batch (see determinism); fix that first"
+        return None
+
+    def set(self, name: str, status: str, message: str) -> None:
+        self.results[name] = Check(name, status, message)
+
+    def guard(self, name: str, step: Callable[[], str | None]) -> None:
+        """Run one check: it returns its pass message or raises _Fail; anything else the task raises fails it."""
+        try:
+            self.set(name, PASS, step() or "ok")
+        except _Fail as e:
+            self.set(name, FAIL, str(e))
+        except _Skip as e:
+            self.set(name, SKIP, str(e))
+        except Exception as e:  # the task's own code: say what it raised, and where
+            self.set(name, FAIL, f"raised {self.raised(e)}")
+
+    def raised(self, e: BaseException) -> str:
+        """An exception as 'Type: message at file:line', the line in the task's module where there is one."""
+        frames = traceback.extract_tb(e.__traceback__)
+        try:
+            mine = inspect.getsourcefile(type(self.task))
+        except (TypeError, OSError):  # a class without a source file (built in a notebook, exec'd)
+            mine = None
+        at = next((f for f in reversed(frames) if f.filename == mine), frames[-1] if frames else None)
+        return f"{type(e).__name__}: {e}" + (f" (at {at.filename}:{at.lineno})" if at else "")
 
     def speed_figure(self) -> Speed:
         best = max(min(self.timings), 1e-9)
