@@ -280,7 +280,7 @@ def test_a_worker_that_joins_a_running_batch_loop_gets_a_share_of_every_batch(tm
         run.thread.join(30)
     finally:
         stop_all(first + second)
-    kept = run.coordinator.rewinds.history.sources()  # who delivered the samples of the batches kept (rewind.py)
+    kept = run.coordinator.search.rewinds.history.sources()  # who delivered the samples of the batches kept (rewind.py)
     sources = {it: v for it, v in kept.items() if it > max(kept) - cfg.L}  # the last L batches
     def delivered(it):  # a name in the list is not enough: a worker whose results were all duplicates is listed too
         source, names = sources[it]
