@@ -90,9 +90,10 @@ class Batches:
         """A certification batch published and waited for: its complete LeaseBook, None when stopped."""
         self.publish(it, plan, M, rev, job=job)
         cur = self.state.current
-        done = self.wait(cur, stop)
+        if not self.wait(cur, stop):
+            return None
         self.events.flush()
-        return cur.book if done and not stop.is_set() else None
+        return None if stop.is_set() else cur.book
 
     def check_contract(self) -> None:
         """Samples refused as outside the cost contract, simulated here: if the task itself breaks it,

@@ -366,13 +366,14 @@ class Coordinator:
         here: what the run would have had without them. The batches after it are drawn again, under
         a new revision; their files and progress records are superseded (docs/protocol.md, "Rewinds")."""
         with self.state.lock:
-            self.state.phase = Phase.UPDATE
             quarantined = set(self.state.workers.quarantined)
-        back, rewinds = self.search.go_back(quarantined), self.search.rewinds
+        back, rewinds = self.search.go_back(quarantined), self.search.rewinds  # (re-simulates: still collecting meanwhile)
+        with self.state.lock:
+            self.state.phase = Phase.UPDATE
         for it in range(back.at, back.was):  # their batch files hold what the lies made: the next save writes new revisions
             self.writer.submit(lambda it=it: self.dir.revise(it))
         self.events.emit("rewound", it=back.at, abandoned=back.was, rev=rewinds.rev, redone=rewinds.redone,
-                         workers=sorted(quarantined), samples=back.redone.samples if back.redone else 0,
+                         workers=sorted(self.state.workers.quarantined), samples=back.redone.samples if back.redone else 0,
                          changed=back.redone.changed if back.redone else 0)
         log.warning("rewound to iteration %d (from %d, rev %d): the batches after it are drawn again without the lies",
                     back.at, back.was, rewinds.rev)
@@ -414,7 +415,7 @@ class Coordinator:
         targets = targets if isinstance(targets, certification.Targets) else certification.Targets(targets)
 
         def batch(it, plan, job, M):
-            return self.batches.job(stop, it, plan, job, M, self.search.rewinds.rev)
+            return self.batches.job(stop, it, plan, job, M or self.config.M, self.search.rewinds.rev)
 
         def quarantine(worker, mismatches):
             _, dropped = self.state.quarantine(worker, discard=False)

@@ -143,12 +143,12 @@ class _Claim:
 def _verify(cert: dict, path: Path, resimulate: int, rng, entry, fail, rep: Report) -> None:
     if not _describes(cert, path, fail):
         return
+    number = int(cert["claim"])  # (a claim that is no number: malformed, before anything else is read)
     run_dir = _run_dir_of(path)
     spath = run_dir / cert["samples"]["file"]
-    arrays = _samples_file(cert, spath, fail)
+    arrays = _samples_file(cert, number, spath, fail)
     if arrays is None:
         return
-    number = int(cert["claim"])
     delta_j, stated_blocks = _levels(cert, number, entry, fail)
     task, b = _task(cert, fail)
     first, training = _training_seeds(cert, fail)
@@ -193,7 +193,7 @@ def _describes(cert: dict, path: Path, fail) -> bool:
     return True
 
 
-def _samples_file(cert: dict, spath: Path, fail) -> dict | None:
+def _samples_file(cert: dict, number: int, spath: Path, fail) -> dict | None:
     """The samples file's arrays: the one named (its SHA-256), of this run and this claim; None when unreadable."""
     try:
         data = spath.read_bytes()
@@ -208,7 +208,7 @@ def _samples_file(cert: dict, spath: Path, fail) -> dict | None:
     except ckpt.CheckpointError as e:
         fail(str(e))
         return None
-    run, number = cert["run"], int(cert["claim"])
+    run = cert["run"]
     for t in cert["targets"]:
         name = t["target"]
         said = bytes(arrays.get(f"{name}_run", np.zeros(0, np.uint8)).tobytes()).decode(errors="replace")

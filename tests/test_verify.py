@@ -203,3 +203,13 @@ def test_props_coord_verify_exits_0_on_a_genuine_certificate_and_1_on_an_edited_
     cert.write_text(json.dumps(body))
     bad = CliRunner().invoke(app, ["verify", str(cert), "--resimulate", "0"])
     assert bad.exit_code == 1 and "Traceback" not in bad.output, bad.output
+
+
+def test_a_claim_number_that_is_no_number_is_malformed_before_any_file_is_read(copy):
+    """The claim's number is read first: a certificate whose claim is not a number is malformed, said
+    in one line, whatever its samples file is (here: gone), not reported as a missing file."""
+    cert = copy / CERT
+    edit_json(cert, lambda d: d.update(claim="x"))
+    (copy / NPZ).unlink()
+    got = verify.verify_certificate(cert).failures
+    assert len(got) == 1 and "malformed certificate (ValueError" in got[0], got
