@@ -15,7 +15,10 @@ disk, side by side in one run, fsyncs included:
 - two generations (PartStore(), the default): the same, plus a copy of the new batch and the last
   good manifest kept as checkpoint.prev.json (a hard link), so that one bad file leaves a whole
   checkpoint;
-- signed: two generations with a state key (HMAC-SHA-256 of the manifest).
+- signed: two generations with a state key (HMAC-SHA-256 of the manifest);
+- signed + rewind history (format 4, what a run writes): the same, each new batch with its rewind
+  part, and the manifest listing the batches a rewind may return to and the windows before them
+  (coordinator/rewind.py: at M = 300, 100 batches and 20 before them; at M = 30000, 20 and 20).
 
 Reported per M: median and 90th percentile of the write time per iteration, the bytes written per
 iteration and the bytes the checkpoint holds on disk (config.json aside); then the cost of the signature alone (signing
@@ -41,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common import machine  # noqa: E402  (bench/, the script's own folder)
 from coordinator import checkpoint as ckpt  # noqa: E402
+from coordinator import rewind  # noqa: E402
 from props.algorithms import make_algorithm  # noqa: E402
 from props.replay import Batch, Replay  # noqa: E402
 from props.sampling import draw_gains  # noqa: E402
@@ -79,22 +83,31 @@ def old_format(run_dir: Path, M: int, iterations: int, alg, state, pool: list[Ba
 
 
 def new_format(run_dir: Path, M: int, iterations: int, alg, state, pool: list[Batch], redundant: bool = False,
-               key: ckpt.StateKey | None = None) -> tuple[list[float], int, int]:
+               key: ckpt.StateKey | None = None, rewinds: bool = False) -> tuple[list[float], int, int]:
     """Format 2/3: one batch file per iteration, the state's arrays, the manifest; the old batch deleted.
     redundant: and a copy of the batch, and the last good manifest kept. key: the manifest signed.
+    rewinds (format 4): each new batch with its rewind part (who delivered each sample, the state
+    that drew it), and the manifest listing the closed batches a rewind may return to
+    (rewind.horizon(M, L) of them) with the windows before them, as a run keeps them.
     Returns the times, the bytes written per iteration, and the bytes of the checkpoint on disk."""
     store = ckpt.PartStore(redundant=redundant, key=key)
     ckpt.write_config(run_dir, store, {"config": {"M": M, "L": L}, "task_spec": {"name": "car"}})
     values, arrays = alg.state_to_data(state)
+    kept = rewind.horizon(M, L) if rewinds else 0
 
     def checkpoint(it: int) -> ckpt.Checkpoint:
         window = {k: pool[k % len(pool)] for k in range(max(0, it - L), it)}
+        closed = {it - 1: ckpt.ClosedPart(np.arange(M, dtype=np.int64) % 2, ("worker-a", "worker-b"), values, arrays, 3.5,
+                                          (0.01, 0.3), 0.05)} if rewinds and it else {}
         return ckpt.Checkpoint(run="bench", algorithm="props", iteration=it, finished=False, L=L, window=window,
                                keep_history=False, state_values={**values, "iteration": it}, state_arrays=arrays,
-                               run_state=run_state(it))
+                               run_state=run_state(it), closed=closed,
+                               listed_from=max(0, it - kept - L) if rewinds else None)
 
-    ckpt.save_checkpoint(run_dir, store, checkpoint(L))  # the replay full: steady state from here
-    ckpt.save_checkpoint(run_dir, store, checkpoint(L + 1))  # and the older generation in place
+    # The replay full (and, with rewinds, the kept batches too): steady state from here, the older
+    # generation in place.
+    for it in range(L if not rewinds else 1, L + 2 + kept):
+        ckpt.save_checkpoint(run_dir, store, checkpoint(it))
     written = []
     real = ckpt.atomic_write
 
@@ -105,7 +118,7 @@ def new_format(run_dir: Path, M: int, iterations: int, alg, state, pool: list[Ba
     times = []
     ckpt.atomic_write = counting
     try:
-        for it in range(L + 2, L + 2 + iterations):
+        for it in range(L + 2 + kept, L + 2 + kept + iterations):
             written.append(0)
             t = time.perf_counter()
             ckpt.save_checkpoint(run_dir, store, checkpoint(it))
@@ -134,10 +147,11 @@ def signature_cost(run_dir: Path, key: ckpt.StateKey, repeats: int = 2000) -> tu
     return 1e6 * sign, 1e6 * check, len(raw)
 
 
-VARIANTS = (  # name, redundant, signed
-    ("one generation (format 2)", False, False),
-    ("two generations + copies", True, False),
-    ("two generations, signed", True, True),
+VARIANTS = (  # name, redundant, signed, rewinds
+    ("one generation (format 2)", False, False, False),
+    ("two generations + copies", True, False, False),
+    ("two generations, signed", True, True, False),
+    ("signed + rewind history (4)", True, True, True),
 )
 
 
@@ -178,14 +192,14 @@ def main() -> None:
                 times["old: pickle of everything"] += t
                 sizes["old: pickle of everything"] = (size, size)
                 shutil.rmtree(d)
-                for name, redundant, signed in VARIANTS:
-                    d = root / f"new-{M}-{rnd}-{redundant}-{signed}"
+                for name, redundant, signed, rewinds in VARIANTS:
+                    d = root / f"new-{M}-{rnd}-{redundant}-{signed}-{rewinds}"
                     d.mkdir()
                     t, written, on_disk = new_format(d, M, args.iterations, alg, state, pool, redundant,
-                                                     key if signed else None)
+                                                     key if signed else None, rewinds)
                     times[name] += t
                     sizes[name] = (written, on_disk)
-                    if signed and rnd == 0 and M == args.M[0]:
+                    if signed and not rewinds and rnd == 0 and M == args.M[0]:
                         cost = signature_cost(d, key)
                     shutil.rmtree(d)
             for name, t in times.items():

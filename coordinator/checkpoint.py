@@ -59,8 +59,8 @@ EVENTS = "events.jsonl"
 FINAL = "final_policy.json"
 FINAL_BATCH = "final_batch.npz"
 FORMAT = "props-checkpoint"
-CHECKPOINT_FORMAT = 3  # the manifest's "version" written: 2 and its "signature"; 1 was the pickle
-READ_FORMATS = (2, 3)  # versions read (2: unsigned, as written before signing existed)
+CHECKPOINT_FORMAT = 4  # the manifest's "version" written: 3 and what rewinds need (Closed parts); 1 was the pickle
+READ_FORMATS = (2, 3, 4)  # versions read (2: unsigned, as written before signing existed; 3: no rewind history)
 SIGNATURE_ALG = "HMAC-SHA-256"
 
 # Exit statuses of props-coord for these errors (sysexits.h; docs/run-directory.md): not 1 (a crash)
@@ -536,6 +536,68 @@ class Checkpoint:
     state_values: dict
     state_arrays: dict[str, np.ndarray]
     run_state: dict
+    closed: dict[int, "ClosedPart"] = field(default_factory=dict)  # what rewinds need of batches written now
+    listed_from: int | None = None  # list the batches from here (a rewind's batches and their windows), those on disk
+
+
+@dataclass(frozen=True)
+class ClosedPart:
+    """What a rewind needs of a closed training batch beside its samples (coordinator/rewind.py
+    Closed), kept in the batch's own file from format 4 on, so that a liar who delivered samples
+    before a --resume is rewound past after it: who delivered each sample (source: an index into
+    names, -1 the coordinator), the algorithm state that drew the batch (state_to_data's values and
+    arrays), the bound its update predicted, the alpha hints the batch's report started from, and
+    the seconds the batch took."""
+
+    source: np.ndarray
+    names: tuple[str, ...]
+    state_values: dict
+    state_arrays: dict[str, np.ndarray]
+    predicted: float | None
+    alpha_hints: tuple
+    wall: float
+
+    PREFIX = "rewind."
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        from props.algorithms.base import float_to_data
+
+        meta = {"state": self.state_values, "predicted": None if self.predicted is None else float_to_data(self.predicted),
+                "alpha_hints": [None if a is None else float_to_data(a) for a in self.alpha_hints],
+                "wall": float_to_data(self.wall)}
+        p = self.PREFIX
+        return {p + "source": np.asarray(self.source, dtype=np.int64), p + "names": np.array(self.names, dtype=np.str_),
+                p + "meta": np.array(json.dumps(meta, sort_keys=True, allow_nan=False)),
+                **{p + "state." + k: v for k, v in self.state_arrays.items()}}
+
+    @classmethod
+    def pop_from(cls, arrays: dict[str, np.ndarray], M: int, path: Path) -> "ClosedPart | None":
+        """The rewind part of a batch file's arrays, taken out of them (None: the file has none)."""
+        from props.algorithms.base import float_from_data
+
+        p = cls.PREFIX
+        mine = {k[len(p):]: arrays.pop(k) for k in [k for k in arrays if k.startswith(p)]}
+        if not mine:
+            return None
+        source, names, meta = mine.pop("source", None), mine.pop("names", None), mine.pop("meta", None)
+        state = {k[len("state."):]: mine.pop(k) for k in [k for k in mine if k.startswith("state.")]}
+        if mine:
+            raise CheckpointError(path, f"unknown arrays {sorted(p + k for k in mine)}")
+        ok = (isinstance(names, np.ndarray) and names.ndim == 1 and names.dtype.kind == "U"
+              and isinstance(source, np.ndarray) and source.dtype == np.int64 and source.shape == (M,)
+              and bool(np.all((source >= -1) & (source < len(names)))))
+        if not ok:
+            raise CheckpointError(path, f"{p}source must be int64 (M = {M},) indices into {p}names (a 1-d string array), -1 for none")
+        try:
+            m = json.loads(str(meta[()])) if isinstance(meta, np.ndarray) and meta.dtype.kind == "U" and meta.ndim == 0 else None
+            if not (isinstance(m, dict) and set(m) == {"state", "predicted", "alpha_hints", "wall"} and isinstance(m["state"], dict)
+                    and isinstance(m["alpha_hints"], list) and len(m["alpha_hints"]) == 2):
+                raise ValueError("must be {state, predicted, alpha_hints: [cost, collision], wall}")
+            opt = (lambda v, w: None if v is None else float_from_data(v, w))
+            return cls(source, tuple(str(n) for n in names), m["state"], state, opt(m["predicted"], "predicted"),
+                       tuple(opt(a, "alpha_hints") for a in m["alpha_hints"]), float_from_data(m["wall"], "wall"))
+        except ValueError as e:
+            raise CheckpointError(path, f"{p}meta: {e}") from None
 
 
 def write_config(run_dir: Path, store: PartStore, obj: dict) -> None:
@@ -611,7 +673,8 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
     kept = _kept(store)
     for it, batch in ck.window.items():
         if it not in store.batches:
-            data = npz_bytes({**batch.to_arrays(), "iteration": np.array(it, dtype=np.int64)})
+            closed = ck.closed[it].to_arrays() if it in ck.closed else {}
+            data = npz_bytes({**batch.to_arrays(), **closed, "iteration": np.array(it, dtype=np.int64)})
             name = batch_file(it, store.revisions.get(it, 0))
             part = _write_part(run_dir, name, data, kept, last)
             if store.redundant:
@@ -625,7 +688,7 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
         _restore(run_dir, store, last)
     with writing(run_dir, run_dir / PARTS, last):
         fsync_dir(run_dir / PARTS)  # the parts are durable before a manifest names them
-    listed = sorted(store.batches) if ck.keep_history else list(ck.window)
+    listed = sorted(store.batches) if ck.keep_history else _listed(store, ck)
     body = {
         "format": FORMAT,
         "version": CHECKPOINT_FORMAT,
@@ -662,6 +725,17 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
         store.revisions.pop(it, None)
     keep = {Path(name).name for name in _kept(store)}
     _prune(run_dir / PARTS, keep)
+
+
+def _listed(store: PartStore, ck: Checkpoint) -> list[int]:
+    """The window's iterations, and before them, from ck.listed_from on, those whose batch is on disk
+    already (a rewind's batches and their windows: written while they were in the window), back to
+    the first that is not: the manifest lists consecutive iterations."""
+    listed = list(ck.window)
+    first = listed[0] if listed else ck.iteration + int(ck.finished)
+    while ck.listed_from is not None and first - 1 >= ck.listed_from and first - 1 in store.batches:
+        first -= 1
+    return list(range(first, listed[0])) + listed if listed else listed
 
 
 def _stat_of(path: Path) -> tuple | None:
@@ -725,6 +799,7 @@ def _run_state_to_data(rs: dict) -> dict:
         "rev": int(rs.get("rev", 0)),
         "first_seen": {str(k): int(v) for k, v in rs.get("first_seen", {}).items()},
         "redone": int(rs.get("redone", 0)),  # iterations drawn again by rewinds: the redo budget spent (rewind.py)
+        "rewind_floor": int(rs.get("rewind_floor", 0)),  # no rewind returns before it (rewind.History.floor)
     }
 
 
@@ -778,7 +853,7 @@ def _read_manifest_file(path: Path, key: StateKey | None) -> tuple[dict, bytes]:
     version = body.get("version")
     if type(version) is not int or version not in READ_FORMATS:
         raise CheckpointError(path, f"checkpoint format version {version!r}; this version of props-coord reads versions "
-                                    f"{' and '.join(map(str, READ_FORMATS))} only")
+                                    f"{', '.join(map(str, READ_FORMATS[:-1]))} and {READ_FORMATS[-1]} only")
     if body.get("sha256") != _body_hash(body):
         raise CheckpointError(path, "its SHA-256 does not match its contents: edited or corrupt")
     _check_signature(path, body, key)
@@ -832,10 +907,11 @@ def _check_manifest(path: Path, body: dict) -> None:
          f"the replay window (from {rp['from']}, L = {rp['L']}) is not the last L of the {end} batches, or not listed")
     rs = body["run_state"]
     base = {"rejected", "lease_counts", "predicted", "alpha_hints", "elapsed_s"}
-    need(isinstance(rs, dict) and set(rs) in (base, base | {"rev", "first_seen"}, base | {"rev", "first_seen", "redone"}),
-         "run_state must be {rejected, lease_counts, predicted, alpha_hints, elapsed_s[, rev, first_seen[, redone]]}")
-    need(is_int(rs.get("rev", 0)), "run_state.rev must be a count")
-    need(is_int(rs.get("redone", 0)) and rs.get("redone", 0) >= 0, "run_state.redone must be a count")
+    later = {"rev", "first_seen", "redone", "rewind_floor"}
+    need(isinstance(rs, dict) and set(rs) in (base, base | {"rev", "first_seen"}, base | (later - {"rewind_floor"}), base | later),
+         "run_state must be {rejected, lease_counts, predicted, alpha_hints, elapsed_s[, rev, first_seen[, redone[, rewind_floor]]]}")
+    for name in ("rev", "redone", "rewind_floor"):
+        need(is_int(rs.get(name, 0)), f"run_state.{name} must be a count")
     for name in ("rejected", "lease_counts", *(("first_seen",) if "first_seen" in rs else ())):
         need(isinstance(rs[name], dict) and all(is_int(v) for v in rs[name].values()), f"run_state.{name} must map names to counts")
     need(isinstance(rs["alpha_hints"], list) and len(rs["alpha_hints"]) == 2, "run_state.alpha_hints must be [cost, collision]")
@@ -913,6 +989,9 @@ class LoadedCheckpoint:
     skipped: list[Skipped] = field(default_factory=list)
     config: dict | None = None
     checked: object = None  # what check(loaded) returned (the algorithm's state it rebuilt, say)
+    # listed(it): the listed batch of iteration `it` (read and checked now, once) and its rewind part
+    # (None: written without one, format 3), or None when the manifest lists no batch of `it`.
+    listed: Callable[[int], "tuple[Batch, ClosedPart | None] | None"] = lambda it: None
 
 
 @dataclass(frozen=True)
@@ -1017,10 +1096,13 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
         it = arrays.pop("iteration", None)
         if it is None or it.dtype != np.int64 or it.shape != () or int(it) != entry["iteration"]:
             raise CheckpointError(file, f"does not hold the batch of iteration {entry['iteration']}")
+        closed = ClosedPart.pop_from(arrays, arrays["costs"].shape[0] if "costs" in arrays else 0, file)
         try:
             out = Batch.from_arrays(arrays)
         except (TypeError, ValueError) as e:
             raise CheckpointError(file, str(e)) from None
+        if closed is not None:
+            rewind_parts[entry["iteration"]] = closed
         for k, v in (("M", out.M), ("n", out.n), ("b", out.b)):
             shape[k] = v if shape[k] is None else shape[k]
         if (out.M, out.n, out.b) != (shape["M"], shape["n"], shape["b"]):
@@ -1030,7 +1112,17 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
 
     entries = body["batches"]
     first = body["replay"]["from"]
+    rewind_parts: dict[int, ClosedPart] = {}
     window = {e["iteration"]: batch(e) for e in entries if e["iteration"] >= first}
+    by_it = {e["iteration"]: e for e in entries}
+
+    def listed(it: int) -> tuple[Batch, ClosedPart | None] | None:
+        if it in window:
+            return window[it], rewind_parts.get(it)
+        if it not in by_it:
+            return None
+        b = batch(by_it[it])
+        return b, rewind_parts.pop(it, None)
 
     def history() -> Iterator[Batch]:
         if entries and entries[0]["iteration"] != 0:
@@ -1044,7 +1136,7 @@ def _load_generation(run_dir: Path, name: str, key: StateKey | None, expect: _Ex
     run_state = _run_state_of(body["run_state"], path)
     store = _store_of(body, raw, name, key, repairs, path)
     return LoadedCheckpoint(body, path, list(window.values()), body["state"]["values"], state_arrays, run_state, store,
-                            history, skipped if skipped is not None else [], config)
+                            history, skipped if skipped is not None else [], config, listed=listed)
 
 
 def _run_state_of(rs: dict, path: Path) -> dict:
@@ -1061,7 +1153,7 @@ def _run_state_of(rs: dict, path: Path) -> dict:
             "alpha_hints": tuple(opt(a, "run_state.alpha_hints") for a in rs["alpha_hints"]),
             "elapsed_s": float_from_data(rs["elapsed_s"], "run_state.elapsed_s"),
             "rev": int(rs.get("rev", 0)), "first_seen": dict(rs.get("first_seen", {})),
-            "redone": int(rs.get("redone", 0)),
+            "redone": int(rs.get("redone", 0)), "rewind_floor": int(rs.get("rewind_floor", 0)),
         }
     except ValueError as e:
         raise CheckpointError(path, str(e)) from None

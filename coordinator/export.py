@@ -126,11 +126,10 @@ def batches_table(run_dir: Path, records: list[dict]) -> Table | None:
     last = records[-1]
     loaded = ckpt.read_checkpoint(run_dir, run=manifest["run"], algorithm=manifest["algorithm"], L=manifest["replay"]["L"],
                                   M=int(config["M"]), n=len(last["policy"]["mu"]), b=float(last["b"]))
-    entries = [e["iteration"] for e in manifest["batches"]]
-    if entries and entries[0] == 0:  # every batch since 0 is listed (CMA-ES, or a run shorter than L)
-        its, batches = entries, list(loaded.history())
-    else:
-        its, batches = entries[len(entries) - len(loaded.window):], loaded.window
+    # Every batch listed: the window's, and before it those a rewind may return to with their windows
+    # (coordinator/rewind.py; for CMA-ES every batch since 0).
+    its = [e["iteration"] for e in manifest["batches"]]
+    batches = [loaded.listed(it)[0] for it in its]
     if not batches:
         return None
     names = gain_names(records, batches[0].xi.shape[1])

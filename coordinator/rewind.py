@@ -12,11 +12,15 @@ again, under a new revision (Policy.rev) that tells workers the iteration's poli
 
 What is kept for this: for each of the last `horizon` closed training batches, the state that drew
 it, the hints its report started from, the replay before it, the batch, and who delivered each of
-its samples. In memory, bounded in samples (REWIND_SAMPLES). A liar whose first accepted sample is
-older than that, or was delivered before a --resume, cannot be rewound past: its samples in the
-window are recomputed instead (audit.recompute_window), and the event says so; so is a rewind that
-would overdraw the redo budget (within_budget: the iterations drawn again never exceed the run's
-progress, whatever number of liars is caught).
+its samples, bounded in samples (REWIND_SAMPLES). In memory, and in the checkpoint (format 4: each
+batch's file holds its ClosedPart, and the manifest lists the kept batches and the windows before
+them), so a --resume keeps them: a liar who delivered samples before a resume and is caught after
+it is rewound past as if the run had never stopped. A liar whose first accepted sample is older
+than the horizon, or a run resumed from a format-3 checkpoint (no rewind parts) or of an algorithm
+that rebuilds its state from every batch (CMA-ES: its states are not kept), cannot be rewound past:
+its samples in the window are recomputed instead (audit.recompute_window), and the event says so; so
+is a rewind that would overdraw the redo budget (within_budget: the iterations drawn again never
+exceed the run's progress, whatever number of liars is caught).
 """
 from __future__ import annotations
 
@@ -82,6 +86,10 @@ class History:
         for it in [i for i in self.closed if i <= closed.it - self.horizon]:
             del self.closed[it]
 
+    def kept(self) -> dict[int, Closed]:
+        """The batches a rewind may return to, by iteration (a snapshot: what a checkpoint writes)."""
+        return {it: c for it, c in self.closed.items() if it >= self.floor}
+
     def sources(self) -> dict[int, tuple[np.ndarray, list[str]]]:
         """Who delivered each sample, by iteration (what audit.recompute_window takes)."""
         return {it: (c.source, list(c.names)) for it, c in self.closed.items()}
@@ -141,8 +149,12 @@ class Rewinds:
     rewind an audit has asked for. The run's shell does the rewind itself (its state, files, events);
     this room decides whether and where to."""
 
-    def __init__(self, M: int, L: int, rev: int = 0, first_seen: dict[str, int] | None = None, redone: int = 0) -> None:
+    def __init__(self, M: int, L: int, rev: int = 0, first_seen: dict[str, int] | None = None, redone: int = 0,
+                 kept: tuple[Closed, ...] = (), floor: int = 0) -> None:
         self.history = History(horizon(M, L))
+        self.history.floor = floor  # checkpointed, with the kept batches (a resumed run rewinds as the first would)
+        for closed in kept:
+            self.history.add(closed)
         self.first_seen: dict[str, int] = dict(first_seen or {})  # checkpointed
         self.rev = rev  # checkpointed
         self.redone = redone  # checkpointed: within_budget
@@ -153,8 +165,9 @@ class Rewinds:
         self.history.horizon = horizon(M, L)
 
     def saved(self) -> dict:
-        """What a checkpoint keeps of this (run_state's rev, first_seen, redone)."""
-        return {"rev": self.rev, "first_seen": dict(self.first_seen), "redone": self.redone}
+        """What a checkpoint's run_state keeps of this (rev, first_seen, redone, the history's floor);
+        the kept batches themselves go with their batch files (RunDir.save)."""
+        return {"rev": self.rev, "first_seen": dict(self.first_seen), "redone": self.redone, "rewind_floor": self.history.floor}
 
     def closed(self, closed: Closed) -> None:
         """A training batch closed: kept to return to, and its workers seen."""
@@ -184,7 +197,8 @@ class Rewinds:
             why = (f"the redo budget: {over_budget} more iterations drawn again would exceed the run's progress "
                    f"(iteration {now}, {self.redone} already redone)")
         elif beyond:
-            why = "the liar delivered samples before the oldest batch kept (the rewind horizon, or the last --resume)"
+            why = ("the liar delivered samples before the oldest batch kept (the rewind horizon, or a --resume from a "
+                   "checkpoint without them: format 3, or CMA-ES)")
         elif patched_lag:
             why = "pipeline_depth 1"
         else:

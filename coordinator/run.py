@@ -70,8 +70,7 @@ class Coordinator:
         self.needs_sizing = bool(self.config.batch_seconds) and certify_only is None and not resume
         self.certify_default = self.config.certify_samples == -1  # "10 M" of the M found, once sized (resolved keeps -1)
         # The closed batches a caught liar's rewind may return to, with who delivered each sample, the
-        # revision and the redo budget (rewind.py). The batches in memory only: those from before a
-        # --resume are not attributed (docs/protocol.md, "Audits").
+        # revision and the redo budget (rewind.py); checkpointed, so a resumed run rewinds as this one would.
         self.search = Search(self.alg, self.config, self.task, 0, None, Replay(self.config.L),
                              rewind.Rewinds(self.config.M, self.config.L))
         rejected = lease_counts = None
@@ -85,7 +84,8 @@ class Coordinator:
                 log.warning("--resume %s: resuming from %s (iteration %d), the newest whole checkpoint", self.run_dir,
                             r.generation, r.iteration)
             self.search = Search(self.alg, self.config, self.task, r.iteration, r.alg_state, r.replay,
-                                 rewind.Rewinds(self.config.M, self.config.L, r.rev, r.first_seen, r.redone),
+                                 rewind.Rewinds(self.config.M, self.config.L, r.rev, r.first_seen, r.redone, r.kept,
+                                                r.rewind_floor),
                                  r.predicted, r.alpha_hints)
             rejected, lease_counts, self.elapsed_before = r.rejected, r.lease_counts, r.elapsed_s
         else:
@@ -167,10 +167,11 @@ class Coordinator:
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
             **search.rewinds.saved(),
         })
+        kept = search.rewinds.history.kept()  # now: the writer saves later, the history moves on
         if now:
-            self.dir.save(*args, finished=finished)
+            self.dir.save(*args, finished=finished, kept=kept)
         else:
-            self.writer.submit(lambda: self.dir.save(*args, finished=finished))
+            self.writer.submit(lambda: self.dir.save(*args, finished=finished, kept=kept))
 
     # ---- the run -------------------------------------------------------------------------------
     def run(self, session, stop: threading.Event | None = None) -> dict:
@@ -319,10 +320,10 @@ class Coordinator:
                         verdict.mismatches[liar])
         if verdict.liars:
             liars = set(verdict.liars)
-            # Lies in a batch already told move every policy after it: with the update beside the
-            # collection (pipeline_depth 1) the redo would differ, so there the window is patched.
+            # Lies in a batch already told move every policy after it: the run goes back to the
+            # first batch that holds one (rewind.py), or, where it cannot, patches the window.
             rewinds = self.search.rewinds
-            over = 0 if cur.job != "train" or self.config.pipeline_depth else rewinds.ask(liars, cur.it, self.task, self.config.seed)
+            over = 0 if cur.job != "train" else rewinds.ask(liars, cur.it, self.task, self.config.seed)
             if rewinds.to is not None:
                 return True  # this batch is abandoned: the run draws it again later
             with self.state.lock:
@@ -334,8 +335,8 @@ class Coordinator:
     def recompute_window(self, liars: set[str], over_budget: int = 0) -> None:
         """The samples that quarantined workers delivered in the replay window's closed batches are
         simulated again and replaced, before the next update and bound use them (what a rewind cannot
-        undo: lies older than the rewind horizon or the last --resume, or pipeline_depth 1). Their
-        batch files get a new revision at the next checkpoint. The policies the lies moved stay
+        undo: lies older than the rewind horizon or than a format-3 checkpoint resumed from, or beyond
+        the redo budget). Their batch files get a new revision at the next checkpoint. The policies the lies moved stay
         moved: the event says so, and no later rewind returns past this point. over_budget: the
         iterations the rewind would have drawn again, beyond the redo budget (rewind.within_budget)."""
         redone, why = self.search.patch(liars, over_budget)

@@ -10,9 +10,12 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from props.replay import Replay
 
 from . import checkpoint as ckpt
+from . import rewind
 from .config import RunConfig
 
 
@@ -33,6 +36,8 @@ class Restored:
     rev: int = 0  # the run's revision (its rewinds)
     first_seen: dict | None = None  # each worker's first iteration with an accepted sample
     redone: int = 0  # iterations drawn again by rewinds (the redo budget spent)
+    kept: tuple = ()  # rewind.Closed: the closed batches a rewind may return to, oldest first
+    rewind_floor: int = 0  # no rewind returns before it
 
 
 class RunDir:
@@ -82,7 +87,7 @@ class RunDir:
                 raise ValueError(f"the state is of iteration {state.iteration}, the manifest's {loaded.manifest['iteration']}")
             if alg.plan(state).n != task.n:
                 raise ValueError(f"the state's policy has n = {alg.plan(state).n}, the task {task.n}")
-            return state
+            return state, self._kept(loaded)
 
         key = ckpt.state_key(self.path, cfg.state_key) if cfg.state_key else ckpt.FROM_RUN_DIR
         loaded = ckpt.read_checkpoint(self.path, run=run, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
@@ -102,21 +107,64 @@ class RunDir:
         self.parts = loaded.store
         ckpt.truncate_progress(self.path / ckpt.PROGRESS, manifest["iteration"])
         rs = loaded.run_state
-        return Restored(manifest["iteration"], loaded.checked, Replay(cfg.L, tuple(loaded.window)), Counter(rs["rejected"]),
+        state, kept = loaded.checked
+        return Restored(manifest["iteration"], state, Replay(cfg.L, tuple(loaded.window)), Counter(rs["rejected"]),
                         Counter(rs["lease_counts"]), rs["predicted"], rs["alpha_hints"], rs["elapsed_s"],
-                        loaded.path.name, tuple(str(x) for x in loaded.skipped), rs["rev"], dict(rs["first_seen"]), rs["redone"])
+                        loaded.path.name, tuple(str(x) for x in loaded.skipped), rs["rev"], dict(rs["first_seen"]), rs["redone"],
+                        kept, rs["rewind_floor"])
 
-    def save(self, run: str, iteration: int, alg_state, replay: Replay, run_state: dict, finished: bool = False) -> None:
+    def _kept(self, loaded: ckpt.LoadedCheckpoint) -> tuple:
+        """The closed batches a rewind may return to, as the checkpoint keeps them (format 4): each
+        listed batch from the rewind floor on with its rewind part, the state that drew it rebuilt
+        and checked against the batch's plan, and the window before it (all of it listed). None for
+        an algorithm that rebuilds its state from every batch (CMA-ES), or a format-3 checkpoint."""
+        if self.alg.needs_history:
+            return ()
+        L, floor, end = self.config.L, loaded.run_state["rewind_floor"], loaded.manifest["iteration"] + int(loaded.manifest["finished"])
+        batches, kept = {}, []
+        for it in range(end - 1, -1, -1):  # newest first, down to the first batch not listed
+            got = loaded.listed(it)
+            if got is None:
+                break
+            batches[it] = got
+        for it in sorted(batches, reverse=True):  # newest first: the kept batches end with the newest, no gap
+            batch, part = batches[it]
+            before = range(max(0, it - L), it)
+            if part is None or it < floor or any(j not in batches for j in before):
+                break
+            file = loaded.path.parent / next(e["file"] for e in loaded.manifest["batches"] if e["iteration"] == it)
+            try:
+                state = self.alg.state_from_data(part.state_values, part.state_arrays)
+            except (TypeError, ValueError) as e:
+                raise ckpt.CheckpointError(file, f"its rewind part's state: {e}") from None
+            plan = self.alg.plan(state)
+            if not (np.array_equal(plan.mu, batch.plan.mu) and np.array_equal(plan.factor, batch.plan.factor)
+                    and plan.antithetic == batch.plan.antithetic):
+                raise ckpt.CheckpointError(file, "its rewind part's state does not draw the batch's plan")
+            kept.append(rewind.Closed(it, state, part.predicted, part.alpha_hints, Replay(L, tuple(batches[j][0] for j in before)),
+                                      batch, part.source.copy(), part.names, part.wall))
+        return tuple(reversed(kept))
+
+    def save(self, run: str, iteration: int, alg_state, replay: Replay, run_state: dict, finished: bool = False,
+             kept: dict | None = None) -> None:
         """A checkpoint of `iteration` (its state, and the replay of the iterations just before it and,
-        finished, this one's); run_state: the counters Restored gives back."""
+        finished, this one's); run_state: the counters Restored gives back. kept (rewind.History.kept):
+        the closed batches a rewind may return to; each batch file written now holds its rewind part,
+        and the manifest goes on listing the kept batches and the windows before them."""
         values, arrays = self.alg.state_to_data(alg_state)
         end = iteration + int(finished)
         window = dict(zip(range(end - len(replay), end), replay.batches))
+        kept = {} if self.alg.needs_history else (kept or {})
+        closed = {it: self._closed_part(kept[it]) for it in window if it in kept and it not in self.parts.batches}
         ckpt.save_checkpoint(self.path, self.parts, ckpt.Checkpoint(
             run=run, algorithm=self.config.algorithm, iteration=iteration, finished=finished,
             L=replay.L, window=window, keep_history=self.alg.needs_history, state_values=values, state_arrays=arrays,
-            run_state=run_state,
+            run_state=run_state, closed=closed, listed_from=max(0, min(kept) - replay.L) if kept else None,
         ))
+
+    def _closed_part(self, c: rewind.Closed) -> ckpt.ClosedPart:
+        values, arrays = self.alg.state_to_data(c.alg_state)
+        return ckpt.ClosedPart(c.source.copy(), tuple(c.names), values, arrays, c.predicted, tuple(c.alpha_hints), c.wall)
 
     def revise(self, it: int) -> None:
         """Batch `it` changed (an audit recomputed it): its file gets a new revision at the next save."""

@@ -37,6 +37,7 @@ class Search:
         self.predicted = predicted  # the bound the update that made alg_state predicted
         self.alpha_hints = alpha_hints  # the last in-run bound's (cost, collision) alphas: where the next searches start
         self.previous_window: Replay | None = None  # the window tell_beside used (patch replaces replay)
+        self.rewound_beside: update.Beside | None = None  # pipeline_depth 1: the update a rewind starts again
 
     def close(self, it: int, job: str, plan, book, wall: float) -> None:
         """The complete LeaseBook of batch `it` (drawn from `plan`) joins the window; a training batch
@@ -60,12 +61,16 @@ class Search:
 
     def go_back(self, quarantined: set[str]) -> Rewound:
         """The rewind an audit asked for (rewinds.to): the state that drew that batch, the batch with
-        the quarantined workers' samples simulated here as the window's newest."""
+        the quarantined workers' samples simulated here as the window's newest. With pipeline_depth 1
+        the next policy is the update of that state on the window before the batch, as it was when
+        the batch was drawn (and is again, the liars' samples aside): started here, taken by tell."""
         was = self.iteration
         at, closed, redone = self.rewinds.go_back(was, self.task, self.config.seed, quarantined)
         self.iteration, self.alg_state = at, closed.alg_state
         self.predicted, self.alpha_hints = closed.predicted, closed.alpha_hints
-        self.replay = self.previous_window = closed.before.push(closed.batch)
+        self.previous_window, self.replay = closed.before, closed.before.push(closed.batch)
+        if self.config.pipeline_depth:
+            self.rewound_beside = update.tell_beside(self.alg, closed.alg_state, closed.before, at, self.config.max_iterations)
         return Rewound(at, was, closed, redone)
 
     def tell_beside(self) -> update.Beside | None:
@@ -75,7 +80,10 @@ class Search:
         return update.tell_beside(self.alg, self.alg_state, self.replay, self.iteration, self.config.max_iterations)
 
     def tell(self, beside: update.Beside | None):
-        """(state, info) of the next policy, or None when this batch is the run's last."""
+        """(state, info) of the next policy, or None when this batch is the run's last. beside: the
+        update started beside the collection (pipeline_depth 1), unless a rewind started another."""
+        if self.rewound_beside is not None:
+            beside, self.rewound_beside = self.rewound_beside, None
         if beside is not None:
             return update.beside_result(self.alg, beside, self.previous_window)
         return update.tell_ahead(self.alg, self.alg_state, self.replay, self.iteration, self.config.max_iterations)

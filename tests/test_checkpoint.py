@@ -30,6 +30,7 @@ import pytest
 
 from coordinator import app
 from coordinator import checkpoint as ckpt
+from coordinator import rewind
 from coordinator.checkpoint import CheckpointError, CheckpointWriteError
 from coordinator.config import RunConfig
 from coordinator.run import Coordinator
@@ -170,10 +171,12 @@ def copy_run(interrupted, algorithm: str, tmp_path: Path) -> tuple[RunConfig, Pa
 @pytest.mark.parametrize("algorithm", ["props", "cmaes"])
 def test_run_stopped_mid_run_and_resumed_gives_the_uninterrupted_runs_policies(algorithm, tmp_path, interrupted, reference):
     cfg, run_dir, at = copy_run(interrupted, algorithm, tmp_path)
-    # Incremental: each batch in its own file; PROPS keeps the windows of the two kept generations,
-    # CMA-ES every batch (it rebuilds pycma's state from them).
+    # Incremental: each batch in its own file. PROPS keeps the batches a rewind may return to and
+    # the windows before them (coordinator/rewind.py: the last 100 here, so every one), CMA-ES every
+    # batch (it rebuilds pycma's state from them).
+    assert rewind.horizon(M, L) >= ITERATIONS
     assert ckpt.read_manifest(run_dir, name=ckpt.PREVIOUS)["iteration"] == at - 1
-    kept = range(at - 1 - L, at) if algorithm == "props" else range(at)
+    kept = range(at)
     assert parts(run_dir) == kept_parts(kept, [at - 1, at])
     inode = (run_dir / ckpt.batch_file(at - 1)).stat().st_ino
     final = Run(cfg, resume=True).join()
@@ -184,9 +187,9 @@ def test_run_stopped_mid_run_and_resumed_gives_the_uninterrupted_runs_policies(a
     assert manifest["finished"] and manifest["iteration"] == last
     older = ckpt.read_manifest(run_dir, name=ckpt.PREVIOUS)
     assert (older["iteration"], older["finished"]) == (last, False)  # the last iteration's own checkpoint
-    kept = range(last - L, last + 1) if algorithm == "props" else range(last + 1)
+    kept = range(last + 1)
     assert parts(run_dir) == kept_parts(kept, [last])
-    assert [e["iteration"] for e in manifest["batches"]] == (list(kept)[1:] if algorithm == "props" else list(kept))
+    assert [e["iteration"] for e in manifest["batches"]] == list(kept)
     if algorithm == "cmaes":  # written once, when it joined the replay: the same file, not a copy
         assert (run_dir / ckpt.batch_file(at - 1)).stat().st_ino == inode
     with pytest.raises(ValueError, match="already finished"):
@@ -346,8 +349,8 @@ def test_a_damaged_checkpoint_is_refused_naming_the_file(how, tmp_path, interrup
             path.write_text(path.read_text().replace(f'"iteration": {it}', f'"iteration": {it - 1}', 1))
             match = "its SHA-256 does not match its contents"
         elif how == "version":
-            rewrite_manifest(run_dir, lambda body: body.update(version=4), name)
-            match = "checkpoint format version 4; this version of props-coord reads versions 2 and 3 only"
+            rewrite_manifest(run_dir, lambda body: body.update(version=5), name)
+            match = "checkpoint format version 5; this version of props-coord reads versions 2, 3 and 4 only"
         elif how == "missing part":
             blame = run_dir / ckpt.state_file(at)
             (run_dir / ckpt.state_file(it)).unlink()

@@ -310,7 +310,7 @@ def test_a_format_2_run_directory_is_read_and_gets_its_copies_at_the_next_save(r
     loaded = read(d)
     assert loaded.manifest["version"] == 2
     ckpt.save_checkpoint(d, loaded.store, run.checkpoint(LAST + 1))
-    assert ckpt.read_manifest(d)["version"] == ckpt.CHECKPOINT_FORMAT == 3
+    assert ckpt.read_manifest(d)["version"] == ckpt.CHECKPOINT_FORMAT == 4
     for k in range(LAST + 1 - L - 1, LAST + 1):  # both kept windows: batches 2-5, each with its copy now
         assert (d / ckpt.copy_file(ckpt.batch_file(k))).read_bytes() == (d / ckpt.batch_file(k)).read_bytes()
     assert (d / ckpt.CONFIG_COPY).read_bytes() == (d / ckpt.CONFIG).read_bytes()

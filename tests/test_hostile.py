@@ -196,113 +196,202 @@ def test_a_lying_worker_is_caught_by_the_audit_quarantined_and_its_samples_recom
         np.testing.assert_array_equal(again.costs, z["policy_costs"])
 
 
-def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_honest_run(tmp_path, endpoint, run_in_thread, client):
-    """A worker that passes its probation honestly (iteration 0: every sample of a new id is audited),
-    slips one lie into iteration 1 (1000 samples, one audited: it escapes with probability 0.999) and
-    is caught in iteration 2. Policy 2 was computed with the lie in the window: the run rewinds to
-    batch 1 (the first with a lie; its honest batch 0 needs no redo), simulates the liar's samples of
-    batch 1 here, and draws iterations 2 and 3 again under rev 1. The final policy, each iteration's
-    last progress record and the checkpoint equal those of a run without the liar."""
-    from coordinator import checkpoint as ckpt
-    from helpers import stop_all
-    from rollout_worker.worker import WorkerConfig, start_processes
+class HandWorker:
+    """Workers played by hand on the test's session: each takes a lease of an iteration when that
+    iteration's policy is out, and submits the truth, or what `lie` makes of it."""
 
-    # Collisions are rare here (|xi| > 5 for xi ~ N(0, I)): a collided sample cannot lie (it must cost b).
-    cfg = quick(tmp_path, endpoint, M=2000, L=3, max_iterations=4, audit_fraction=1e-6, certify_samples=0,
-                task_params={"target": 0.0, "collision_radius": 5.0},
-                lease=LeasePolicy(first_size=1000, max_size=1000, min_deadline_s=30.0))
-    run = run_in_thread(cfg)
-    session, keys = client(), RunKeys(cfg.run_id)
-    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
+    def __init__(self, session, cfg) -> None:
+        self.session, self.cfg, self.keys = session, cfg, RunKeys(cfg.run_id)
 
-    def take(worker: str, it: int) -> tuple[Lease, Policy]:
+    def take(self, worker: str, it: int) -> tuple[Lease, Policy]:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            got = bus.request(session, keys.policy, b"", 2.0)
+            got = bus.request(self.session, self.keys.policy, b"", 2.0)
             policy = decode(got[1], Policy) if got and got[0] else None
             if policy is not None and policy.it == it:
-                reply = decode(bus.request(session, keys.lease, LeaseRequest(run=cfg.run_id, it=it, worker=worker, rate=1e6).encode(), 5.0)[1])
+                request = LeaseRequest(run=self.cfg.run_id, it=it, worker=worker, rate=1e6).encode()
+                reply = decode(bus.request(self.session, self.keys.lease, request, 5.0)[1])
                 if isinstance(reply, Lease):
                     return reply, policy
             time.sleep(0.02)
         raise AssertionError(f"no lease of iteration {it} for {worker}")
 
-    def send(worker: str, lease: Lease, policy: Policy, lie) -> None:
+    def send(self, worker: str, lease: Lease, policy: Policy, lie=lambda costs, collided: costs) -> None:
         idx = np.arange(lease.start, lease.stop)
         xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, policy.it, idx)
         truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, policy.it, idx))
         costs = lie(truth.costs.copy(), truth.collided)
-        ok, raw = bus.request(session, keys.submit, Submit(run=cfg.run_id, it=policy.it, lease=lease.lease, worker=worker, key=lease.key,
-                              start=lease.start, stop=lease.stop, xi=xi, costs=costs, collided=truth.collided, sim_s=0.01).encode(), 5.0)
+        ok, raw = bus.request(self.session, self.keys.submit, Submit(
+            run=self.cfg.run_id, it=policy.it, lease=lease.lease, worker=worker, key=lease.key, start=lease.start,
+            stop=lease.stop, xi=xi, costs=costs, collided=truth.collided, sim_s=0.01).encode(), 5.0)
         assert ok and decode(raw, Ack).accepted == idx.size
 
-    def one_lie(costs, collided):
-        costs[np.argmax(~collided)] *= 0.5  # one sample that did not collide (a collision must cost b)
-        return costs
+    def serve(self, worker: str, it: int, lie=lambda costs, collided: costs) -> Policy:
+        lease, policy = self.take(worker, it)
+        self.send(worker, lease, policy, lie)
+        return policy
 
-    def all_lie(costs, collided):
-        # Each sample that did not collide off by 1 (halving missed a cost of 0, which the noise clips to).
-        return np.where(collided, costs, np.where(costs < 25.0, costs + 1.0, costs - 1.0))
 
+def one_lie(costs, collided):
+    costs[np.argmax(~collided)] *= 0.5  # one sample that did not collide (a collision must cost b)
+    return costs
+
+
+def all_lie(costs, collided):
+    # Each sample that did not collide off by 1 (halving missed a cost of 0, which the noise clips to).
+    return np.where(collided, costs, np.where(costs < 25.0, costs + 1.0, costs - 1.0))
+
+
+def late_liar_config(tmp_path, endpoint, pipeline_depth: int = 0) -> RunConfig:
+    # Collisions are rare here (|xi| > 5 for xi ~ N(0, I)): a collided sample cannot lie (it must cost b).
+    return quick(tmp_path, endpoint, M=2000, L=3, max_iterations=4, audit_fraction=1e-6, certify_samples=2000,
+                 task_params={"target": 0.0, "collision_radius": 5.0}, pipeline_depth=pipeline_depth,
+                 lease=LeasePolicy(first_size=1000, max_size=1000, min_deadline_s=30.0))
+
+
+def finish_with_a_worker(run, cfg, endpoint) -> dict:
+    from helpers import stop_all
+    from rollout_worker.worker import WorkerConfig, start_processes
+
+    procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+    try:
+        return run.join(90)
+    finally:
+        stop_all(procs)
+
+
+def assert_ends_as_the_honest_run(tmp_path, cfg, result, task, honest_result, honest_dir, revs) -> None:
+    """The run in tmp_path/run ended as the honest one in honest_dir: final policy and file, its
+    certificate and held-out samples, each iteration's standing progress numbers, and a checkpointed
+    window equal to its re-simulation."""
+    from coordinator import checkpoint as ckpt
+
+    assert (result["mu"], result["factor"], result["bound"]) == (honest_result["mu"], honest_result["factor"], honest_result["bound"])
+    # final_policy.json with its certificate, and every held-out sample, as the honest run's but for
+    # the run id (which the samples file holds too, so its SHA-256 differs by that alone).
+    final = json.loads((tmp_path / "run" / ckpt.FINAL).read_text())
+    honest_final = json.loads((honest_dir / ckpt.FINAL).read_text().replace(f'"{cfg.run_id}-ref"', f'"{cfg.run_id}"'))
+    for f in (final, honest_final):
+        assert f["certificate"]["samples"].pop("sha256")
+    assert final == honest_final
+    with np.load(tmp_path / "run" / "certificate_batch.npz") as got, np.load(honest_dir / "certificate_batch.npz") as want:
+        assert sorted(got.files) == sorted(want.files)
+        for name in got.files:
+            if not name.endswith("_run"):
+                np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    # Each iteration's last record (a record of a later rev supersedes) is the honest run's.
+    same = ("cost", "collision_rate", "bound", "predicted_bound", "policy")
+    last = {r["iteration"]: r for r in ckpt.read_progress(tmp_path / "run")}
+    honest = {r["iteration"]: r for r in ckpt.read_progress(honest_dir)}
+    assert sorted(last) == sorted(honest) == list(range(len(revs)))
+    assert [last[i]["rev"] for i in range(len(revs))] == revs
+    assert all({k: last[i][k] for k in same} == {k: honest[i][k] for k in same} for i in range(len(revs)))
+    lied = [r for r in ckpt.read_jsonl(tmp_path / "run" / ckpt.PROGRESS) if r["iteration"] == 1 and r["rev"] == 0]
+    assert lied and lied[0]["cost"] != honest[1]["cost"]  # the lie was told, and superseded
+    # Every cost the run kept in its checkpointed window equals its re-simulation.
+    loaded = ckpt.read_checkpoint(tmp_path / "run", run=cfg.run_id, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
+                                  b=float(task.cost_bound))
+    assert len(loaded.window) == 3
+    for it, batch in enumerate(loaded.window, start=1):
+        again = task.simulate(batch.xi, context_seeds(cfg.seed, it, np.arange(cfg.M)))
+        np.testing.assert_array_equal(again.costs, batch.costs)
+    assert result["iteration"] == 3
+
+
+@pytest.fixture
+def honest_late_liar_run(tmp_path, endpoint, run_in_thread):
+    """honest(cfg): the late-liar tests' run `cfg` with one honest worker only: (its result, its directory)."""
+    def honest(cfg):
+        ref = dataclasses.replace(cfg, run_id=cfg.run_id + "-ref", run_dir=str(tmp_path / "ref"))
+        return finish_with_a_worker(run_in_thread(ref), ref, endpoint), tmp_path / "ref"
+    return honest
+
+
+def events_of(run_dir) -> list[dict]:
+    return [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("depth", [0, 1])
+def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_honest_run(tmp_path, endpoint, run_in_thread, client,
+                                                                                        honest_late_liar_run, depth):
+    """A worker that passes its probation honestly (iteration 0: every sample of a new id is audited),
+    slips one lie into iteration 1 (1000 samples, one audited: it escapes with probability 0.999) and
+    is caught in iteration 2. Policy 2 was computed with the lie in the window: the run rewinds to
+    batch 1 (the first with a lie; its honest batch 0 needs no redo), simulates the liar's samples of
+    batch 1 here, and draws iterations 2 and 3 again under rev 1. The final policy, its certificate,
+    each iteration's last progress record and the checkpoint equal those of a run without the liar. With the update
+    beside the collection (pipeline_depth 1) too: the next policy after the rewind is the update of
+    batch 1's state on the window before it, as the honest run computes it (before, depth 1 only
+    patched the window: rewind_impossible, and the lie's policies stayed)."""
+    from coordinator import checkpoint as ckpt
+
+    cfg = late_liar_config(tmp_path, endpoint, pipeline_depth=depth)
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
+    hand = HandWorker(session, cfg)
     # Iteration 0: both new, on probation: all new ids together hold at most max(first lease, a
     # quarter of the batch) under lease, and every sample they deliver is audited. They deliver
     # honestly and are proven.
     for worker in ("liar", "honest"):
-        lease, policy = take(worker, 0)
-        send(worker, lease, policy, lambda c, _: c)
-    lease, policy = take("liar", 1)
+        hand.serve(worker, 0)
+    lease, policy = hand.take("liar", 1)
     assert lease.stop - lease.start == 1000  # proven: no budget any more
-    send("liar", lease, policy, one_lie)
-    lease, policy = take("honest", 1)
-    send("honest", lease, policy, lambda c, _: c)
-    lease, policy = take("liar", 2)
-    send("liar", lease, policy, all_lie)  # now every sample lies: the audit cannot miss it
-    procs = start_processes(WorkerConfig(connect=(endpoint,), run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
-    try:
-        result = run.join(90)
-    finally:
-        stop_all(procs)
+    hand.send("liar", lease, policy, one_lie)
+    hand.serve("honest", 1)
+    hand.serve("liar", 2, all_lie)  # now every sample lies: the audit cannot miss it
+    result = finish_with_a_worker(run, cfg, endpoint)
     c = run.coordinator
     assert c.state.workers.quarantined == {"liar"}
-    events = [json.loads(x) for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()]
+    events = events_of(tmp_path / "run")
     caught = [e for e in events if e["event"] == "worker_quarantined"]
     assert [e["iteration"] for e in caught] == [2], "the one lie of iteration 1 escaped its audit (probability 0.999)"
     rewound = [(e["iteration"], e["detail"]) for e in events if e["event"] == "rewound"]
     assert rewound == [(1, {"abandoned": 2, "rev": 1, "redone": 1, "workers": ["liar"], "samples": 1000, "changed": 1})], rewound
     assert not [e for e in events if e["event"] in ("window_recomputed", "rewind_impossible")]
-
-    # The same run without the liar: one honest worker.
-    ref = dataclasses.replace(cfg, run_id=cfg.run_id + "-ref", run_dir=str(tmp_path / "ref"))
-    ref_run = run_in_thread(ref)
-    procs = start_processes(WorkerConfig(connect=(endpoint,), run=ref.run_id, exit_when_done=True, link_lease_ms=1000), 1)
-    try:
-        expected = ref_run.join(90)
-    finally:
-        stop_all(procs)
-    assert (result["mu"], result["factor"], result["bound"]) == (expected["mu"], expected["factor"], expected["bound"])
-    final = json.loads((tmp_path / "run" / ckpt.FINAL).read_text())
-    assert final == {**json.loads((tmp_path / "ref" / ckpt.FINAL).read_text()), "run": cfg.run_id}
-    # Each iteration's last record (a record of a later rev supersedes) is the honest run's.
-    same = ("cost", "collision_rate", "bound", "predicted_bound", "policy")
-    last = {r["iteration"]: r for r in ckpt.read_progress(tmp_path / "run")}
-    honest = {r["iteration"]: r for r in ckpt.read_progress(tmp_path / "ref")}
-    assert sorted(last) == sorted(honest) == [0, 1, 2, 3]
-    assert [last[i]["rev"] for i in range(4)] == [0, 1, 1, 1]
-    assert all({k: last[i][k] for k in same} == {k: honest[i][k] for k in same} for i in range(4))
-    lied = [r for r in ckpt.read_jsonl(tmp_path / "run" / ckpt.PROGRESS) if r["iteration"] == 1 and r["rev"] == 0]
-    assert lied and lied[0]["cost"] != honest[1]["cost"]  # the lie was told, and superseded
-    # Every cost the run kept, in the window and in the checkpoint, equals its re-simulation.
-    task = make_task(policy.task)
-    loaded = ckpt.read_checkpoint(tmp_path / "run", run=cfg.run_id, algorithm=cfg.algorithm, L=cfg.L, M=cfg.M, n=task.n,
-                                  b=float(task.cost_bound))
+    assert_ends_as_the_honest_run(tmp_path, cfg, result, make_task(policy.task), *honest_late_liar_run(cfg), revs=[0, 1, 1, 1])
     manifest = json.loads((tmp_path / "run" / ckpt.CHECKPOINT).read_text())
-    assert [e["file"] for e in manifest["batches"]][0] == ckpt.batch_file(1, 1)  # the window is iterations 1-3 now
-    for batches in (c.replay.batches, tuple(loaded.window)):
-        assert len(batches) == 3
-        for it, batch in enumerate(batches, start=1):
-            again = task.simulate(batch.xi, context_seeds(cfg.seed, it, np.arange(cfg.M)))
-            np.testing.assert_array_equal(again.costs, batch.costs)
-    assert result["iteration"] == 3
+    window = [e["file"] for e in manifest["batches"] if e["iteration"] >= manifest["replay"]["from"]]
+    assert window[0] == ckpt.batch_file(1, 1)  # the window is iterations 1-3 now, batch 1 in its new revision
+    assert len(c.replay.batches) == 3
+
+
+def test_a_liar_who_lied_before_a_resume_and_is_caught_after_it_is_rewound_past(tmp_path, endpoint, run_in_thread, client,
+                                                                                  honest_late_liar_run):
+    """The same late liar, with the coordinator stopped between its lie (iteration 1) and its catch
+    (iteration 2) and resumed: the checkpoint keeps the closed batches with who delivered each sample
+    and the state that drew each (format 4), so the resumed run rewinds to batch 1 as the first run
+    would have, and ends as the honest run. Before, a resumed run knew nothing of who delivered what
+    before it: rewind_impossible, the window patched, the final policy moved by the lie."""
+    from coordinator import checkpoint as ckpt
+
+    cfg = late_liar_config(tmp_path, endpoint)
+    first = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
+    hand = HandWorker(session, cfg)
+    for worker in ("liar", "honest"):
+        hand.serve(worker, 0)
+    lease, policy = hand.take("liar", 1)
+    hand.send("liar", lease, policy, one_lie)
+    hand.serve("honest", 1)
+    hand.take("honest", 2)  # iteration 2 is out: batch 1 closed; its checkpoint is written before the stop lands
+    first.stop.set()
+    assert first.join(30)["interrupted"]
+    manifest = ckpt.read_manifest(tmp_path / "run")
+    assert manifest["iteration"] == 2 and manifest["version"] == 4
+    assert not [e for e in events_of(tmp_path / "run") if e["event"] == "worker_quarantined"]
+
+    resumed = run_in_thread(dataclasses.replace(cfg), resume=True)
+    # A resumed run puts every id on probation again: every sample the liar sends now is audited.
+    hand.serve("liar", 2, all_lie)
+    result = finish_with_a_worker(resumed, cfg, endpoint)
+    events = events_of(tmp_path / "run")
+    assert [e["iteration"] for e in events if e["event"] == "worker_quarantined"] == [2]
+    rewound = [(e["iteration"], e["detail"]["abandoned"], e["detail"]["changed"]) for e in events if e["event"] == "rewound"]
+    assert rewound == [(1, 2, 1)], [e for e in events if e["event"] in ("rewound", "rewind_impossible")]
+    assert not [e for e in events if e["event"] in ("window_recomputed", "rewind_impossible")]
+    assert_ends_as_the_honest_run(tmp_path, cfg, result, make_task(policy.task), *honest_late_liar_run(cfg), revs=[0, 1, 1, 1])
 
 
 def test_rewinds_draw_again_at_most_as_many_iterations_as_the_run_has_made(tmp_path, endpoint, run_in_thread, client):

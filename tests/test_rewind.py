@@ -79,7 +79,7 @@ def test_the_runs_rewinds_decide_where_to_within_the_redo_budget_and_say_why_not
     assert r.ask({"liar"}, 4, task, SEED) == 0 and r.to == 2  # within the budget: 2 redone <= 4 made
     at, back, redone = r.go_back(4, task, SEED, {"liar"})
     assert (at, back.it, redone.changed, r.to) == (2, 2, 1, None)
-    assert r.saved() == {"rev": 1, "first_seen": {"liar": 0, "honest": 0}, "redone": 2}
+    assert r.saved() == {"rev": 1, "first_seen": {"liar": 0, "honest": 0}, "redone": 2, "rewind_floor": 0}
     # Another liar caught at iteration 3 with a lie in batch 1: 2 + 2 redone > 3 made, so the window is patched.
     r.history.add(closed(task, 1, ("liar", "honest"), lie_at=1))
     over = r.ask({"liar"}, 3, task, SEED)

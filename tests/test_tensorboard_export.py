@@ -90,7 +90,8 @@ def test_tensorboard_scalars_figures_and_certificate_read_back_as_the_run_wrote_
     manifest = ckpt.read_manifest(run_dir)
     histograms = {h.step: h.histogram_value for h in ea.Histograms("cost/batch")}
     kept = {e["iteration"]: np.load(run_dir / e["file"], allow_pickle=False)["costs"] for e in manifest["batches"]}
-    assert set(kept) == {ITERATIONS - 2, ITERATIONS - 1} <= set(histograms) <= set(range(ITERATIONS))
+    assert set(kept) == set(range(ITERATIONS))  # the window and the batches a rewind may return to (all here)
+    assert {ITERATIONS - 2, ITERATIONS - 1} <= set(histograms) <= set(range(ITERATIONS))
     for it, h in histograms.items():
         rec = records[it]
         assert (h.num, h.min, h.max) == (M, rec["cost"]["min"], rec["cost"]["max"]), it
@@ -169,7 +170,7 @@ def test_export_tables_hold_exactly_the_progress_events_and_samples(car_run, tmp
     certified = np.load(run_dir / "certificate_batch.npz", allow_pickle=False)
     names = records[0]["policy"]["gain_names"]
     rows = {t: len(x) for t, x in (("progress", records), ("events", events))}
-    rows["batches"], rows["certificate"] = L * M, 2 * K
+    rows["batches"], rows["certificate"] = len(batches) * M, 2 * K
     for table, n in rows.items():
         assert f"{tmp_path / table}.{fmt} ({n} rows)" in r.output.replace("\n", "")
 
@@ -192,7 +193,8 @@ def test_export_tables_hold_exactly_the_progress_events_and_samples(car_run, tmp
     assert [json.loads(e["detail"]) for e in got_events] == [e["detail"] for e in events]
 
     samples = read(tmp_path / f"batches.{fmt}")
-    assert sorted({int(s["iteration"]) for s in samples}) == sorted(batches) == list(range(ITERATIONS - L, ITERATIONS))
+    # Every batch the checkpoint lists: the window and the batches a rewind may return to (all here).
+    assert sorted({int(s["iteration"]) for s in samples}) == sorted(batches) == list(range(ITERATIONS))
     for s in samples:
         b, j = batches[int(s["iteration"])], int(s["index"])
         assert [float(s[name]) for name in names] == b["xi"][j].tolist()
