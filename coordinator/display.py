@@ -72,8 +72,9 @@ def progress_table(rows: list[dict], title: str = "") -> Table:
 
 def starting_line(elapsed: float, tokens: int) -> str:
     """What a run that has no result yet is doing, with the time it has taken: on a host whose numba
-    cache is empty one worker compiles its task's kernels first and the others load them (measured,
-    car: 5 s on a quiet 2-core machine, minutes on a loaded one), and a silent terminal read as a hang."""
+    cache is empty the workers compile its task's kernels first, part by part side by side, and load
+    each other's (measured, car: about 4 s on a 2-core machine, minutes on a loaded one), and a
+    silent terminal read as a hang."""
     who = f"{tokens} worker(s) on the bus" if tokens else "no worker on the bus yet"
     return (f"starting, {elapsed:.0f} s: waiting for the first results ({who}); a first run on a host compiles its "
             f"kernels first (5-10 s, cached after; props-worker --warm-cache does it ahead)")

@@ -16,7 +16,7 @@ from protocol import Lease, Policy
 
 from .checks import lease_cap, spec_key
 from .config import WorkerConfig
-from .lifecycle import first_compile
+from .lifecycle import compiling, start_compile_helper
 from .tasks import Task, make_task
 
 log = logging.getLogger("props.worker")
@@ -35,16 +35,40 @@ class TaskCache:
         self.rate = 0.0  # samples/s: the median over the last three leases (0: unknown)
         self._rates: list[float] = []  # samples/s of the last leases (or of the warm-up batch)
         self._runnable: set[str] = set()  # the last queried spec this worker could build (runnable)
+        self.warmed: set[str] = set()  # task names whose kernels warm() loaded
 
     def use(self, spec) -> Task:
         """The task of `spec`, built unless it is the cached one's. TaskSpecError for a spec this
         worker cannot run; whatever a task's constructor raises for one its validation let through."""
         spec_json = spec_key(spec)
         if spec_json != self.spec_json:
-            # Not load_kernels: its rollout would run before the lease's time and memory budget
-            # checks, on a spec from the bus (a forged one can make a rollout take forever).
+            # Not load_kernels of this task: its rollout would run before the lease's time and memory
+            # budget checks, on a spec from the bus (a forged one can make a rollout take forever).
+            # Those of the task's defaults, by name (numba compiles by type, not value): once per name.
+            self.warm(spec.get("name") if isinstance(spec, dict) else None)
             self.keep(make_task(spec), spec_json)
         return self.task
+
+    def warm(self, name) -> None:
+        """Load (or compile, part by part: load_kernels) the kernels of registered task `name`, from
+        its defaults, before the first lease of it: a fresh host then compiles its parts side by
+        side (a helper process beside a lone worker) instead of inside one lease's simulate. Only
+        for tasks of several parts (the vehicles): the others compile in their first simulate, as
+        fast. Once per name; whatever fails here is left to the lease's simulation to report."""
+        if not isinstance(name, str) or name in self.warmed:
+            return
+        self.warmed.add(name)
+        from .tasks import default_task, registry
+
+        if name not in registry():
+            return
+        try:
+            task = default_task(name)
+            if len(task.compile_parts()) < 2:
+                return
+        except Exception:  # noqa: BLE001 - the spec's own build reports it
+            return
+        load_kernels(task)
 
     def keep(self, task: Task, spec_json: str) -> None:
         self.task, self.spec_json, self.cap = task, spec_json, lease_cap(task, self.config)
@@ -73,27 +97,71 @@ class TaskCache:
 
 
 def load_kernels(task: Task) -> None:
-    """Simulate one rollout of the task's default policy (the worker's warm-up of a task it was told
-    to expect, built here, never from a spec off the bus), one process of this host at a time
-    (lifecycle.first_compile): on a fresh host the first process compiles the kernels into numba's
-    cache and the others load them, instead of each compiling the same code on shared cores. A
-    failure is left to the lease's own simulation, which reports it. Slower than SLOW_LOAD_S, it
-    says what it does and, done, how long it took: a fresh host's first minute is not silent."""
+    """Compile or load the task's kernels (the worker's warm-up of a task it was told to expect,
+    built here, never from a spec off the bus), part by part (Task.compile_parts), each part one
+    process of this host at a time (lifecycle.compiling): first every part no other process is
+    compiling, then the others, waiting to load what those processes compiled. So the local workers
+    of a fresh host compile different parts side by side, and none compiles what another just did.
+    A failure is left to the lease's own simulation, which reports it. Slower than SLOW_LOAD_S, it
+    says what it does and, done, how long each part took: a fresh host's first minute is not silent."""
     t0 = time.monotonic()
-    said = threading.Timer(SLOW_LOAD_S, lambda: log.info(
-        "loading the %s task's kernels (a host's first run compiles them into numba's cache, once; "
-        "props-worker --warm-cache does it ahead)", task.name))
+    parts = task.compile_parts()
+    helpers = []
+
+    def slow() -> None:  # the first part takes longer than a load from the cache: it is being compiled
+        log.info("loading the %s task's kernels, %d part(s): %s (a host's first run compiles them into numba's cache, "
+                 "once; props-worker --warm-cache does it ahead)", task.name, len(parts), ", ".join(name for name, _ in parts))
+        if _helper_helps(task, parts) and (helper := start_compile_helper(task.name)) is not None:
+            helpers.append(helper)
+            log.info("compiling the parts no process of this host is compiling in a helper process (pid %d), side by side", helper.pid)
+
+    said = threading.Timer(SLOW_LOAD_S, slow)
     said.daemon = True
     said.start()
-    with first_compile(task.name):
-        try:
-            mu, _ = task.default_policy()
-            task.simulate(np.asarray(mu, dtype=np.float64)[None, :], np.zeros(1, dtype=np.uint64))
-        except Exception:  # noqa: BLE001 - the lease's simulate raises it where it is reported
-            pass
+    left = []
+    for k, (name, fn) in enumerate(parts):
+        with compiling(task.name, name, wait=False) as held:
+            if held:
+                _load_part(task, k, len(parts), name, fn)
+            else:
+                left.append((k, name, fn))
+    for k, name, fn in left:  # another process compiles these: wait, then load what it compiled
+        with compiling(task.name, name):
+            _load_part(task, k, len(parts), name, fn)
     said.cancel()
+    for helper in helpers:  # it loads what this process compiled, then exits: reaped once done, never waited for
+        threading.Thread(target=helper.wait, daemon=True).start()
     if time.monotonic() - t0 >= SLOW_LOAD_S:
         log.info("the %s task's kernels are ready (%.1f s)", task.name, time.monotonic() - t0)
+
+
+def _helper_helps(task: Task, parts) -> bool:
+    """A compile helper is worth starting: a part of the task's kernels that no process of this host
+    is compiling (the local workers of `props-coord start` split the parts between them already), a
+    second core for it, a registered task a helper can build by name (its defaults compile the same
+    kernels: numba compiles by type, not value), and this process no helper itself."""
+    import os
+
+    from .lifecycle import HELPER_ENV, part_free
+    from .tasks import registry
+
+    if len(parts) < 2 or os.environ.get(HELPER_ENV) or task.name not in registry():
+        return False
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return cores > 1 and any(part_free(task.name, name) for name, _ in parts[1:])
+
+
+def _load_part(task: Task, k: int, of: int, name: str, fn) -> None:
+    t = time.monotonic()
+    try:
+        fn()
+    except Exception:  # noqa: BLE001 - the lease's simulate raises it where it is reported
+        return
+    if of > 1 and time.monotonic() - t >= SLOW_LOAD_S:
+        log.info("the %s task's %s kernels are ready (part %d of %d, %.1f s)", task.name, name, k + 1, of, time.monotonic() - t)
 
 
 class PreparedKey(NamedTuple):

@@ -23,31 +23,56 @@ log = logging.getLogger("props.worker")
 
 
 @contextlib.contextmanager
-def first_compile(task_name: str):
-    """Held while a process of this host loads (or compiles) a task's kernels: one at a time, so that
-    on a fresh host one process compiles them into numba's cache and the others load them from it
-    (measured, car, 2 local workers on 2 cores: each compiled its 5 s alone, and the coordinator's
-    own compile shared the cores with both). A host without flock, or a lock file that cannot be
-    opened, just compiles in parallel as before."""
+def compiling(task_name: str, part: str, wait: bool = True):
+    """Held while a process of this host loads (or compiles) one part of a task's kernels
+    (Task.compile_parts): one process per part at a time, so that on a fresh host the processes
+    compile different parts side by side into numba's cache and then load the others' (measured, car,
+    2 local workers on 2 cores: each compiled all of its 5 s alone, and the coordinator's own compile
+    shared the cores with both). Yields True when held; with wait=False, False at once where another
+    process holds it. A host without flock, or a lock file that cannot be opened, just compiles."""
     try:
         import fcntl
     except ImportError:  # not POSIX
-        yield
+        yield True
         return
     cache = hashlib.sha256(os.environ.get("NUMBA_CACHE_DIR", "").encode()).hexdigest()[:12]  # processes of one cache
-    path = os.path.join(tempfile.gettempdir(), f"props-compile-{os.getuid()}-{cache}-{task_name}.lock")
+    path = os.path.join(tempfile.gettempdir(), f"props-compile-{os.getuid()}-{cache}-{task_name}-{part}.lock")
     try:
         f = open(path, "a")
     except OSError:
-        yield
+        yield True
         return
     with f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            log.info("another process of this host is loading the %s task's kernels; waiting to load what it compiles", task_name)
+            if not wait:
+                yield False
+                return
+            log.info("another process of this host is compiling the %s task's %s kernels; waiting to load them", task_name, part)
             fcntl.flock(f, fcntl.LOCK_EX)  # released when the file closes, or when the process dies
-        yield
+        yield True
+
+
+def part_free(task_name: str, part: str) -> bool:
+    """Whether no process of this host is compiling this part of the task's kernels right now."""
+    with compiling(task_name, part, wait=False) as held:
+        return held
+
+
+HELPER_ENV = "PROPS_COMPILE_HELPER"  # set in a compile helper: it starts no helper of its own
+
+
+def start_compile_helper(task_name: str) -> subprocess.Popen | None:
+    """A process that compiles the parts of the (default) task's kernels nobody is compiling, beside
+    this one (`python -m rollout_worker.process --compile NAME`), so that a lone worker on a host of
+    several cores compiles its parts side by side too. None where it cannot start: this one compiles all."""
+    try:
+        return subprocess.Popen([sys.executable, "-m", "rollout_worker.process", "--compile", task_name],
+                                env={**os.environ, HELPER_ENV: "1"}, stdin=subprocess.DEVNULL, start_new_session=False)
+    except OSError as e:
+        log.debug("no compile helper: %s", e)
+        return None
 
 
 def exit_process(code) -> None:

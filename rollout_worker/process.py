@@ -86,8 +86,24 @@ def _cache_note(task) -> str:
     return ""
 
 
+def compile_helper(name: str) -> None:
+    """`python -m rollout_worker.process --compile NAME`: the parts of task NAME's kernels (its
+    defaults) that no other process of this host compiles, compiled beside the worker that started
+    this (batch.load_kernels), then the others loaded; then exit. Logs go to the worker's stderr."""
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    from rollout_worker.batch import load_kernels
+    from rollout_worker.tasks import default_task
+
+    load_kernels(default_task(name))
+
+
 if __name__ == "__main__":
     import_numba_lean()  # before anything imports numba: the task's module, once a policy names it
-    from rollout_worker.lifecycle import config_from_json, process_main
+    from rollout_worker.lifecycle import config_from_json, exit_process, process_main
 
+    if sys.argv[1:2] == ["--compile"]:
+        compile_helper(sys.argv[2])
+        exit_process(0)
     process_main(*config_from_json(sys.argv[1]))

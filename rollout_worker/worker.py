@@ -148,6 +148,7 @@ class Worker:
         mu, _ = task.default_policy()
         gains, seeds = np.tile(mu, (batch, 1)), np.arange(batch, dtype=np.uint64)
         load_kernels(task)
+        self.tasks.warmed.add(name)
         t = time.perf_counter()
         task.simulate(gains, seeds)
         self.tasks.keep(task, spec_key(task.spec))

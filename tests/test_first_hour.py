@@ -9,10 +9,13 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from helpers import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
 ITERATIONS = 12
@@ -96,3 +99,62 @@ def test_a_fresh_host_compiles_each_kernel_once(tmp_path):
     assert len(saved) == len(set(saved)), sorted(n for n in set(saved) if saved.count(n) > 1)  # each compiled once
     versions = sorted(n for n in set(saved) if not n.endswith(".1.nbc"))
     assert not versions, versions  # one version of each kernel
+
+
+def test_the_processes_of_a_fresh_host_compile_different_parts_of_a_tasks_kernels_side_by_side(tmp_path, monkeypatch):
+    """Task.compile_parts: the car's rollout kernel and its contexts' kernels compile apart. A
+    worker's warm-up (batch.load_kernels) first compiles every part no other process of the host is
+    compiling, then waits to load the others: here this test holds the rollout part as another
+    process would while it compiles it, and the worker compiles the contexts' kernels meanwhile,
+    waits, then loads the rest. Before, a process held the whole task: two local workers compiled
+    one after the other (5 s of car kernels), never side by side."""
+    from rollout_worker import lifecycle
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(cache))  # the locks are per cache directory
+    warm = ("import logging; logging.basicConfig(level=logging.INFO, format='%(message)s'); "
+            "from rollout_worker.batch import load_kernels; from rollout_worker.tasks import default_task; "
+            "load_kernels(default_task('car')); print('ready', flush=True)")
+
+    def cached(kernel: str) -> bool:
+        return any(p.name.startswith(kernel) for p in cache.rglob("*.nbi"))
+
+    with lifecycle.compiling("car", "rollouts") as held:
+        assert held
+        worker = subprocess.Popen([sys.executable, "-c", warm], cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+        said = []
+        for line in worker.stderr:  # until it waits for the part this test holds (or ends)
+            said.append(line.strip())
+            if "waiting to load them" in line:
+                break
+        assert said and said[-1] == "another process of this host is compiling the car task's rollouts kernels; waiting to load them", said
+        assert cached("contexts._obstacle_rows") and not cached("car_model.run_rollouts"), sorted(p.name for p in cache.rglob("*.nbi"))
+    out, err = worker.communicate(timeout=180)
+    assert worker.returncode == 0 and out.strip() == "ready", err[-2000:]
+    assert cached("car_model.run_rollouts")
+    assert "the car task's kernels are ready" in err
+
+
+def test_a_lone_worker_compiles_the_parts_nobody_else_compiles_in_a_helper_process(tmp_path):
+    """A lone worker on a fresh host of several cores: its warm-up (batch.load_kernels), slow, starts a
+    helper process (`python -m rollout_worker.process --compile car`) that compiles the parts no
+    process is compiling, side by side with it, then loads the rest; each kernel is still compiled
+    once (numba's cache debug lines: one save each). Measured: 5.7 s -> 4.5 s for the car's kernels
+    alone, 8 -> 5.6 s for the quadrotor's (bench/bench_worker_start.py has a worker's first result)."""
+    import re
+
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one core: a helper would only share it")
+    cache = tmp_path / "cache"
+    warm = ("import logging; logging.basicConfig(level=logging.INFO, format='%(message)s'); "
+            "import rollout_worker.batch as batch; batch.SLOW_LOAD_S = 0.0; from rollout_worker.tasks import default_task; "
+            "batch.load_kernels(default_task('car')); print('ready', flush=True)")
+    out = subprocess.run([sys.executable, "-c", warm], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "NUMBA_CACHE_DIR": str(cache), "NUMBA_DEBUG_CACHE": "1"})
+    assert out.returncode == 0 and out.stdout.splitlines()[-1] == "ready", out.stderr[-3000:]
+    assert re.search(r"^compiling the parts no process of this host is compiling in a helper process \(pid \d+\), side by side$",
+                     out.stderr, re.M), out.stderr[-3000:]
+    saved = [line.rsplit("/", 1)[-1].strip("'") for line in out.stdout.splitlines() if "data saved to" in line]
+    assert any("car_model.run_rollouts" in n for n in saved) and any("contexts._obstacle_rows" in n for n in saved), saved
+    assert len(saved) == len(set(saved)), sorted(n for n in set(saved) if saved.count(n) > 1)  # each compiled once

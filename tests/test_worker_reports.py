@@ -147,3 +147,20 @@ def test_a_slow_first_load_of_a_tasks_kernels_says_what_it_does_and_how_long_it_
     monkeypatch.setattr(batch, "SLOW_LOAD_S", 60.0)
     batch.load_kernels(QuadraticTask())
     assert not [r for r in caplog.records if r.name == "props.worker"]
+
+
+def test_a_worker_loads_a_vehicles_kernels_when_it_adopts_its_spec_not_in_its_first_lease():
+    """TaskCache.use of a car spec from the bus loads the car's kernels from its defaults, by name
+    (numba compiles by type, so they are the spec's too) and part by part (batch.load_kernels: on a
+    fresh host a helper compiles beside a lone worker), before any lease: the spec's own parameters
+    never run here. A single-part task (quadratic) is left to its first simulate, once per name."""
+    from rollout_worker.batch import TaskCache
+    from rollout_worker.tasks import car_model, default_task
+
+    cache = TaskCache(WorkerConfig())
+    spec = {**default_task("car").spec, "params": {**default_task("car").spec["params"], "horizon": 3.0}}
+    task = cache.use(spec)
+    assert task.params.horizon == 3.0 and cache.warmed == {"car"}
+    assert car_model.run_rollouts.signatures, "the rollout kernel was not loaded"  # no simulate was called
+    cache.use(default_task("quadratic").spec)
+    assert cache.warmed == {"car", "quadratic"}

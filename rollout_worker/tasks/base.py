@@ -134,6 +134,16 @@ class Task(ABC):
         a worker prepares its next lease while the coordinator updates the policy. Default: nothing."""
         return None
 
+    def compile_parts(self) -> tuple[tuple[str, Any], ...]:
+        """(name, fn) pairs: each fn() compiles (or loads from numba's cache) a part of the task's
+        kernels that the others do not need, so that the processes of a fresh host compile them side
+        by side (rollout_worker/batch.py load_kernels). Together they compile every kernel simulate
+        uses. Default: one part, a rollout of the default policy."""
+        def rollout():
+            mu, _ = self.default_policy()
+            self.simulate(np.asarray(mu, dtype=np.float64)[None, :], np.zeros(1, dtype=np.uint64))
+        return (("simulate", rollout),)
+
     def check_inputs(self, gains: np.ndarray, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         gains = np.asarray(gains, dtype=np.float64)
         seeds = np.asarray(seeds, dtype=np.uint64)

@@ -258,6 +258,14 @@ class CarTask(Task):
         return c
 
     # -- simulation ----------------------------------------------------------------------------
+    def compile_parts(self):
+        """The rollout kernel (on contexts drawn by the numpy reference, which compiles nothing) and
+        the contexts' kernels: about 3 s and 2 s to compile on this project's machine, side by side."""
+        seeds = np.zeros(1, dtype=np.uint64)
+        mu = np.asarray(self.default_policy()[0], dtype=np.float64)[None, :]
+        return (("rollouts", lambda: self.simulate(mu, seeds, contexts=self.contexts_reference(seeds))),
+                ("contexts", lambda: self.contexts(seeds)))
+
     def prepare(self, seeds) -> ContextBatch:
         """The seeded contexts (start, goal, obstacles): the seed-only part of a rollout worth doing ahead."""
         return self.contexts(np.asarray(seeds, dtype=np.uint64))

@@ -385,6 +385,18 @@ class QuadrotorTask(Task):
         """The context of one seed: exactly row 0 of contexts([seed])."""
         return self.contexts([seed])[0]
 
+    def compile_parts(self):
+        """The rollout kernels (on contexts and noise drawn by the numpy references, which compile
+        nothing), the contexts' kernels and the noise's: about 3, 3 and 1 s to compile on this
+        project's machine, side by side."""
+        seeds = np.zeros(1, dtype=np.uint64)
+        mu = np.asarray(self.default_policy()[0], dtype=np.float64)[None, :]
+
+        def rollouts():
+            noise = np.stack([force_noise(self.params, int(s)) for s in seeds])
+            self.simulate(mu, seeds, prepared=(make_contexts_reference(self.params, seeds), noise))
+        return (("rollouts", rollouts), ("contexts", lambda: self.contexts(seeds)), ("noise", lambda: self._noise(seeds)))
+
     def prepare(self, seeds) -> tuple[ContextBatch, np.ndarray]:
         """(the seeded contexts, the (B, T, 3) external force): all of a rollout but the gains."""
         seeds = np.asarray(seeds, dtype=np.uint64)
