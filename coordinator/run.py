@@ -423,6 +423,7 @@ class Coordinator:
             self.events.emit("worker_quarantined", worker=worker, audited=None, mismatches=mismatches, discarded=0,
                              leases_dropped=dropped)
             log.warning("worker %s quarantined: a certification sample it sent differs from its re-simulation", worker)
+            self.training_lies_stay(worker, final["iteration"])
 
         cert = certify_phase.certify(batch, targets, final["iteration"], self.task, self.published_spec, self.config,
                                      self.run_dir, self.keys.run, quarantine, self.events.emit, verified=self.state.credit)
@@ -437,6 +438,24 @@ class Coordinator:
         if own:
             ckpt.write_json(self.run_dir / ckpt.FINAL, records._clean(final))
         return True
+
+    def training_lies_stay(self, liar: str, final_iteration: int) -> None:
+        """A liar caught in certification whose lies in training escaped the training audits: they
+        moved the final policy, and training is over, so they are said (rewind_impossible), not
+        undone. Rewinding now would mean certifying another policy after this claim's reservation,
+        whose samples were seen, took its number of the ledger: the later claim's share of delta and
+        its blocks would differ from an honest run's, so the two could not be the same anyway. The
+        claim itself holds: every certification sample is on its own audit coin."""
+        rewinds = self.search.rewinds
+        if self.certify_only is not None:  # a finished run's certify: its training history is not here
+            return
+        at = rewinds.history.point({liar}, rewinds.first_seen, self.task, self.config.seed)
+        if at is None:
+            return
+        why = (f"caught during certification, after training: its lies from training batch {at} on moved the final "
+               f"policy, which stays (the claim holds: every certification sample is on its own audit coin)")
+        self.events.emit("rewind_impossible", it=final_iteration, workers=[liar], why=why)
+        log.warning("worker %s: %s", liar, why)
 
     def finish(self, final: dict) -> dict:
         """The run is over: workers are told so, and the final checkpoint says it (a certification of

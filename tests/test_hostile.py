@@ -218,13 +218,28 @@ class HandWorker:
 
     def send(self, worker: str, lease: Lease, policy: Policy, lie=lambda costs, collided: costs) -> None:
         idx = np.arange(lease.start, lease.stop)
-        xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, policy.it, idx)
-        truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, policy.it, idx))
+        xi = draw_gains(SamplingPlan(policy.mu, policy.factor), policy.seed, policy.it, idx, policy.purpose)
+        truth = make_task(policy.task).simulate(xi, context_seeds(policy.seed, policy.it, idx, policy.purpose))
         costs = lie(truth.costs.copy(), truth.collided)
         ok, raw = bus.request(self.session, self.keys.submit, Submit(
             run=self.cfg.run_id, it=policy.it, lease=lease.lease, worker=worker, key=lease.key, start=lease.start,
             stop=lease.stop, xi=xi, costs=costs, collided=truth.collided, sim_s=0.01).encode(), 5.0)
         assert ok and decode(raw, Ack).accepted == idx.size
+
+    def certify(self, worker: str, lie) -> None:
+        """Serve the first certification lease this worker gets (the policy target's), lying with `lie`."""
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            got = bus.request(self.session, self.keys.policy, b"", 2.0)
+            policy = decode(got[1], Policy) if got and got[0] else None
+            if policy is not None and policy.job == "certify/policy":
+                request = LeaseRequest(run=self.cfg.run_id, it=policy.it, worker=worker, rate=1e6).encode()
+                reply = decode(bus.request(self.session, self.keys.lease, request, 5.0)[1])
+                if isinstance(reply, Lease):
+                    self.send(worker, reply, policy, lie)
+                    return
+            time.sleep(0.02)
+        raise AssertionError(f"no certification lease for {worker}")
 
     def serve(self, worker: str, it: int, lie=lambda costs, collided: costs) -> Policy:
         lease, policy = self.take(worker, it)
@@ -354,6 +369,37 @@ def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_hone
     window = [e["file"] for e in manifest["batches"] if e["iteration"] >= manifest["replay"]["from"]]
     assert window[0] == ckpt.batch_file(1, 1)  # the window is iterations 1-3 now, batch 1 in its new revision
     assert len(c.replay.batches) == 3
+
+
+def test_a_liar_whose_training_lie_escaped_and_who_is_caught_in_certification_is_said_to_have_moved_the_policy(
+        tmp_path, endpoint, run_in_thread, client):
+    """The late liar's one lie in iteration 1 escapes the training audits, and it lies again in the
+    certification, where every sample is on its own coin (here all are audited): caught there, after
+    training. Its training lie moved the final policy; training is over, so the run says so
+    (rewind_impossible, naming the batch), and certifies the policy it has, on honest samples."""
+    cfg = dataclasses.replace(late_liar_config(tmp_path, endpoint), certify_audit_fraction=1.0)
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
+    hand = HandWorker(session, cfg)
+    for worker in ("liar", "honest"):
+        hand.serve(worker, 0)
+    lease, policy = hand.take("liar", 1)
+    hand.send("liar", lease, policy, one_lie)
+    hand.serve("honest", 1)
+    for it in (2, 3):  # the honest one alone: two leases of 1000 a batch
+        hand.serve("honest", it)
+        hand.serve("honest", it)
+    hand.certify("liar", all_lie)  # half of the policy's block: audited and caught once the block is in
+    result = finish_with_a_worker(run, cfg, endpoint)
+    events = events_of(tmp_path / "run")
+    caught = [e for e in events if e["event"] == "worker_quarantined"]
+    assert [(e["detail"]["worker"], e["detail"]["audited"]) for e in caught] == [("liar", None)], caught  # in certification
+    said = [e for e in events if e["event"] == "rewind_impossible"]
+    assert len(said) == 1 and said[0]["detail"]["workers"] == ["liar"] and said[0]["iteration"] == 3, said
+    assert said[0]["detail"]["why"].startswith("caught during certification, after training: its lies from training batch 1 on")
+    policy_claim = result["certificate"]["targets"][0]
+    assert policy_claim["audit"]["detected"] > 0 and policy_claim["audit"]["caught"] == ["liar"]
 
 
 def test_a_liar_who_lied_before_a_resume_and_is_caught_after_it_is_rewound_past(tmp_path, endpoint, run_in_thread, client,
