@@ -326,6 +326,25 @@ def events_of(run_dir) -> list[dict]:
     return [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
 
 
+def lie_late(cfg, run_in_thread, client):
+    """The late liar's run up to its one lie: both workers new and on probation in iteration 0 (all
+    new ids together hold at most max(first lease, a quarter of the batch) under lease, and every
+    sample they deliver is audited), honest there and proven; then the liar's lease of iteration 1
+    (1000 samples, one audited: its one lie escapes with probability 0.999) and the honest one's.
+    Returns (the run, the hand workers, their tokens, the policy of iteration 1)."""
+    run = run_in_thread(cfg)
+    session, keys = client(), RunKeys(cfg.run_id)
+    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]
+    hand = HandWorker(session, cfg)
+    for worker in ("liar", "honest"):
+        hand.serve(worker, 0)
+    lease, policy = hand.take("liar", 1)
+    assert lease.stop - lease.start == 1000  # proven: no budget any more
+    hand.send("liar", lease, policy, one_lie)
+    hand.serve("honest", 1)
+    return run, hand, tokens, policy
+
+
 @pytest.mark.parametrize("depth", [0, 1])
 def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_honest_run(tmp_path, endpoint, run_in_thread, client,
                                                                                         honest_late_liar_run, depth):
@@ -341,19 +360,7 @@ def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_hone
     from coordinator import checkpoint as ckpt
 
     cfg = late_liar_config(tmp_path, endpoint, pipeline_depth=depth)
-    run = run_in_thread(cfg)
-    session, keys = client(), RunKeys(cfg.run_id)
-    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
-    hand = HandWorker(session, cfg)
-    # Iteration 0: both new, on probation: all new ids together hold at most max(first lease, a
-    # quarter of the batch) under lease, and every sample they deliver is audited. They deliver
-    # honestly and are proven.
-    for worker in ("liar", "honest"):
-        hand.serve(worker, 0)
-    lease, policy = hand.take("liar", 1)
-    assert lease.stop - lease.start == 1000  # proven: no budget any more
-    hand.send("liar", lease, policy, one_lie)
-    hand.serve("honest", 1)
+    run, hand, tokens, policy = lie_late(cfg, run_in_thread, client)
     hand.serve("liar", 2, all_lie)  # now every sample lies: the audit cannot miss it
     result = finish_with_a_worker(run, cfg, endpoint)
     c = run.coordinator
@@ -378,15 +385,7 @@ def test_a_liar_whose_training_lie_escaped_and_who_is_caught_in_certification_is
     training. Its training lie moved the final policy; training is over, so the run says so
     (rewind_impossible, naming the batch), and certifies the policy it has, on honest samples."""
     cfg = dataclasses.replace(late_liar_config(tmp_path, endpoint), certify_audit_fraction=1.0)
-    run = run_in_thread(cfg)
-    session, keys = client(), RunKeys(cfg.run_id)
-    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
-    hand = HandWorker(session, cfg)
-    for worker in ("liar", "honest"):
-        hand.serve(worker, 0)
-    lease, policy = hand.take("liar", 1)
-    hand.send("liar", lease, policy, one_lie)
-    hand.serve("honest", 1)
+    run, hand, tokens, _ = lie_late(cfg, run_in_thread, client)  # noqa: F841 (the tokens live as long as the test)
     for it in (2, 3):  # the honest one alone: two leases of 1000 a batch
         hand.serve("honest", it)
         hand.serve("honest", it)
@@ -412,15 +411,7 @@ def test_a_liar_who_lied_before_a_resume_and_is_caught_after_it_is_rewound_past(
     from coordinator import checkpoint as ckpt
 
     cfg = late_liar_config(tmp_path, endpoint)
-    first = run_in_thread(cfg)
-    session, keys = client(), RunKeys(cfg.run_id)
-    tokens = [session.liveliness().declare_token(keys.alive_worker(w)) for w in ("liar", "honest")]  # noqa: F841
-    hand = HandWorker(session, cfg)
-    for worker in ("liar", "honest"):
-        hand.serve(worker, 0)
-    lease, policy = hand.take("liar", 1)
-    hand.send("liar", lease, policy, one_lie)
-    hand.serve("honest", 1)
+    first, hand, tokens, policy = lie_late(cfg, run_in_thread, client)
     hand.take("honest", 2)  # iteration 2 is out: batch 1 closed; its checkpoint is written before the stop lands
     first.stop.set()
     assert first.join(30)["interrupted"]
