@@ -538,6 +538,7 @@ class Checkpoint:
     run_state: dict
     closed: dict[int, "ClosedPart"] = field(default_factory=dict)  # what rewinds need of batches written now
     listed_from: int | None = None  # list the batches from here (a rewind's batches and their windows), those on disk
+    before: dict[int, Batch] = field(default_factory=dict)  # batches before the window to write (not on disk)
 
 
 @dataclass(frozen=True)
@@ -671,7 +672,7 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
     run_dir = Path(run_dir)
     last = store.last_good
     kept = _kept(store)
-    for it, batch in ck.window.items():
+    for it, batch in {**ck.before, **ck.window}.items():
         if it not in store.batches:
             closed = ck.closed[it].to_arrays() if it in ck.closed else {}
             data = npz_bytes({**batch.to_arrays(), **closed, "iteration": np.array(it, dtype=np.int64)})

@@ -86,9 +86,15 @@ class History:
         for it in [i for i in self.closed if i <= closed.it - self.horizon]:
             del self.closed[it]
 
-    def kept(self) -> dict[int, Closed]:
-        """The batches a rewind may return to, by iteration (a snapshot: what a checkpoint writes)."""
-        return {it: c for it, c in self.closed.items() if it >= self.floor}
+    def kept(self, fresh=()) -> dict[int, Closed]:
+        """The batches a rewind may return to, by iteration: a snapshot, for a checkpoint the writer
+        thread saves later. Those of iterations `fresh` (whose files it may write) with a copy of
+        who delivered each sample: an audit marks recomputed samples in place (audit.recompute)."""
+        out = {it: c for it, c in self.closed.items() if it >= self.floor}
+        for it in fresh:
+            if it in out:
+                out[it] = replace(out[it], source=out[it].source.copy())
+        return out
 
     def sources(self) -> dict[int, tuple[np.ndarray, list[str]]]:
         """Who delivered each sample, by iteration (what audit.recompute_window takes)."""

@@ -167,7 +167,8 @@ class Coordinator:
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
             **search.rewinds.saved(),
         })
-        kept = search.rewinds.history.kept()  # now: the writer saves later, the history moves on
+        end = search.iteration + int(finished)  # now: the writer saves later, the history moves on
+        kept = search.rewinds.history.kept(fresh=range(end - len(search.replay), end))
         if now:
             self.dir.save(*args, finished=finished, kept=kept)
         else:
@@ -447,13 +448,18 @@ class Coordinator:
         its blocks would differ from an honest run's, so the two could not be the same anyway. The
         claim itself holds: every certification sample is on its own audit coin."""
         rewinds = self.search.rewinds
-        if self.certify_only is not None:  # a finished run's certify: its training history is not here
+        if self.certify_only is not None or liar not in rewinds.first_seen:  # a finished run's certify; no training sample
             return
-        at = rewinds.history.point({liar}, rewinds.first_seen, self.task, self.config.seed)
-        if at is None:
-            return
-        why = (f"caught during certification, after training: its lies from training batch {at} on moved the final "
-               f"policy, which stays (the claim holds: every certification sample is on its own audit coin)")
+        stays = "the final policy stays (the claim holds: every certification sample is on its own audit coin)"
+        if rewinds.history.beyond({liar}, rewinds.first_seen):
+            why = (f"caught during certification, after training: it delivered training samples from batch "
+                   f"{rewinds.first_seen[liar]} on, before the oldest batch kept, so its lies there, if any, are not "
+                   f"known here; {stays}")
+        else:
+            at = rewinds.history.point({liar}, rewinds.first_seen, self.task, self.config.seed)
+            if at is None:
+                return
+            why = f"caught during certification, after training: its lies from training batch {at} on moved the final policy; {stays}"
         self.events.emit("rewind_impossible", it=final_iteration, workers=[liar], why=why)
         log.warning("worker %s: %s", liar, why)
 

@@ -156,11 +156,26 @@ class RunDir:
         window = dict(zip(range(end - len(replay), end), replay.batches))
         kept = {} if self.alg.needs_history else (kept or {})
         closed = {it: self._closed_part(kept[it]) for it in window if it in kept and it not in self.parts.batches}
+        listed_from = max(0, min(kept) - replay.L) if kept else None
         ckpt.save_checkpoint(self.path, self.parts, ckpt.Checkpoint(
             run=run, algorithm=self.config.algorithm, iteration=iteration, finished=finished,
             L=replay.L, window=window, keep_history=self.alg.needs_history, state_values=values, state_arrays=arrays,
-            run_state=run_state, closed=closed, listed_from=max(0, min(kept) - replay.L) if kept else None,
+            run_state=run_state, closed=closed, listed_from=listed_from, before=self._missing(kept, listed_from, window),
         ))
+
+    def _missing(self, kept: dict, listed_from: int | None, window: dict) -> dict:
+        """Batches before the window that the kept batches' windows need and the disk lacks: a window
+        patched past a liar (recompute_window) gets new revisions of its batches, and those that left
+        the window before the next save are written from here (the kept batch's `before`)."""
+        if listed_from is None or not window:
+            return {}
+        gaps = [it for it in range(listed_from, min(window)) if it not in self.parts.batches]
+        if not gaps:
+            return {}
+        known = {}
+        for c in kept.values():
+            known.update(zip(range(c.it - len(c.before), c.it), c.before.batches))
+        return {it: known[it] for it in gaps if it in known}
 
     def _closed_part(self, c: rewind.Closed) -> ckpt.ClosedPart:
         values, arrays = self.alg.state_to_data(c.alg_state)

@@ -129,6 +129,7 @@ def load_kernels(task: Task) -> None:
         with compiling(task.name, name):
             _load_part(task, k, len(parts), name, fn)
     said.cancel()
+    said.join()  # a helper it started meanwhile is in `helpers` now
     for helper in helpers:  # it loads what this process compiled, then exits: reaped once done, never waited for
         threading.Thread(target=helper.wait, daemon=True).start()
     if time.monotonic() - t0 >= SLOW_LOAD_S:

@@ -145,3 +145,56 @@ def test_a_worker_takes_the_new_policy_of_an_iteration_drawn_again_without_distr
     step = trust.next_step(2, 1)
     assert step.act is Act.ASK and step.doubted == old
     assert trust.answered(step, policy(2, 1, mu=0.2)) is Answer.INSTALL
+
+
+@pytest.mark.parametrize("patched_at", [None, 5])
+def test_a_resumed_run_keeps_the_batches_a_rewind_may_return_to_as_the_run_held_them(tmp_path, patched_at):
+    """Checkpoint format 4 (RunDir.save, RunDir.load): after every save, the rewind history rebuilt
+    from the run directory equals the one in memory, batch for batch: the same iterations, the
+    state that drew each, the window before it and who delivered each sample. Also after the
+    window was patched past a liar at iteration 5 (its batches revised, the floor raised there):
+    the oldest kept batch's window had left the next window unwritten, and the resumed run lost
+    that batch (found in review)."""
+    from coordinator.rundir import RunDir
+    from props.algorithms import make_algorithm
+
+    L = 3
+    cfg = RunConfig(task="quadratic", run_dir=str(tmp_path / "run"), M=M, L=L, seed=SEED, max_iterations=50).resolved()
+    task = make_task(cfg.task_spec())
+    alg = make_algorithm(cfg.algorithm, cfg.algorithm_hyperparameters())
+    rd = RunDir(cfg, task, alg)
+    rd.create()
+    mu0, s0 = task.default_policy()
+    state, replay, rw = alg.init(np.asarray(mu0, float), np.asarray(s0, float)), Replay(L), rewind.Rewinds(M, L)
+
+    def run_state():
+        return {"rejected": {}, "lease_counts": {}, "predicted": None, "alpha_hints": (None, None), "elapsed_s": 0.0,
+                **rw.saved()}
+
+    rd.save("r", 0, state, replay, run_state(), kept=rw.history.kept())
+    for it in range(8):
+        if it == patched_at:  # a liar caught here, beyond any rewind: the window patched, no return before it
+            for j in range(it - len(replay), it):
+                rd.revise(j)
+            rw.history.forget(it)
+        plan = alg.plan(state)
+        xi = draw_gains(plan, SEED, it, np.arange(M))
+        sim = task.simulate(xi, context_seeds(SEED, it, np.arange(M)))
+        batch = Batch(plan=plan, xi=xi, costs=sim.costs, collided=sim.collided, b=float(task.cost_bound))
+        rw.closed(rewind.Closed(it, state, None, (None, None), replay, batch, np.arange(M, dtype=np.int64) % 2,
+                                ("a", "b"), 0.1))
+        replay = replay.push(batch)
+        state, _ = alg.tell(state, replay)
+        rd.save("r", it + 1, state, replay, run_state(), kept=rw.history.kept(fresh=range(it + 1 - len(replay), it + 1)))
+        resumed = RunDir(cfg, task, alg).load("r")
+        held = rw.history.kept()
+        assert [c.it for c in resumed.kept] == sorted(held), it
+        assert resumed.rewind_floor == rw.history.floor
+        for c in resumed.kept:
+            h = held[c.it]
+            (cv, ca), (hv, ha) = alg.state_to_data(c.alg_state), alg.state_to_data(h.alg_state)
+            assert cv == hv and sorted(ca) == sorted(ha) and all(np.array_equal(ca[k], ha[k]) for k in ca)
+            assert [b.costs.tobytes() for b in c.before.batches] == [b.costs.tobytes() for b in h.before.batches]
+            assert c.batch.costs.tobytes() == h.batch.costs.tobytes() and c.names == h.names
+            np.testing.assert_array_equal(c.source, h.source)
+    assert sorted(rw.history.kept()) == ([5, 6, 7] if patched_at else list(range(8)))
