@@ -796,7 +796,8 @@ def _run_state_to_data(rs: dict) -> dict:
         "alpha_hints": [opt(a) for a in rs["alpha_hints"]],
         "elapsed_s": float_to_data(rs["elapsed_s"]),
         # The run's revision (its rewinds, run.py) and each worker's first iteration with an accepted
-        # sample: after a --resume, a liar who delivered before it is known to be beyond any rewind.
+        # sample: after a --resume, a liar who delivered before the oldest batch kept (in the batch
+        # files' rewind parts) is known to be beyond any rewind.
         "rev": int(rs.get("rev", 0)),
         "first_seen": {str(k): int(v) for k, v in rs.get("first_seen", {}).items()},
         "redone": int(rs.get("redone", 0)),  # iterations drawn again by rewinds: the redo budget spent (rewind.py)
