@@ -256,8 +256,9 @@ def test_a_forged_unrunnable_spec_beside_the_coordinator_does_not_make_a_worker_
     reply was taken, refused three times over 5 s, and the worker left)."""
     run_id = "wh-" + uuid.uuid4().hex[:6]
     k = RunKeys(run_id)
-    # About 40 ms of work a lease: the run lasts well beyond SPEC_REFUSAL_S.
-    run = run_in_thread(genuine_config(tmp_path, router, run_id, max_iterations=80, task_params={"work": 20000}))
+    # About 40 ms of work a lease, and the forger's replies to wait through: the run lasts well beyond
+    # SPEC_REFUSAL_S (30 iterations: about 50 s here; 80 took 130 s, checked after the run).
+    run = run_in_thread(genuine_config(tmp_path, router, run_id, max_iterations=30, task_params={"work": 20000}))
     assert wait_until(lambda: run.coordinator is not None and run.coordinator.phase == "collect", 30)
     forger = bus.open_session(bus.make_config("client", connect=[router]))
     publisher = bus.publisher(forger, k.policy, bus.MSGPACK)
