@@ -89,10 +89,18 @@ def _cache_note(task) -> str:
 def compile_helper(name: str) -> None:
     """`python -m rollout_worker.process --compile NAME`: the parts of task NAME's kernels (its
     defaults) that no other process of this host compiles, compiled beside the worker that started
-    this (batch.load_kernels), then the others loaded; then exit. Logs go to the worker's stderr."""
+    this (batch.load_kernels), then the others loaded; then exit. Logs go to the worker's stderr. Like
+    every worker process it leaves within 2 s of SIGINT, SIGTERM or its parent's death (a compile
+    cut short leaves nothing half written: numba replaces a cache file whole)."""
     import logging
+    import threading
+
+    from rollout_worker.lifecycle import stop_on_signals, watch_parent
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+    stop = threading.Event()
+    stop_on_signals(stop)
+    watch_parent(stop)
     from rollout_worker.batch import load_kernels
     from rollout_worker.tasks import default_task
 
