@@ -10,8 +10,6 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from props.replay import Replay
 
 from . import checkpoint as ckpt
@@ -137,9 +135,7 @@ class RunDir:
                 state = self.alg.state_from_data(part.state_values, part.state_arrays)
             except (TypeError, ValueError) as e:
                 raise ckpt.CheckpointError(file, f"its rewind part's state: {e}") from None
-            plan = self.alg.plan(state)
-            if not (np.array_equal(plan.mu, batch.plan.mu) and np.array_equal(plan.factor, batch.plan.factor)
-                    and plan.antithetic == batch.plan.antithetic):
+            if not self.alg.plan(state).draws_as(batch.plan):
                 raise ckpt.CheckpointError(file, "its rewind part's state does not draw the batch's plan")
             kept.append(rewind.Closed(it, state, part.predicted, part.alpha_hints, Replay(L, tuple(batches[j][0] for j in before)),
                                       batch, part.source.copy(), part.names, part.wall))

@@ -91,7 +91,6 @@ def same_first_policy(alg, task, plan) -> object:
     iteration 0 was drawn from: the sized run must be the -M run of its M."""
     mu0, sigma0 = task.default_policy()
     state = alg.init(np.asarray(mu0, float), np.asarray(sigma0, float))
-    first = alg.plan(state)
-    if not (np.array_equal(first.mu, plan.mu) and np.array_equal(first.factor, plan.factor)):
+    if not alg.plan(state).draws_as(plan):
         raise RuntimeError(f"{alg.name}: the first policy depends on M; --batch-seconds cannot size it")
     return state

@@ -60,6 +60,13 @@ class SamplingPlan:
     def n(self) -> int:
         return int(self.mu.shape[0])
 
+    def draws_as(self, other: "SamplingPlan") -> bool:
+        """Whether `other` draws exactly the samples this plan does (the same mu and factor, bit for
+        bit, and antithetic): a batch drawn from one was drawn from the other."""
+        return (self.antithetic == other.antithetic and self.mu.shape == other.mu.shape
+                and self.factor.shape == other.factor.shape and np.array_equal(self.mu, other.mu)
+                and np.array_equal(self.factor, other.factor))
+
     @property
     def is_diagonal(self) -> bool:
         return self.factor.ndim == 1

@@ -232,15 +232,7 @@ class Algorithm(ABC):
     def _newest(self, state, replay: Replay):
         """The replay's newest batch, checked to be a full batch drawn from plan(state)."""
         batch = self._full(replay)
-        plan = self.plan(state)
-        same = (
-            batch.plan.antithetic == plan.antithetic
-            and batch.plan.mu.shape == plan.mu.shape
-            and batch.plan.factor.shape == plan.factor.shape
-            and np.array_equal(batch.plan.mu, plan.mu)
-            and np.array_equal(batch.plan.factor, plan.factor)
-        )
-        if not same:
+        if not batch.plan.draws_as(self.plan(state)):
             raise ValueError(f"{self.name}.tell: the replay's newest batch was not drawn from plan(state)")
         return batch
 
