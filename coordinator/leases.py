@@ -81,7 +81,10 @@ class LeasePolicy:
 
     target_s: float = 0.25  # a lease is about this many seconds of the worker's measured work
     first_size: int = 4  # samples in a lease for a worker whose speed is not known yet
-    max_size: int = 1024  # message-size guard (results travel as one message)
+    # Results travel as one message: 4096 samples of 64 gains are 2 MiB, half protocol.codec's limit. 1024
+    # split a car batch of M = 3000 into three leases for two workers, and M = 30000 into 30 (each a lease
+    # and a submit round trip, an audit call and its seeds: 1.5 ms of the coordinator's CPU).
+    max_size: int = 4096
     min_deadline_s: float = 10.0  # never expire a lease sooner (first calls JIT-compile, machines stall)
     deadline_factor: float = 4.0  # deadline = max(min_deadline_s, factor * expected duration)
     max_deadline_s: float = 3600.0  # ... and never later than this, whatever rate a request claims

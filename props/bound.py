@@ -142,9 +142,9 @@ def _as_plan(policy: GaussianPolicy | SamplingPlan) -> SamplingPlan:
 
 def exp_l(log_l: np.ndarray) -> np.ndarray:
     """l = exp(log l), once per candidate nu for all the alphas evaluated at it (an overflow to inf or
-    an underflow is expected and not used: psi_sum_at falls back on exp(log alpha + log l) there)."""
-    with np.errstate(over="ignore", under="ignore"):
-        return np.exp(log_l)
+    an underflow is expected and not used: psi_sum_at falls back on exp(log alpha + log l) there).
+    Blocked over the coordinator's threads like the passes that use it."""
+    return bound_kernel.exp_blocked(np.ascontiguousarray(log_l, dtype=np.float64))
 
 
 def _check_delta(delta: float) -> float:

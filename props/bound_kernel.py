@@ -19,7 +19,7 @@ U <= BLOCK (the paper's window, L = 20 batches of M = 300, is U <= 6000) there i
 psi_sums is, to the bit, the single loop it was before (psi_sums_serial).
 
 The blocks go to threads(), set by set_threads (the coordinator's --coordinator-threads): the
-calling thread and threads() - 1 helpers of a small pool take blocks one at a time until none is
+calling thread and threads() - 1 helpers of a small pool take runs of blocks until none is
 left, each running the block's loop with the GIL released. Plain threads, not numba's parallel
 loops (prange): those took ~50 s to compile on a first run here against ~5 s, and their OpenMP
 threads spin while they wait, which on 2 cores shared with other work made 2 threads up to 15x
@@ -104,17 +104,21 @@ def _helpers(want: int) -> ThreadPoolExecutor:
         return _pool
 
 
-def _each_block(run_block, nb: int) -> None:
-    """run_block(b) for b = 0..nb-1, on the calling thread and up to threads() - 1 helpers; blocks are
-    claimed one at a time from a shared counter (atomic under the GIL), so whoever is running takes
-    the next one. Each block writes only its own partials, so the schedule cannot change a result."""
-    claim = itertools.count()
+def _each_block(run_blocks, nb: int) -> None:
+    """run_blocks(b0, b1) over blocks 0..nb-1, on the calling thread and up to threads() - 1 helpers;
+    runs of blocks are claimed one at a time from a shared counter (atomic under the GIL), so whoever
+    is running takes the next one. Each block writes only its own partials, so the schedule cannot
+    change a result. A claim is a run of about nb / (4 threads) blocks: claimed one by one, the light
+    passes (log l, exp: 30 us a block) spent as long handing blocks out under the GIL as computing
+    them, while a quarter of a share still leaves a descheduled helper holding up little."""
+    run = max(1, nb // (4 * max(1, _threads)))
+    claim = itertools.count(0, run)
 
     def work():
         for b in iter(claim.__next__, None):
             if b >= nb:
                 return
-            run_block(b)
+            run_blocks(b, min(b + run, nb))
 
     extra = min(_threads, nb) - 1
     if extra <= 0:
@@ -215,7 +219,7 @@ def psi_sums(xi, log_c, mu, sigma, log_alpha):
     if _threads <= 1:
         _grad_blocks(xi, log_c, mu, sigma, log_alpha, 0, nb, part_psi, part_xd, part_gz, part_gz2)
     else:
-        _each_block(lambda b: _grad_blocks(xi, log_c, mu, sigma, log_alpha, b, b + 1,
+        _each_block(lambda b0, b1: _grad_blocks(xi, log_c, mu, sigma, log_alpha, b0, b1,
                                            part_psi, part_xd, part_gz, part_gz2), nb)
     return _grad_combine(part_psi, part_xd, part_gz, part_gz2)
 
@@ -253,7 +257,29 @@ def log_l_diag(xi, log_c, mu, sigma):
     if _threads <= 1 or nb <= 1:
         _log_l_blocks(xi, log_c, mu, sigma, 0, nb, out)
     else:
-        _each_block(lambda b: _log_l_blocks(xi, log_c, mu, sigma, b, b + 1, out), nb)
+        _each_block(lambda b0, b1: _log_l_blocks(xi, log_c, mu, sigma, b0, b1, out), nb)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _exp_blocks(a, b0, b1, out):
+    for b in range(b0, b1):
+        for u in range(b * BLOCK, min((b + 1) * BLOCK, a.shape[0])):
+            out[u] = math.exp(a[u])
+
+
+def exp_blocked(a):
+    """exp(a) elementwise (U,), over the blocks and threads of the other passes: numpy's exp runs on
+    one core (6 ms for the 600,000 samples of L = 20, M = 30000, a serial part of every alpha search
+    that kept 2 threads from 2x). libm's exp, as numpy's where it has no AVX-512 loop; overflow gives
+    inf and underflow 0 without a warning (the callers never use those entries)."""
+    (a,) = _frozen(a)
+    out = np.empty(a.shape[0])
+    nb = n_blocks(a.shape[0])
+    if _threads <= 1 or nb <= 1:
+        _exp_blocks(a, 0, nb, out)
+    else:
+        _each_block(lambda b0, b1: _exp_blocks(a, b0, b1, out), nb)
     return out
 
 
@@ -312,7 +338,7 @@ def psi_sum_at(log_l, l, log_alphas):
     if _threads <= 1 or nb <= 1:
         _psi_blocks(log_l, l, log_alphas, 0, nb, part)
     else:
-        _each_block(lambda b: _psi_blocks(log_l, l, log_alphas, b, b + 1, part), nb)
+        _each_block(lambda b0, b1: _psi_blocks(log_l, l, log_alphas, b0, b1, part), nb)
     return _psi_combine(part)
 
 
@@ -363,7 +389,7 @@ def psi_derivs_at(log_l, l, log_alpha: float) -> np.ndarray:
     if _threads <= 1 or nb <= 1:
         _alpha_blocks(log_l, l, float(log_alpha), 0, nb, part)
     else:
-        _each_block(lambda b: _alpha_blocks(log_l, l, float(log_alpha), b, b + 1, part), nb)
+        _each_block(lambda b0, b1: _alpha_blocks(log_l, l, float(log_alpha), b0, b1, part), nb)
     return part.sum(axis=0)
 
 
@@ -379,7 +405,8 @@ def warm_up(blocked: bool = True) -> None:
         _grad_blocks(xi, c, mu, s, 0.0, 0, 0, part, part.copy(), part_n, part_n.copy())
         _grad_combine(part, part.copy(), part_n, part_n.copy())
     log_l_diag(xi, c, mu, s)
+    exp_blocked(c)
     psi_sum_at(c, s, c)
     psi_derivs_at(c, s, 0.0)
     if _threads > 1:
-        _each_block(lambda b: None, _threads)
+        _each_block(lambda b0, b1: None, _threads)

@@ -144,18 +144,24 @@ def _blocks(seq: np.random.SeedSequence, keys: np.ndarray, width: int) -> np.nda
     PCG64(seq). PCG64 can jump ahead (advance) in O(log distance), so each block is a pure function
     of (seq, key) however the keys are grouped: one jump per contiguous run of keys, then one
     vectorised draw. Computing one generator per sample instead (SeedSequence hashing, generator
-    construction) cost ~14 us a sample, 4 ms a batch of 300 for the coordinator alone (measured)."""
+    construction) cost ~14 us a sample, 4 ms a batch of 300 for the coordinator alone (measured).
+    One generator serves every run: advance moves it forward from where the last run's draw left it
+    (the runs are in increasing order): seeding a PCG64 again for each run cost 14 us a run, and an
+    audit's picks are scattered, each a run of its own (600 a batch at M = 30000)."""
     keys = np.asarray(keys, dtype=np.int64)
     if keys.size == 0:
         return np.empty((0, width), dtype=np.uint64)
-    uniq = np.unique(keys)
+    ordered = bool(np.all(keys[1:] > keys[:-1]))  # a lease's range, a whole batch, an audit's sorted picks
+    uniq = keys if ordered else np.unique(keys)  # (np.unique: 4 ms for a batch of 30000 keys already in order)
     raw = np.empty((uniq.size, width), dtype=np.uint64)
     breaks = np.flatnonzero(np.diff(uniq) != 1) + 1
-    for lo, hi in zip(np.r_[0, breaks], np.r_[breaks, uniq.size]):
-        bits = np.random.PCG64(seq)
-        bits.advance(int(uniq[lo]) * width)
+    bits, at = np.random.PCG64(seq), 0  # at: the output the generator gives next
+    for lo, hi in zip(np.r_[0, breaks].tolist(), np.r_[breaks, uniq.size].tolist()):
+        start = int(uniq[lo]) * width
+        bits.advance(start - at)
         raw[lo:hi] = bits.random_raw((hi - lo) * width).reshape(hi - lo, width)
-    return raw[np.searchsorted(uniq, keys)]
+        at = start + (hi - lo) * width
+    return raw if ordered else raw[np.searchsorted(uniq, keys)]
 
 
 def _check_indices(indices) -> np.ndarray:

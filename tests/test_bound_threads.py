@@ -61,7 +61,7 @@ def test_kernels_give_the_same_bits_with_one_and_two_threads(U, log_alpha):
     for threads in (1, 2, 1, 2):
         set_threads(threads)
         log_l = log_l_diag(xi, log_c, mu, sigma)
-        results.append(_bits([psi_sums(xi, log_c, mu, sigma, log_alpha), log_l,
+        results.append(_bits([psi_sums(xi, log_c, mu, sigma, log_alpha), log_l, exp_l(log_l),
                               psi_sum_at(log_l, exp_l(log_l), np.array([log_alpha, -1.0, 2.0]))]))
     assert all(r == results[0] for r in results[1:])
 
@@ -191,6 +191,22 @@ def test_log_l_and_psi_sums_match_numpy_across_the_float64_range():
     # Several alphas in one pass are the same numbers as one at a time.
     grid = np.linspace(-3.0, 3.0, 24)
     assert _bits([psi_sum_at(log_l, l, grid)]) == _bits([psi_sum_at(log_l, l, grid[g:g + 1]) for g in range(24)])
+
+
+def test_exp_l_is_numpys_exp_across_the_float64_range_with_one_and_two_threads():
+    # The blocked exp (threads share it like the other passes) must give what np.exp gave: the same
+    # l, so the same bounds. Within an ulp (numpy may use its own AVX-512 loop where libm is used here).
+    rng = np.random.default_rng(3)
+    a = np.r_[rng.uniform(-800.0, 800.0, 3 * BLOCK), rng.normal(0.0, 3.0, BLOCK), -np.inf, np.inf, 0.0, -745.2, 709.8]
+    with np.errstate(over="ignore", under="ignore"):
+        ref = np.exp(a)
+    outs = []
+    for threads in (1, 2):
+        set_threads(threads)
+        outs.append(exp_l(a))
+    assert np.array_equal(outs[0], outs[1])
+    np.testing.assert_allclose(outs[0], ref, rtol=3e-16, atol=0.0)
+    assert np.array_equal(np.isinf(outs[0]), np.isinf(ref)) and np.array_equal(outs[0] == 0.0, ref == 0.0)
 
 
 def test_the_bound_at_fixed_alpha_matches_the_numpy_formula():

@@ -107,11 +107,16 @@ def minimize_bound(replay: Replay, mu_c, sigma_c, config: PROPSConfig, alpha0: f
 
     bounds = [(-config.mu_step, config.mu_step)] * n + list(zip(v_lo, v_hi)) + [(la_lo, la_hi)]
 
+    last: list = [None, None]  # (x as bytes, its result): L-BFGS-B's first point is x0, evaluated just before
+
     def objective(x):
-        u, v, la = x[:n], x[n:2 * n], x[2 * n]
-        value, g_mu, g_ls, g_la = data.value_and_grad(mu_c + sigma_c * u, sigma_c * np.exp(v), la, log_inv_delta, extend=True)
-        grad = np.concatenate([sigma_c * g_mu, g_ls, [g_la]])
-        return value / scale, grad / scale
+        key = np.asarray(x, dtype=np.float64).tobytes()
+        if last[0] != key:  # a pass over every sample of the window (M = 30000, L = 20: 9 ms)
+            u, v, la = x[:n], x[n:2 * n], x[2 * n]
+            value, g_mu, g_ls, g_la = data.value_and_grad(mu_c + sigma_c * u, sigma_c * np.exp(v), la, log_inv_delta, extend=True)
+            last[:] = key, (value / scale, np.concatenate([sigma_c * g_mu, g_ls, [g_la]]) / scale)
+        value, grad = last[1]
+        return value, grad.copy()
 
     x0 = np.concatenate([np.zeros(n), v0, [la0]])
     f0 = objective(x0)[0]
