@@ -380,7 +380,11 @@ def test_the_search_closes_tells_and_rewinds_without_a_bus_and_a_rewound_search_
     assert lied.rewinds.ask({"b"}, lied.iteration, task, SEED) == 0 and lied.rewinds.to == 1
     back = lied.go_back({"b"})
     assert (back.at, back.was, lied.iteration, lied.rewinds.rev) == (1, 3, 1, 1) and back.redone.changed > 0
-    # Batch 1 is in the window as an honest run has it (the liar's samples simulated here): the
-    # search told from it retraces the honest one, policy for policy and bound for bound.
+    # Batch 1 is in the window as an honest run has it (the liar's samples simulated here): its report
+    # (run.py takes the in-run bound of the rewound batch, from the hints its first report started
+    # from) is the honest one's, and the search told from it retraces the honest one, policy for
+    # policy and bound for bound. Without that report the next bound's alpha search would start from
+    # another hint: the same optimum to within an ulp, not the same bits.
+    assert lied.inrun_bound()[0].value == path[1][1]
     lied.advance(lied.tell(lied.tell_beside()))
     assert [step(lied, None) for _ in range(2)] == path[2:4]
