@@ -6,6 +6,8 @@
     whose rollouts cost almost nothing (the quadratic), W local worker processes, for M in
     {300, 3000, 30000} and D in {0, 1}, side by side in one session (interleaved, so load drifts hit
     both). Rollouts/s = M x iterations / (first policy to last report), from the run's progress.
+    Coordinator CPU per batch: the median over the iterations whose window is full (L = 20 batches:
+    the update's and the bound's work grow with the window, so a shorter run flatters the ceiling).
 (learning) What pipelining costs in learning: iterations and wall time to the car's and the
     quadrotor's default bound thresholds for D = 0 and D = 1 over --seeds seeds (a run that does not
     reach it within --max-iterations counts as that many).
@@ -28,12 +30,14 @@ from common import free_port, machine  # noqa: E402
 
 from coordinator.api import run  # noqa: E402
 
+L = 20  # the replay window of every run here (the default)
+
 
 def one(task: str, D: int, *, M: int, iterations: int, workers: int, seed: int = 0, threshold: float | None = 1e-9,
         task_params: dict | None = None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        settings = dict(M=M, max_iterations=iterations, pipeline_depth=D, seed=seed, certify_samples=0, local_workers=workers,
+        settings = dict(M=M, L=L, max_iterations=iterations, pipeline_depth=D, seed=seed, certify_samples=0, local_workers=workers,
                         listen=f"tcp/127.0.0.1:{free_port()}", run_dir=str(Path(tmp) / "run"), task_params=task_params or {})
         if threshold is not None:
             settings["bound_threshold"] = threshold
@@ -42,9 +46,13 @@ def one(task: str, D: int, *, M: int, iterations: int, workers: int, seed: int =
         wall = time.perf_counter() - t0
     records = result.progress
     inside = records[-1]["elapsed_s"] - (records[0]["elapsed_s"] - records[0]["batch_wall_s"])
-    steady = [b - a for a, b in zip(cpu[1:], cpu[2:])]  # from iteration 1 on: no start-up, no first compile
+    # The coordinator's CPU per batch in steady state: from the first report on a full window (L
+    # batches: the update and the bound cost in proportion to the window, so a run shorter than L
+    # measures a cheaper coordinator than a long one has), else from iteration 1 on (no start-up).
+    full = [b - a for a, b in zip(cpu[L - 1:], cpu[L:])]
+    steady = full or [b - a for a, b in zip(cpu[1:], cpu[2:])]
     cpu_per_it = statistics.median(steady) if steady else float("nan")
-    return {"task": task, "D": D, "M": M, "seed": seed, "iterations": len(records), "wall_s": wall,
+    return {"task": task, "D": D, "M": M, "seed": seed, "iterations": len(records), "wall_s": wall, "full_window": bool(full),
             "rollouts_per_s": M * len(records) / inside, "stopped_by": result.stopped_by,
             "final_bound": records[-1]["bound"]["cost"], "coordinator_cpu_s_per_iteration": cpu_per_it,
             # What one coordinator core sustains if it had that core to itself: M / its CPU per batch.
@@ -53,7 +61,7 @@ def one(task: str, D: int, *, M: int, iterations: int, workers: int, seed: int =
 
 def ceiling(workers: int, repeats: int) -> list[dict]:
     rows = []
-    plan = [(300, 300), (3000, 60), (30000, 12)]  # (M, iterations): a few seconds of work each
+    plan = [(300, 300), (3000, 60), (30000, 30)]  # (M, iterations): seconds each, L + 10 batches at least
     for _ in range(repeats):
         for M, iterations in plan:
             for D in (0, 1):
@@ -81,13 +89,15 @@ def summary(rows: list[dict], part: str) -> str:
     out = []
     if part == "ceiling":
         out.append("| M | D = 0 rollouts/s | D = 1 rollouts/s | D1 / D0 | coordinator CPU ms per batch (D = 0 / 1) "
-                   "| M / that: rollouts/s on a core of its own (D = 0 / 1) |")
-        out.append("|---|---|---|---|---|---|")
+                   "| M / that: rollouts/s on a core of its own (D = 0 / 1) | the same, D = 0: [min, max] over repeats |")
+        out.append("|---|---|---|---|---|---|---|")
         for M in sorted({r["M"] for r in rows}):
             med = lambda key, D: statistics.median(r[key] for r in rows if r["M"] == M and r["D"] == D)  # noqa: E731
             r0, r1 = med("rollouts_per_s", 0), med("rollouts_per_s", 1)
             c0, c1 = med("coordinator_cpu_s_per_iteration", 0), med("coordinator_cpu_s_per_iteration", 1)
-            out.append(f"| {M} | {r0:.0f} | {r1:.0f} | {r1 / r0:.2f} | {1e3 * c0:.1f} / {1e3 * c1:.1f} | {M / c0:.0f} / {M / c1:.0f} |")
+            each = [M / r["coordinator_cpu_s_per_iteration"] for r in rows if r["M"] == M and r["D"] == 0]
+            out.append(f"| {M} | {r0:.0f} | {r1:.0f} | {r1 / r0:.2f} | {1e3 * c0:.1f} / {1e3 * c1:.1f} | {M / c0:.0f} / {M / c1:.0f} "
+                       f"| [{min(each):.0f}, {max(each):.0f}] |")
     else:
         out.append("| task | D | iterations to threshold: median [min, max] | wall s: median | reached |")
         out.append("|---|---|---|---|---|")
