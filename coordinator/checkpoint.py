@@ -721,7 +721,8 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
     store.manifest, store.manifest_name = data, CHECKPOINT
     store.last_good, store.state = ck.iteration, state
     # The new manifest is in place: what it and the kept one before it do not name can go.
-    for it in [it for it in store.batches if it not in set(listed)]:
+    listed_set = set(listed)
+    for it in [it for it in store.batches if it not in listed_set]:
         del store.batches[it]
         store.revisions.pop(it, None)
     keep = {Path(name).name for name in _kept(store)}

@@ -2,6 +2,8 @@
 
 - a run stopped mid-run and resumed gives exactly the uninterrupted run's policies (PROPS, CMA-ES),
   each batch written once, the old ones deleted (PROPS) or kept (CMA-ES rebuilds pycma from them);
+- a kill between a result (its progress line written) and the checkpoint holding it resumes to the
+  uninterrupted run (issue 24: the writer thread saves after the results are in);
 - every algorithm's state round-trips to the bit; CMA-ES's is rebuilt from its batches;
 - a corrupt, truncated, empty, edited, foreign-version or incomplete checkpoint, in both kept
   generations (one of them damaged is resumed from the other: test_checkpoint_recovery.py), is
@@ -194,6 +196,35 @@ def test_run_stopped_mid_run_and_resumed_gives_the_uninterrupted_runs_policies(a
         assert (run_dir / ckpt.batch_file(at - 1)).stat().st_ino == inode
     with pytest.raises(ValueError, match="already finished"):
         Coordinator(cfg, resume=True)
+
+
+def test_a_kill_between_a_result_and_its_checkpoint_write_resumes_to_the_identical_run(tmp_path, reference, monkeypatch):
+    """The writer thread saves checkpoints after the results they hold are in (and published): a
+    kill in between leaves a progress line whose checkpoint never landed. The disk is copied as a
+    SIGKILL would leave it, at the moment the writer starts the checkpoint holding batch K - 1 (its
+    progress line written, the run going on); resumed from that copy, the run is the uninterrupted one:
+    the newest checkpoint that landed is taken, the orphaned line dropped, batch K - 1 drawn again."""
+    from coordinator.rundir import RunDir
+
+    K = STOP_AFTER + 1
+    killed = tmp_path / "killed"
+    save = RunDir.save
+
+    def save_after_a_kill(self, run, iteration, *args, **kw):
+        if iteration == K and not killed.exists():
+            shutil.copytree(self.path, killed)  # what a kill now leaves: this save has not begun
+        return save(self, run, iteration, *args, **kw)
+
+    monkeypatch.setattr(RunDir, "save", save_after_a_kill)
+    cfg = run_config(tmp_path / "run", "props")
+    Run(cfg).join()
+    monkeypatch.setattr(RunDir, "save", save)
+    assert ckpt.read_manifest(killed)["iteration"] == K - 1  # the checkpoint before it landed, this one did not
+    lines = [json.loads(line) for line in (killed / ckpt.PROGRESS).read_text().splitlines()]
+    assert lines[-1]["iteration"] == K - 1  # ... while batch K - 1's result was in: its line is there
+    final = Run(dataclasses.replace(cfg, run_dir=str(killed), listen=(f"tcp/127.0.0.1:{free_port()}",)), resume=True).join()
+    assert policies(ckpt.read_progress(killed)) == reference["props"]["policies"]
+    assert final["mu"] == reference["props"]["mu"] and final["factor"] == reference["props"]["factor"]
 
 
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
