@@ -467,11 +467,14 @@ def has_copy(name: str) -> bool:
 def copy_file(name: str) -> str:
     """The copy of a shared part (the same bytes, the same hash): checkpoint/config.copy.json,
     checkpoint/batch-000012.copy.npz."""
-    if name == CONFIG:
-        return CONFIG_COPY
-    if not _BATCH_FILE.fullmatch(name):
+    if not has_copy(name):
         raise ValueError(f"{name}: only config.json and batch files have copies")
-    return name[: -len(".npz")] + ".copy.npz"
+    return _copy_name(name)
+
+
+def _copy_name(name: str) -> str:
+    """copy_file of a name has_copy holds (unchecked: the checkpoint's own loops over its parts)."""
+    return CONFIG_COPY if name == CONFIG else name[: -len(".npz")] + ".copy.npz"
 
 
 _OURS = re.compile(r"(batch|state)-\d{6,}(-r\d+)?(\.copy)?\.npz|\.(batch|state)-\d{6,}(-r\d+)?(\.copy)?\.npz\.\w+\.tmp")
@@ -632,7 +635,7 @@ def _kept(store: PartStore) -> dict[str, Part]:
         for name, part in parts.items():
             out[name] = part
             if store.redundant and has_copy(name):
-                out[copy_file(name)] = part
+                out[_copy_name(name)] = part
     return out
 
 
@@ -725,7 +728,7 @@ def save_checkpoint(run_dir: Path, store: PartStore, ck: Checkpoint) -> None:
     for it in [it for it in store.batches if it not in listed_set]:
         del store.batches[it]
         store.revisions.pop(it, None)
-    keep = {Path(name).name for name in _kept(store)}
+    keep = {name.rpartition("/")[2] for name in _kept(store)}  # (names are "checkpoint/<file>": no Path per name)
     _prune(run_dir / PARTS, keep)
 
 
