@@ -69,7 +69,8 @@ def ceiling(workers: int, repeats: int) -> list[dict]:
                 r = rows[-1]
                 print(f"  quadratic M={M:>6} D={D}: {r['rollouts_per_s']:>10.0f} rollouts/s end to end; coordinator "
                       f"{1e3 * r['coordinator_cpu_s_per_iteration']:.1f} ms CPU per batch -> {r['coordinator_ceiling']:.0f} "
-                      "rollouts/s on a core of its own", flush=True)
+                      "rollouts/s on a core of its own" + ("" if r["full_window"] else f" (the window never held L = {L} batches)"),
+                      flush=True)
     return rows
 
 

@@ -215,6 +215,19 @@ def truncate_progress(path: Path, keep_below: int) -> None:
         atomic_write(path, b"".join(k + b"\n" for k in kept))
 
 
+def drop_torn_line(path: Path) -> None:
+    """On resume: cut an appended log (events) after its last whole line. A kill can tear the line
+    being written, and the resumed run's first line would be appended to the fragment, making one
+    line nobody can read, so the first new event would be lost with the torn one."""
+    if not path.is_file():
+        return
+    with writing(path.parent, path), open(path, "rb+") as f:
+        data = f.read()
+        if data and not data.endswith(b"\n"):
+            f.truncate(data.rfind(b"\n") + 1)
+            os.fsync(f.fileno())
+
+
 def read_progress(run_dir: Path) -> list[dict]:
     """The run's progress records that stand (records.standing: a rewound run's superseded ones
     left out); read_jsonl(RUN_DIR / progress.jsonl) has them all."""

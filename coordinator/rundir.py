@@ -104,6 +104,7 @@ class RunDir:
             raise ValueError(f"--resume {self.path}: the task spec differs from the one the run started with")
         self.parts = loaded.store
         ckpt.truncate_progress(self.path / ckpt.PROGRESS, manifest["iteration"])
+        ckpt.drop_torn_line(self.path / ckpt.EVENTS)
         rs = loaded.run_state
         state, kept = loaded.checked
         return Restored(manifest["iteration"], state, Replay(cfg.L, tuple(loaded.window)), Counter(rs["rejected"]),

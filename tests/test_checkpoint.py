@@ -227,6 +227,24 @@ def test_a_kill_between_a_result_and_its_checkpoint_write_resumes_to_the_identic
     assert final["mu"] == reference["props"]["mu"] and final["factor"] == reference["props"]["factor"]
 
 
+def test_an_event_line_torn_by_a_kill_is_cut_on_resume_so_the_resumed_runs_events_are_whole(tmp_path, interrupted):
+    """A kill can tear the line events.jsonl was being given. Resumed, the run's first event would be
+    appended to the fragment, one line that no reader can parse (read_jsonl skips it): the event lost.
+    --resume cuts the log after its last whole line first."""
+    cfg, run_dir, _ = copy_run(interrupted, "props", tmp_path)
+    events = run_dir / ckpt.EVENTS
+    before = events.read_bytes()
+    assert before.endswith(b"\n")
+    events.write_bytes(before + b'{"schema":"props.event/1","run":"torn by a ki')
+    Run(cfg, resume=True).join()
+    after = events.read_bytes()
+    assert after.startswith(before)
+    lines = after[len(before):].splitlines()
+    assert lines and all(json.loads(line) for line in lines)  # every line of the resumed run whole
+    first = json.loads(lines[0])
+    assert first["event"] == "run_started" and first["detail"]["resumed_at"] >= 1  # the first event, not lost
+
+
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
 def test_every_algorithm_state_round_trips_through_plain_data_to_the_bit(name):
     cfg = {"M": 20, "L": 3, **({"mu": [0.5, 0.0, -1.0], "factor": [1.0, 2.0, 0.5]} if name == "fixed" else {})}
