@@ -273,7 +273,11 @@ def test_a_worker_that_joins_a_running_batch_loop_gets_a_share_of_every_batch(tm
     wait(lambda: len(run.records) >= 3)
     second = workers(endpoint, cfg.run_id, 1, worker_id="late")
     try:
-        wait(lambda: "late" in run.coordinator.workers)  # its token: it is on the bus, asking for leases
+        # Counted from its first lease request, not from its token: it asks once it has adopted the
+        # spec and loaded the car's kernels (0.7 s on a warm host), and a fast machine collects 25
+        # batches of M = 120 in less than that (the worker was never served in CI once so).
+        state = run.coordinator.state
+        wait(lambda: "late" in state.workers.asking or "late" in state.workers.asking_before, timeout=120)
         joined = len(run.records)
         wait(lambda: len(run.records) >= joined + 25)
         run.stop.set()
