@@ -222,10 +222,21 @@ def drop_torn_line(path: Path) -> None:
     if not path.is_file():
         return
     with writing(path.parent, path), open(path, "rb+") as f:
-        data = f.read()
-        if data and not data.endswith(b"\n"):
-            f.truncate(data.rfind(b"\n") + 1)
-            os.fsync(f.fileno())
+        end = f.seek(0, os.SEEK_END)  # read from the end only: a long run's events are many megabytes
+        f.seek(max(0, end - 1))
+        if end == 0 or f.read(1) == b"\n":
+            return
+        cut, pos = 0, end  # cut: just after the last newline (0: none, the whole file is the torn line)
+        while pos > 0:
+            start = max(0, pos - 65536)
+            f.seek(start)
+            i = f.read(pos - start).rfind(b"\n")
+            if i >= 0:
+                cut = start + i + 1
+                break
+            pos = start
+        f.truncate(cut)
+        os.fsync(f.fileno())
 
 
 def read_progress(run_dir: Path) -> list[dict]:

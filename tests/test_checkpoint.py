@@ -227,6 +227,18 @@ def test_a_kill_between_a_result_and_its_checkpoint_write_resumes_to_the_identic
     assert final["mu"] == reference["props"]["mu"] and final["factor"] == reference["props"]["factor"]
 
 
+@pytest.mark.parametrize("data, kept", [
+    (b"", b""), (b"a\n", b"a\n"), (b"a\nb", b"a\n"), (b"torn", b""),
+    (b"x\n" + b"y" * 200_000, b"x\n"),  # the torn line longer than one read from the end
+    (b"z" * 70_000 + b"\n" + b"q" * 70_000, b"z" * 70_000 + b"\n"),
+])
+def test_drop_torn_line_keeps_exactly_the_whole_lines(tmp_path, data, kept):
+    path = tmp_path / "events.jsonl"
+    path.write_bytes(data)
+    ckpt.drop_torn_line(path)
+    assert path.read_bytes() == kept
+
+
 def test_an_event_line_torn_by_a_kill_is_cut_on_resume_so_the_resumed_runs_events_are_whole(tmp_path, interrupted):
     """A kill can tear the line events.jsonl was being given. Resumed, the run's first event would be
     appended to the fragment, one line that no reader can parse (read_jsonl skips it): the event lost.
