@@ -256,9 +256,9 @@ def test_a_forged_unrunnable_spec_beside_the_coordinator_does_not_make_a_worker_
     reply was taken, refused three times over 5 s, and the worker left)."""
     run_id = "wh-" + uuid.uuid4().hex[:6]
     k = RunKeys(run_id)
-    # About 40 ms of work a lease, and the forger's replies to wait through: the run lasts well beyond
-    # SPEC_REFUSAL_S (30 iterations: about 50 s here; 80 took 130 s, checked after the run).
-    run = run_in_thread(genuine_config(tmp_path, router, run_id, max_iterations=30, task_params={"work": 20000}))
+    # The run goes on until its only worker has served it beyond twice SPEC_REFUSAL_S, however fast the
+    # machine (a fixed 30 iterations lasted 9.99 s in one CI run, short of the 10 s it needs).
+    run = run_in_thread(genuine_config(tmp_path, router, run_id, max_iterations=100_000, task_params={"work": 20000}))
     assert wait_until(lambda: run.coordinator is not None and run.coordinator.phase == "collect", 30)
     forger = bus.open_session(bus.make_config("client", connect=[router]))
     publisher = bus.publisher(forger, k.policy, bus.MSGPACK)
@@ -283,12 +283,16 @@ def test_a_forged_unrunnable_spec_beside_the_coordinator_does_not_make_a_worker_
     pusher = threading.Thread(target=push, daemon=True)
     pusher.start()
     try:
-        t0 = time.monotonic()
         worker = spawn(worker_config(router, run_id))
-        final = run.join(260)
-        assert time.monotonic() - t0 > 2 * SPEC_REFUSAL_S, "the run must outlast the refusal period"
+        beyond = time.monotonic() + 2 * SPEC_REFUSAL_S
+        wait_until(lambda: time.monotonic() > beyond, 3 * SPEC_REFUSAL_S)
+        served = len(run.records)
+        # Batches completed after the refusal period: the worker (the run's only one) still serves.
+        assert wait_until(lambda: len(run.records) >= served + 3 or not worker.is_alive(), 240)
         assert worker.is_alive(), f"the worker exited (status {worker.exitcode})"
-        assert final["stopped_by"]["max_iterations"] and asked["policy"] >= 3
+        run.stop.set()
+        final = run.join(60)
+        assert final["interrupted"] and asked["policy"] >= 3
     finally:
         stop.set()
         pusher.join(5)
