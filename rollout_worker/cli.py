@@ -8,7 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from .worker import EXIT_SPEC_REFUSED, STOP_GRACE_S, WorkerConfig, run_then_exit, start_processes
+from .lifecycle import supervise
+from .worker import EXIT_SPEC_REFUSED, WorkerConfig, run_then_exit, start_processes
 
 # The same layout as props-coord's (coordinator/cli/common.py): plain help, metavars a person reads
 # (EP, ID, N, FILE), no rich boxes and no <bool> for a flag.
@@ -51,7 +52,7 @@ def serve(
     worker_id: Annotated[str, typer.Option("--id", metavar="ID", help="Worker id prefix (unique on the bus); default: the CN of the --zenoh-config's certificate (the secure "
                                                                    "profile binds ids to it), else host-pid-random.")] = "",
     zenoh_config: Annotated[Optional[str], typer.Option("--zenoh-config", metavar="FILE", help="Zenoh config file of this worker's sessions: TLS, credentials (profiles in deploy/zenoh/, e.g. worker-secure.json5).")] = None,
-    exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes (or its coordinator is gone) instead of waiting for it to come back; for an evaluation's many runs use props-coord follow.")] = False,
+    exit_when_done: Annotated[bool, typer.Option("--exit-when-done", help="Exit when the run finishes (or its coordinator is gone) instead of waiting for it to come back; with --procs, all processes leave once one has seen that. For an evaluation's many runs use props-coord follow.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False,
     list_tasks: Annotated[bool, typer.Option("--list-tasks", is_eager=True, callback=_list_tasks, help="List the tasks this worker can run (the props.tasks entry points of the installed packages) and exit.")] = False,
     warm_cache: Annotated[bool, typer.Option("--warm-cache", is_eager=True, callback=_warm_cache, help="Compile every task's kernels into numba's cache and exit (1 if a task failed to simulate; tasks this host cannot load are skipped). Run once per host after installing or upgrading, as the workers' user and with their NUMBA_CACHE_DIR: a worker then reaches its first result in about a second instead of compiling first (5-10 s).")] = False,
@@ -76,14 +77,7 @@ def serve(
 
     signal.signal(signal.SIGINT, forward)
     signal.signal(signal.SIGTERM, forward)
-    while any(c.is_alive() for c in children):
-        for c in children:
-            c.join(0.1)
-        if stopping and time.monotonic() - stopping[0] > STOP_GRACE_S + 0.3:
-            for c in children:  # they exit by themselves after STOP_GRACE_S: this one is stuck
-                if c.is_alive():
-                    c.kill()
-    codes = [c.exitcode for c in children]
+    codes = supervise(children, stopping, leave_together=exit_when_done)
     if EXIT_SPEC_REFUSED in codes:
         raise typer.Exit(EXIT_SPEC_REFUSED)
     raise typer.Exit(0 if all(c in (0, -signal.SIGTERM) for c in codes) else 1)

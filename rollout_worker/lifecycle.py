@@ -218,6 +218,29 @@ class WorkerProcess:
             pass
 
 
+def supervise(children: list[WorkerProcess], stopping: list[float], leave_together: bool, poll_s: float = 0.1) -> list[int | None]:
+    """Wait for `children` to exit; their exit codes. `stopping` holds the time of the first
+    SIGINT/SIGTERM the caller forwarded: a child still alive STOP_GRACE_S later is stuck and is
+    killed. With `leave_together` (props-worker --exit-when-done), the first child to exit 0 has
+    seen the run finish or its coordinator go, and the others serve that same run: they are stopped
+    (SIGTERM) too. Without it, a sibling that never reached the coordinator waited for it forever:
+    the run of two iterations ended before its first lease request, and where the coordinator is
+    the router nothing is left to tell it so."""
+    told = False
+    while any(c.is_alive() for c in children):
+        for c in children:
+            c.join(poll_s / max(1, len(children)))
+        if leave_together and not told and any(c.exitcode == 0 for c in children):
+            told = True
+            for c in children:
+                c.terminate()  # each leaves within STOP_GRACE_S (leave_soon)
+            stopping.append(time.monotonic())
+        if stopping and time.monotonic() - stopping[0] > STOP_GRACE_S + 0.3:
+            for c in children:  # they exit by themselves after STOP_GRACE_S: this one is stuck
+                c.kill()
+    return [c.exitcode for c in children]
+
+
 def config_from_json(text: str) -> tuple[WorkerConfig, int]:
     data = json.loads(text)
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in data["config"].items()}

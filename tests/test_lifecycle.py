@@ -273,3 +273,37 @@ def test_an_unpinned_worker_waits_for_a_router_then_serves_one_run_after_another
     worker.stop_with(signal.SIGTERM, within=STOP_S)
     assert worker.proc.returncode == 0, worker.output[-3000:]
     worker.assert_nothing_left(within=1.0)
+
+
+# ---- --exit-when-done: the processes of one worker leave together ------------------------------------
+
+
+@pytest.mark.slow
+def test_exit_when_done_stops_the_sibling_that_never_reached_the_coordinator(endpoint, run_in_thread, tmp_path):
+    """props-worker --procs N --exit-when-done: once one process has seen its run finish, the others
+    (pinned to that same run) are stopped, even one that never reached the coordinator and would
+    wait for it forever. CI saw it: a run of two iterations, the coordinator the router, ended before
+    the second process connected, and `props-worker` never exited."""
+    from coordinator.config import LeasePolicy, RunConfig
+    from rollout_worker.lifecycle import supervise
+    from rollout_worker.worker import WorkerConfig, WorkerProcess
+
+    cfg = RunConfig(task="quadratic", M=8, L=2, max_iterations=2, seed=3, certify_samples=0, run_id="lt-" + uuid.uuid4().hex[:6],
+                    run_dir=str(tmp_path / "run"), listen=(endpoint,), local_workers=0, link_lease_ms=1000,
+                    lease=LeasePolicy(min_deadline_s=3.0))
+    run = run_in_thread(cfg)
+    served = WorkerProcess(WorkerConfig(connect=(endpoint,), run=cfg.run_id, worker_id="w-p0", exit_when_done=True, link_lease_ms=1000), 20)
+    # The sibling as it was: pinned to the run, no router reached (here: none ever listens where it looks).
+    stranded = WorkerProcess(WorkerConfig(connect=(nobody_listens(),), run=cfg.run_id, worker_id="w-p1", exit_when_done=True), 20)
+    codes: list = []
+    waiter = threading.Thread(target=lambda: codes.extend(supervise([served, stranded], [], leave_together=True)), daemon=True)
+    waiter.start()
+    try:
+        run.join(60)
+        assert [r["iteration"] for r in run.records] == [0, 1]
+        waiter.join(30)
+        assert not waiter.is_alive(), "props-worker's processes did not all leave after the run finished"
+        assert codes == [0, 0], codes  # the stranded one left on SIGTERM, as it leaves on Ctrl-C
+    finally:
+        for c in (served, stranded):
+            c.kill()

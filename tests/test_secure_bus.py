@@ -442,8 +442,11 @@ def test_props_worker_serves_a_run_through_the_secure_router(open_as, pki, secur
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("router", ["zenohd", "coordinator"])
 def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_router, tmp_path):
-    """The real CLIs as in deploy/README.md, both secure: through the router of router-secure.json5
-    (here the test's router session, as zenohd would run it), or with the coordinator as that router."""
+    """The real CLIs as in deploy/README.md, all secure: through the router of router-secure.json5
+    (here the test's router session, as zenohd would run it), or with the coordinator as that router.
+    The run goes on until both processes of the one worker identity have joined (a run of a fixed two
+    iterations could end before the second one connected: CI saw it), then the operator stops it
+    with props-coord stop, and props-worker --exit-when-done leaves with it."""
     tmp = pki["tmp"]
     if router == "zenohd":
         _, endpoint = secure_router
@@ -453,10 +456,11 @@ def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_
         where = ["--listen", endpoint, "--zenoh-config", str(profile("router-secure.json5", pki["certs"], tmp))]
     run_id = "sec-" + uuid.uuid4().hex[:6]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    events = tmp_path / "run" / "events.jsonl"
     coord = subprocess.Popen(
         [sys.executable, "-m", "coordinator.cli", "start", "--task", "quadratic", "-M", "16", "-L", "2",
-         "--max-iterations", "2", "--seed", "3", "--run-id", run_id, "--run-dir", str(tmp_path / "run"),
-         *where, "--local-workers", "0", "--no-display"],
+         "--max-iterations", "100000", "--bound-threshold", "none", "--seed", "3", "--run-id", run_id,
+         "--run-dir", str(tmp_path / "run"), *where, "--local-workers", "0", "--no-display"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     # Two processes of the one worker identity: ids worker-p0 and worker-p1, both its certificate's.
@@ -465,8 +469,24 @@ def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_
          "--exit-when-done", "--zenoh-config", str(profile("worker-secure.json5", pki["certs"], tmp))],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
+
+    def joined() -> set[str]:
+        whole = events.read_text().split("\n")[:-1] if events.exists() else []  # (after the last newline: a line half written)
+        return {r["detail"]["worker"] for r in map(json.loads, whole) if r["event"] == "worker_joined"}
+
     try:
-        out, err = coord.communicate(timeout=80)
+        deadline = time.monotonic() + 60
+        while joined() != {"worker-p0", "worker-p1"} and time.monotonic() < deadline and coord.poll() is None:
+            time.sleep(0.2)
+        if joined() != {"worker-p0", "worker-p1"}:
+            os.killpg(worker.pid, signal.SIGKILL)
+            pytest.fail(f"joined: {joined()}, coordinator exit {coord.poll()}; props-worker said:\n{worker.communicate(timeout=10)[1][-4000:]}")
+        stop = subprocess.run(
+            [sys.executable, "-m", "coordinator.cli", "stop", run_id, "--connect", endpoint, "--reason", "test",
+             "--zenoh-config", str(profile("operator-secure.json5", pki["certs"], tmp))],
+            cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+        assert stop.returncode == 0, stop.stdout + stop.stderr
+        out, err = coord.communicate(timeout=60)
         assert coord.returncode == 0, err[-3000:]
         _, werr = worker.communicate(timeout=25)
         assert worker.returncode == 0, werr[-3000:]
@@ -478,14 +498,13 @@ def test_props_coord_and_props_worker_finish_a_run_securely(router, pki, secure_
             os.killpg(worker.pid, signal.SIGKILL)
             worker.communicate(timeout=10)
     lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
-    assert [r["iteration"] for r in lines] == [0, 1]
+    assert [r["iteration"] for r in lines] == list(range(len(lines))) and lines
     assert all(r["workers"] >= 1 for r in lines)
     # Nothing refused: no id mismatch, no denied key. "stale" alone may appear: on a loaded machine a
     # backup copy of the worker's other process may arrive after its batch was complete (CI saw one).
     assert all(set(r["rejected"]) <= {"stale"} for r in lines), [r["rejected"] for r in lines]
-    joined = {json.loads(x)["detail"]["worker"] for x in (tmp_path / "run" / "events.jsonl").read_text().splitlines()
-              if json.loads(x)["event"] == "worker_joined"}
-    assert joined == {"worker-p0", "worker-p1"}
+    finished = [json.loads(x) for x in events.read_text().splitlines() if json.loads(x)["event"] == "run_finished"]
+    assert finished and finished[-1]["detail"]["reasons"].get("stop_requested"), finished
 
 
 # ---- a worker's id is its certificate's ------------------------------------------------------------
