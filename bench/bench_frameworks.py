@@ -1,15 +1,15 @@
 """The project against the plain ways to parallelize the same PROPS loop. Run by hand:
 
     python bench/bench_frameworks.py [--M 300 3000] [--workers 1 2] [--iterations N] [--repeats 5]
-                                     [--seed 0] [--runners project pool ray] [--json out.json]
+                                     [--seed 0] [--runners project pool ray] [--to-stop] [--json out.json]
 
 The same PROPS rollouts and updates on the car task (M samples per iteration, L = 20, delta = 0.05,
 N iterations, no held-out certification), executed three ways, side by side in one session
 (interleaved repeats, the runners' order rotated each repeat, so load drifts hit all of them):
 
 (project) coordinator.api.run: the embedded Zenoh router, W local worker processes, leases,
-    audits (2% of each worker's samples re-simulated in the coordinator), a checkpoint every
-    iteration, progress records. Its pipelining: the next policy is published before the current
+    audits (2% of each worker's samples re-simulated in the coordinator), checkpoints at the
+    default cadence (at most one a second, --checkpoint-seconds), progress records. Its pipelining: the next policy is published before the current
     one is bounded, so workers simulate while the coordinator computes the in-run bound.
 (pool) a multiprocessing "spawn" Pool of W processes, each building the task once (initializer):
     per iteration, the M sample indices in W contiguous chunks, one pool task each (gains by
@@ -27,6 +27,10 @@ iteration reports (for the project, consecutive progress records' elapsed_s; for
 same point of the loop: after the in-run bound). End to end: the wall clock around the whole run,
 start of the processes included. Memory: PSS of the process and all its descendants (workers,
 router, Ray's daemons) at the last iteration.
+
+--to-stop: every runner runs to the car's stopping rule (in-run bound on cost <= 4.5, the task's
+default threshold, checked after each iteration as coordinator/run.py does; --iterations is then the
+most), so "end to end" is the time from launch to the stopping rule.
 
 The runs are checked to be the same computation: pool's and ray's policy after every iteration and
 their final mu and factor must equal the project's bit for bit (a FAIL line, and exit status 1).
@@ -106,9 +110,10 @@ def chunks(M: int, W: int) -> list[tuple[int, int]]:
 
 
 # ---- the loop the pool and ray runners share -----------------------------------------------------
-def props_loop(simulate, M: int, W: int, N: int, t0: float, memory=None) -> dict:
+def props_loop(simulate, M: int, W: int, N: int, t0: float, memory=None, threshold: float | None = None) -> dict:
     """N iterations of PROPS as coordinator/run.py `train` does them (pipeline_depth 0), with
-    simulate(plan, it, ranges) -> [(xi, costs, collided)] per range, in range order."""
+    simulate(plan, it, ranges) -> [(xi, costs, collided)] per range, in range order; with a
+    threshold, stopped once the in-run bound on cost is at or below it (the stopping rule)."""
     from threadpoolctl import threadpool_limits
 
     from props.algorithms import make_algorithm
@@ -149,9 +154,10 @@ def props_loop(simulate, M: int, W: int, N: int, t0: float, memory=None) -> dict
             factors.append(np.array(policy.factor))
             bounds.append(cost_bound.value)
             elapsed.append(time.perf_counter() - t0)
-            if it == N - 1 and memory is not None:
+            stopping = threshold is not None and cost_bound.value <= threshold
+            if (it == N - 1 or stopping) and memory is not None:
                 mem = memory()
-            if ahead is None:
+            if ahead is None or stopping:
                 break
             state, _ = ahead
     return {"elapsed": elapsed, "batch_walls": walls, "mus": mus, "factors": factors, "bounds": bounds,
@@ -192,18 +198,17 @@ def tree_pss_mb() -> float:
     return kb / 1024
 
 
-def run_project(M: int, W: int, N: int, seed: int) -> dict:
+def run_project(M: int, W: int, N: int, seed: int, threshold: float | None = None) -> dict:
     from coordinator.api import run
 
     mem = {}
 
     def on_progress(record: dict) -> None:
-        if record["iteration"] == N - 1:
-            mem["pss_mb"] = tree_pss_mb()
+        mem["pss_mb"] = tree_pss_mb() if record["iteration"] == N - 1 or (threshold and record["bound"]["cost"] <= threshold) else mem.get("pss_mb")
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        result = run(TASK, "props", M=M, L=L, delta=DELTA, local_workers=W, certify_samples=0, bound_threshold=1e-9,
+        result = run(TASK, "props", M=M, L=L, delta=DELTA, local_workers=W, certify_samples=0, bound_threshold=threshold or 1e-9,
                      max_iterations=N, seed=seed, listen=f"tcp/127.0.0.1:{free_port()}", run_dir=str(Path(tmp) / "run"),
                      on_progress=on_progress)
         wall = time.perf_counter() - t0
@@ -215,7 +220,7 @@ def run_project(M: int, W: int, N: int, seed: int) -> dict:
             "pss_mb": mem.get("pss_mb"), "wall_s": wall, "interrupted": result.interrupted}
 
 
-def run_pool(M: int, W: int, N: int, seed: int) -> dict:
+def run_pool(M: int, W: int, N: int, seed: int, threshold: float | None = None) -> dict:
     # spawn, not fork: fork copies a process that holds threads (zenoh's from the project runs, the
     # bound's helpers, OpenBLAS), which can deadlock its children; and the project's workers are
     # fresh interpreters too, so both sides pay a real process start inside the end-to-end time.
@@ -223,12 +228,12 @@ def run_pool(M: int, W: int, N: int, seed: int) -> dict:
     t0 = time.perf_counter()
     with ctx.Pool(W, initializer=_pool_init) as pool:
         out = props_loop(lambda plan, it, ranges: pool.map(_pool_chunk, [(plan, seed, it, lo, hi) for lo, hi in ranges]),
-                         M, W, N, t0, tree_pss_mb)
+                         M, W, N, t0, tree_pss_mb, threshold)
     out["wall_s"] = time.perf_counter() - t0  # the pool's teardown included
     return out
 
 
-def run_ray(ray, M: int, W: int, N: int, seed: int) -> dict:
+def run_ray(ray, M: int, W: int, N: int, seed: int, threshold: float | None = None) -> dict:
     import logging
 
     t0 = time.perf_counter()
@@ -241,7 +246,7 @@ def run_ray(ray, M: int, W: int, N: int, seed: int) -> dict:
         def simulate(plan, it, ranges):
             return ray.get([a.run.remote(plan, seed, it, lo, hi) for a, (lo, hi) in zip(actors, ranges)])
 
-        out = props_loop(simulate, M, W, N, t0, tree_pss_mb)
+        out = props_loop(simulate, M, W, N, t0, tree_pss_mb, threshold)
     finally:
         ts = time.perf_counter()
         ray.shutdown()
@@ -272,7 +277,9 @@ def table(rows: list[dict], runners: list[str]) -> str:
         sel = {k: [r for r in rows if (r["M"], r["W"], r["N"], r["runner"]) == (M, W, N, k)] for k in runners}
         med = {k: (statistics.median(r["steady_ms"] for r in v), statistics.median(r["wall_s"] for r in v)) for k, v in sel.items() if v}
         R = max(len(v) for v in sel.values())
-        out += [f"\nM = {M}, W = {W}, {N} iterations, {R} repeat(s)\n",
+        done = sorted({r["iterations"] for v in sel.values() for r in v})
+        ran = f"{N} iterations" if done == [N] else f"to the stopping rule: {'/'.join(map(str, done))} iterations (at most {N})"
+        out += [f"\nM = {M}, W = {W}, {ran}, {R} repeat(s)\n",
                 "| runner | steady ms / iteration: median [min, max] | end to end s: median | memory MB (PSS) |",
                 "|---|---|---|---|"]
         for k, v in sel.items():
@@ -299,8 +306,13 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--runners", nargs="+", choices=("project", "pool", "ray"), default=["project", "pool", "ray"])
+    ap.add_argument("--to-stop", action="store_true", help="run to the car's stopping rule (bound <= its default threshold); "
+                    "--iterations is then the most (default 1000)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    threshold = default_task(TASK).default_bound_threshold if args.to_stop else None
+    if args.to_stop and args.iterations is None:
+        args.iterations = 1000
     print(f"machine: {machine()}", flush=True)
     runners, ray = [k for k in ("project", "pool", "ray") if k in args.runners], None
     if "ray" in runners:
@@ -326,11 +338,11 @@ def main() -> int:
             for W in args.workers:
                 for k in order:
                     if k == "project":
-                        out = run_project(M, W, N, args.seed)
+                        out = run_project(M, W, N, args.seed, threshold)
                     elif k == "pool":
-                        out = run_pool(M, W, N, args.seed)
+                        out = run_pool(M, W, N, args.seed, threshold)
                     else:
-                        out = run_ray(ray, M, W, N, args.seed)
+                        out = run_ray(ray, M, W, N, args.seed, threshold)
                     # Every run of the same (M, seed, N) must give the same policies, whatever the
                     # runner, W or repeat: each is compared with the first (the project's, which runs
                     # first in repeat 0).

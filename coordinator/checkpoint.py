@@ -541,10 +541,11 @@ class PartStore:
     manifest_stat: tuple | None = None  # checkpoint.json as found holding `manifest`: then it is linked, not copied
 
     def revise(self, iteration: int) -> None:
-        """The batch of `iteration` changed (recomputed samples): the next save writes its next revision."""
-        if iteration in self.batches:
-            self.revisions[iteration] = self.revisions.get(iteration, 0) + 1
-            del self.batches[iteration]
+        """The batch of `iteration` changed (recomputed samples): the next save writes its next revision.
+        Counted whether or not the batch is on disk yet, so that a file's name says how often its
+        batch changed whatever the checkpoint cadence (checkpoint_seconds) had written meanwhile."""
+        self.revisions[iteration] = self.revisions.get(iteration, 0) + 1
+        self.batches.pop(iteration, None)
 
 
 @dataclass(frozen=True)

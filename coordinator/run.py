@@ -107,6 +107,7 @@ class Coordinator:
         self.batches = Batches(self.keys.run, c.seed, c.algorithm, c.lease, self.task, self.published_spec, self.state,
                                self.events, self.serving)
         self.writer = Writer()  # progress lines and checkpoints, in order, off the critical path
+        self.saved_at, self.save_due, self.unsaved = time.monotonic(), False, False  # checkpoint(periodic=True)
         if certify_only is None and not resume and not self.needs_sizing:
             self.checkpoint(now=True)  # so that a run killed during its first batch resumes too (sized runs: once M is known)
 
@@ -155,9 +156,27 @@ class Coordinator:
     def status_record(self) -> bytes:
         return self.serving.status_record()
 
-    def checkpoint(self, finished: bool = False, now: bool = False) -> None:
+    def checkpoint(self, finished: bool = False, now: bool = False, periodic: bool = False) -> None:
         """The run as it is, saved by the writer thread (in order after the writes before it), or at
-        once (now: before the run is on the bus)."""
+        once (now: before the run is on the bus). periodic (the end of an iteration): saved only
+        when checkpoint_seconds have passed since the last save, or something since then must not
+        be lost (a liar caught, a rewind, a patched window: save_due), or the algorithm needs every
+        batch on disk (CMA-ES); else skipped (`unsaved`: a stop saves the run then). A save's CPU
+        comes out of the workers' cores: 6.5 ms of the coordinator's 25-29 per iteration at M = 300."""
+        at = time.monotonic()
+        if periodic and not self.save_due and not self.alg.needs_history and at - self.saved_at < self.config.checkpoint_seconds:
+            self.unsaved = True
+            return
+        self.save_due = self.unsaved = False
+        self.saved_at = at
+        save = self._snapshot(finished)
+        if now:
+            save()
+        else:
+            self.writer.submit(save)
+
+    def _snapshot(self, finished: bool):
+        """A save of the run as it is now (its objects are immutable or copied here), to call later."""
         search = self.search
         args = (self.keys.run, search.iteration, search.alg_state, search.replay, {
             "rejected": dict(self.state.rejected),
@@ -169,10 +188,7 @@ class Coordinator:
         })
         end = search.iteration + int(finished)  # now: the writer saves later, the history moves on
         kept = search.rewinds.history.kept(fresh=range(end - len(search.replay), end))
-        if now:
-            self.dir.save(*args, finished=finished, kept=kept)
-        else:
-            self.writer.submit(lambda: self.dir.save(*args, finished=finished, kept=kept))
+        return lambda: self.dir.save(*args, finished=finished, kept=kept)
 
     # ---- the run -------------------------------------------------------------------------------
     def run(self, session, stop: threading.Event | None = None) -> dict:
@@ -230,6 +246,11 @@ class Coordinator:
         while True:
             beside = search.tell_beside()
             if not self.collect(stop):
+                if self.unsaved or self.save_due:
+                    # Stopped: what the skipped checkpoints held is saved now (the state is still that
+                    # of the last iteration's end, or that with a liar caught in this batch quarantined
+                    # and the window patched, as the run goes on from here), so --resume redoes nothing.
+                    self.checkpoint()
                 return None
             # A liar caught with samples in a closed batch: back to the first such batch, drawn
             # honestly, and on from there (rewind.py); else this batch joins the replay.
@@ -249,7 +270,7 @@ class Coordinator:
             if any(reasons.values()) or ahead is None:
                 return self.conclude(done, record, reasons)
             search.advance(ahead)
-            self.checkpoint()
+            self.checkpoint(periodic=True)
 
     # size the batch (--batch-seconds, sizing.py): M measured on iteration 0 itself
     def size_batch(self, stop: threading.Event) -> bool:
@@ -313,6 +334,8 @@ class Coordinator:
         batch is open again)."""
         verdict = self.auditor.verdict(cur.it, cur.rev)
         self.audited += verdict.audited
+        if verdict.liars:
+            self.save_due = True  # a quarantine, and what it undid, is saved at this iteration's end
         for liar in verdict.liars:
             discarded, dropped = self.state.quarantine(liar, discard=True)
             self.events.emit("worker_quarantined", worker=liar, audited=verdict.checked[liar],

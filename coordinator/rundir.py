@@ -152,12 +152,16 @@ class RunDir:
         end = iteration + int(finished)
         window = dict(zip(range(end - len(replay), end), replay.batches))
         kept = {} if self.alg.needs_history else (kept or {})
-        closed = {it: self._closed_part(kept[it]) for it in window if it in kept and it not in self.parts.batches}
         listed_from = max(0, min(kept) - replay.L) if kept else None
+        before = self._missing(kept, listed_from, window)
+        # Each batch file written now holds its rewind part if a rewind may return to it: those of
+        # the window, and those that left it since the last save (checkpoint_seconds apart, more
+        # than L iterations may pass), else a resumed run could not rewind where this one could.
+        closed = {it: self._closed_part(kept[it]) for it in (*before, *window) if it in kept and it not in self.parts.batches}
         ckpt.save_checkpoint(self.path, self.parts, ckpt.Checkpoint(
             run=run, algorithm=self.config.algorithm, iteration=iteration, finished=finished,
             L=replay.L, window=window, keep_history=self.alg.needs_history, state_values=values, state_arrays=arrays,
-            run_state=run_state, closed=closed, listed_from=listed_from, before=self._missing(kept, listed_from, window),
+            run_state=run_state, closed=closed, listed_from=listed_from, before=before,
         ))
 
     def _missing(self, kept: dict, listed_from: int | None, window: dict) -> dict:

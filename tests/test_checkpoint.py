@@ -62,7 +62,8 @@ NO_CERTIFICATE = {"certify_samples": 0} if "certify_samples" in RunConfig.__data
 def run_config(run_dir: Path, algorithm: str, **kw) -> RunConfig:
     base = dict(task="quadratic", task_params={"work": WORK}, algorithm=algorithm, M=M, L=L, seed=SEED, max_iterations=ITERATIONS,
                 bound_threshold=1e-9, run_id=f"ck-{algorithm}-{uuid.uuid4().hex[:6]}", run_dir=str(run_dir),
-                listen=(f"tcp/127.0.0.1:{free_port()}",), local_workers=1, link_lease_ms=1000, **NO_CERTIFICATE)
+                listen=(f"tcp/127.0.0.1:{free_port()}",), local_workers=1, link_lease_ms=1000, **NO_CERTIFICATE,
+                checkpoint_seconds=0)  # a checkpoint per iteration: these tests read each one's files (cadence: its own tests)
     base.update(kw)
     return RunConfig(**base)
 
@@ -222,6 +223,72 @@ def test_a_kill_between_a_result_and_its_checkpoint_write_resumes_to_the_identic
     assert ckpt.read_manifest(killed)["iteration"] == K - 1  # the checkpoint before it landed, this one did not
     lines = [json.loads(line) for line in (killed / ckpt.PROGRESS).read_text().splitlines()]
     assert lines[-1]["iteration"] == K - 1  # ... while batch K - 1's result was in: its line is there
+    final = Run(dataclasses.replace(cfg, run_dir=str(killed), listen=(f"tcp/127.0.0.1:{free_port()}",)), resume=True).join()
+    assert policies(ckpt.read_progress(killed)) == reference["props"]["policies"]
+    assert final["mu"] == reference["props"]["mu"] and final["factor"] == reference["props"]["factor"]
+
+
+# ---- the cadence: at most every checkpoint_seconds ----------------------------------------------------
+
+
+def saves_seen(monkeypatch) -> list[tuple[int, bool]]:
+    """(iteration, finished) of every checkpoint the run writes from now on (RunDir.save, called through)."""
+    from coordinator.rundir import RunDir
+
+    seen, save = [], RunDir.save
+
+    def spy(self, run, iteration, *args, finished=False, **kw):
+        seen.append((iteration, finished))
+        return save(self, run, iteration, *args, finished=finished, **kw)
+
+    monkeypatch.setattr(RunDir, "save", spy)
+    return seen
+
+
+def test_checkpoints_come_at_most_every_checkpoint_seconds_and_a_stop_writes_the_one_skipped(tmp_path, reference, monkeypatch):
+    """checkpoint_seconds = an hour: the first checkpoint, then none until the run stops, when the
+    one skipped last is written (the stop loses nothing), then, resumed, none until the end. The
+    cadence never changes a result: the run ends as the reference run, which saved every iteration."""
+    seen = saves_seen(monkeypatch)
+    cfg = run_config(tmp_path / "run", "props", local_workers=0, checkpoint_seconds=3600.0)
+    (worker,) = start_processes(WorkerConfig(connect=cfg.listen, run=cfg.run_id, exit_when_done=True, link_lease_ms=1000), 1)
+    try:
+        assert Run(cfg, on_record=stop_after(STOP_AFTER, worker)).join()["interrupted"]
+    finally:
+        os.kill(worker.pid, signal.SIGCONT)
+        worker.terminate()
+        stop_all([worker])
+    at = ckpt.read_manifest(tmp_path / "run")["iteration"]
+    assert seen == [(0, False), (at, False)] and at >= STOP_AFTER + 1, seen
+    # Batch 0 left the window (L = 3) between the two saves: still written whole, with its rewind
+    # part (who delivered each sample, the state that drew it), so the resumed run may rewind to it.
+    for it in range(at):
+        with np.load(tmp_path / "run" / ckpt.batch_file(it)) as batch:
+            assert ckpt.ClosedPart.PREFIX + "source" in batch.files, (it, batch.files)
+    del seen[:]
+    final = Run(dataclasses.replace(cfg, local_workers=1, listen=(f"tcp/127.0.0.1:{free_port()}",)), resume=True).join()
+    assert seen == [(ITERATIONS - 1, True)], seen
+    assert policies(ckpt.read_progress(tmp_path / "run")) == reference["props"]["policies"]
+    assert final["mu"] == reference["props"]["mu"] and final["factor"] == reference["props"]["factor"]
+
+
+def test_a_kill_between_checkpoints_loses_only_work_that_the_resumed_run_redoes_to_the_same_bytes(tmp_path, reference):
+    """checkpoint_seconds = an hour: killed after iteration K (the directory copied as the kill
+    leaves it, a progress line perhaps half written), the newest checkpoint is iteration 0's. The
+    resumed run drops the progress lines after it and draws iterations 0 to K again: the same
+    policies, the same final policy as the run never killed."""
+    K = STOP_AFTER
+    killed = tmp_path / "killed"
+
+    def kill_after(run, record):
+        if record["iteration"] == K and not killed.exists():
+            shutil.copytree(Path(run_dir), killed)
+
+    run_dir = tmp_path / "run"
+    cfg = run_config(run_dir, "props", checkpoint_seconds=3600.0)
+    Run(cfg, on_record=kill_after).join()
+    assert ckpt.read_manifest(killed)["iteration"] == 0
+    assert len((killed / ckpt.PROGRESS).read_text().splitlines()) >= K  # work the kill loses
     final = Run(dataclasses.replace(cfg, run_dir=str(killed), listen=(f"tcp/127.0.0.1:{free_port()}",)), resume=True).join()
     assert policies(ckpt.read_progress(killed)) == reference["props"]["policies"]
     assert final["mu"] == reference["props"]["mu"] and final["factor"] == reference["props"]["factor"]

@@ -29,6 +29,8 @@ def toml(tmp_path, text: str) -> dict:
         ('[task_params]\nhorizon = "long"\n', ["task_params", "horizon"]),
         ("[algorithm_config]\nL = 5\n", ["algorithm_config.L", "5", "L = 20", "-L"]),
         ("[algorithm_config]\ndelta = 0.1\n", ["algorithm_config.delta", "0.05", "--delta"]),
+        ("checkpoint_seconds = -1.0\n", ["checkpoint_seconds", "-1.0", "0: after every iteration"]),
+        ("checkpoint_seconds = nan\n", ["checkpoint_seconds", "nan"]),
     ],
 )
 def test_a_bad_setting_in_a_file_is_refused_naming_it(tmp_path, text, needles):

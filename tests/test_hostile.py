@@ -378,6 +378,28 @@ def test_a_liar_caught_late_leaves_no_trace_the_run_rewinds_and_ends_as_the_hone
     assert len(c.replay.batches) == 3
 
 
+def test_a_liar_caught_is_checkpointed_at_once_whatever_the_checkpoint_cadence(tmp_path, endpoint, run_in_thread, client):
+    """Checkpoints come at most every checkpoint_seconds (here an hour: none mid-run but this one),
+    and yet the iteration whose audit caught a liar is saved as soon as it ends: its quarantine, the
+    rewind and the batch drawn again are on disk before the run waits for the next batch. A kill
+    then resumes past the catch: it cannot forget the liar, nor redo what the lie had moved."""
+    from coordinator import checkpoint as ckpt
+
+    cfg = dataclasses.replace(late_liar_config(tmp_path, endpoint), checkpoint_seconds=3600.0)
+    run, hand, tokens, _ = lie_late(cfg, run_in_thread, client)  # noqa: F841 (the tokens live as long as the test)
+    assert ckpt.read_manifest(tmp_path / "run")["iteration"] == 0  # the first checkpoint alone: none since
+    hand.serve("liar", 2, all_lie)
+    hand.serve("honest", 2)  # batch 2 whole: the liar is caught, back to batch 1, 2 drawn again under rev 1
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and ckpt.read_manifest(tmp_path / "run")["iteration"] == 0:
+        time.sleep(0.1)
+    manifest = ckpt.read_manifest(tmp_path / "run")
+    # The run now waits for iteration 2's workers (the hand ones serve only when told): no stop, no end.
+    assert run.thread.is_alive() and (manifest["iteration"], manifest["run_state"]["rev"]) == (2, 1), manifest["iteration"]
+    run.stop.set()
+    run.join(30)
+
+
 def test_a_liar_whose_training_lie_escaped_and_who_is_caught_in_certification_is_said_to_have_moved_the_policy(
         tmp_path, endpoint, run_in_thread, client):
     """The late liar's one lie in iteration 1 escapes the training audits, and it lies again in the

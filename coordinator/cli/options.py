@@ -66,6 +66,7 @@ CertifySamples = Annotated[Optional[int], run_setting("certify_samples", metavar
 RunId = Annotated[Optional[str], run_setting("run_id", metavar="ID")]
 RunDirOpt = Annotated[Optional[str], run_setting("run_dir", metavar="DIR")]
 CoordinatorThreads = Annotated[Optional[int], run_setting("coordinator_threads", metavar="N")]
+CheckpointSeconds = Annotated[Optional[float], run_setting("checkpoint_seconds", metavar="S")]
 ConfigFile = Annotated[Optional[Path], typer.Option(
     "--config", metavar="FILE", help="TOML file of settings (README, \"Commands\"); options given on the command line win.")]
 Resume = Annotated[Optional[Path], typer.Option(

@@ -22,7 +22,7 @@ from .common import (
 START_SETTINGS = ("task", "algorithm", "M", "batch_seconds", "L", "delta", "seed", "bound_threshold", "collision_threshold",
                   "max_iterations", "pipeline_depth", "certify_samples", "run_id", "run_dir", "listen", "connect", "zenoh_config",
                   "worker_zenoh_config", "local_workers", "coordinator_threads", "tensorboard", "tensorboard_figures_every",
-                  "state_key", "certify_until")
+                  "state_key", "certify_until", "checkpoint_seconds")
 CERTIFY_SETTINGS = ("listen", "connect", "zenoh_config", "worker_zenoh_config", "local_workers", "certify_samples",
                     "certify_until", "state_key")
 
@@ -37,7 +37,7 @@ def start(
     worker_zenoh_config: o.WorkerZenohConfig = None, local_workers: o.LocalWorkers = None,
     coordinator_threads: o.CoordinatorThreads = None, config: o.ConfigFile = None, resume: o.Resume = None,
     display: o.Display = True, tensorboard: o.TensorBoard = None, tensorboard_figures_every: o.FiguresEvery = None,
-    state_key: o.StateKey = None, certify_until: o.CertifyUntil = None,
+    state_key: o.StateKey = None, certify_until: o.CertifyUntil = None, checkpoint_seconds: o.CheckpointSeconds = None,
 ) -> None:
     """Run policy search to its stopping rule: in-run bound <= --bound-threshold, or --max-iterations.
 
