@@ -85,7 +85,7 @@ class RunConfig:
     local_workers: int = _doc(-1, "Worker processes on this machine (default: one per core; 0 for remote workers only).")
     coordinator_threads: int = _doc(-1, "Threads of the coordinator's bound computations (default: the cores its local workers leave, at least 1); never changes a result.")
     lease: LeasePolicy = _doc(None, "How leases are sized and timed ([lease] in TOML).", factory=LeasePolicy)
-    checkpoint_seconds: float = _doc(1.0, "Checkpoint at most this often, in seconds of the run (0: after every iteration); one is written at once after a liar is caught, a rewind or a patched window, at a stop and at the end. A kill loses at most this much work, which --resume redoes to the same bytes.")
+    checkpoint_seconds: float = _doc(1.0, "Checkpoint at most this often, in seconds of the run (0: after every iteration); one is written at the end of an iteration that caught a liar, at a stop (the first Ctrl-C, SIGTERM, props-coord stop) and at the end. A kill loses at most this much work, which --resume redoes to the same bytes.")
     link_lease_ms: int = _doc(3000, "Zenoh link lease in ms: how soon a silent worker's token is dropped.")
     # Settings that observe a run: kept in config.json, so that --resume goes on as the run was going.
     tensorboard: str = _doc("", "Write TensorBoard event files to DIR/<run id> (kept on --resume; '' for none).")

@@ -186,8 +186,10 @@ class Coordinator:
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
             **search.rewinds.saved(),
         })
-        end = search.iteration + int(finished)  # now: the writer saves later, the history moves on
-        kept = search.rewinds.history.kept(fresh=range(end - len(search.replay), end))
+        # Who delivered each sample, copied for every kept batch: the writer may run this save after
+        # an audit has marked samples in place (audit.recompute), in the window or, after a rewind
+        # brought it back, in a batch that had left it and is written now with its rewind part.
+        kept = search.rewinds.history.kept(fresh=list(search.rewinds.history.closed))
         return lambda: self.dir.save(*args, finished=finished, kept=kept)
 
     # ---- the run -------------------------------------------------------------------------------

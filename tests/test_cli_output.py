@@ -74,7 +74,7 @@ def test_the_in_run_bound_is_named_with_what_it_is_not_wherever_it_is_printed():
 
 
 def test_no_display_puts_json_alone_on_stdout_and_restores_the_sigterm_handler(tmp_path, endpoint):
-    before = signal.getsignal(signal.SIGTERM)
+    before, before_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     r = subprocess.run(
         [sys.executable, "-m", "coordinator.cli", "start", *QUICK, "--max-iterations", "3", "--local-workers", "1",
          "--listen", endpoint, "--run-dir", str(tmp_path / "run"), "--no-display"],
@@ -94,7 +94,7 @@ def test_no_display_puts_json_alone_on_stdout_and_restores_the_sigterm_handler(t
     res = runner.invoke(app, ["start", *QUICK, "--max-iterations", "2", "--local-workers", "1", "--listen", endpoint,
                               "--run-dir", str(tmp_path / "run2"), "--no-display"])
     assert res.exit_code == 0, res.output
-    assert signal.getsignal(signal.SIGTERM) is before
+    assert signal.getsignal(signal.SIGTERM) is before and signal.getsignal(signal.SIGINT) is before_int
 
 
 def test_interrupted_run_names_the_directory_it_wrote(tmp_path, endpoint):
@@ -113,6 +113,32 @@ def test_interrupted_run_names_the_directory_it_wrote(tmp_path, endpoint):
     hint = err[err.index("--resume ") + len("--resume "):].split()[0]
     assert hint == os.path.join("runs", first["run"]), err
     assert read_saved_config(tmp_path / hint)["run_id"] == first["run"]
+
+
+def test_a_first_ctrl_c_stops_at_an_iteration_boundary_with_the_run_checkpointed(tmp_path, endpoint):
+    """Checkpoints come at most every --checkpoint-seconds (here an hour: none after the first). The
+    first Ctrl-C stops the run at its next iteration boundary and saves it there, so --resume redoes
+    nothing; before, Ctrl-C raised KeyboardInterrupt mid-batch and every iteration since the last
+    checkpoint was lost."""
+    from coordinator import checkpoint as ckpt
+
+    run_dir = tmp_path / "run"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "start", *QUICK, "--max-iterations", "100000",
+         "--checkpoint-seconds", "3600", "--local-workers", "1", "--listen", endpoint, "--run-dir", str(run_dir), "--no-display"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": os.getcwd()},
+    )
+    try:
+        while json.loads(p.stdout.readline())["iteration"] < 5:
+            pass
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+    finally:
+        p.kill()
+    assert p.returncode == 130, err[-2000:]
+    assert "Ctrl-C again to stop at once" in err
+    last = ckpt.read_progress(run_dir)[-1]["iteration"]
+    assert ckpt.read_manifest(run_dir)["iteration"] == last + 1 >= 6  # nothing done is left to redo
 
 
 def test_watch_prints_one_line_per_iteration_and_leaves_when_the_run_finishes(tmp_path, endpoint, run_in_thread):

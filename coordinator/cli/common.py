@@ -72,18 +72,32 @@ def need_run_dir(path: Path) -> None:
 
 
 @contextmanager
-def stop_on_sigterm(stop: threading.Event):
+def stop_on_sigterm(stop: threading.Event, sigint: bool = False):
     """SIGTERM sets `stop` (the run checkpoints and leaves) while the command runs, and the previous
     handler is back afterwards: a process that ran a command in-process (a test runner) must still
-    die of SIGTERM."""
+    die of SIGTERM. sigint (props-coord start): the first Ctrl-C does the same, so that the run
+    saves what its skipped checkpoints held (checkpoint_seconds) at an iteration boundary; a second
+    one interrupts at once (KeyboardInterrupt), losing at most that much work, as a kill does."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    previous_int = signal.getsignal(signal.SIGINT)
+
+    def first_ctrl_c(*_):
+        signal.signal(signal.SIGINT, previous_int)
+        err_console.print("[yellow]stopping at the next iteration boundary (checkpointed); Ctrl-C again to stop at once[/]",
+                          soft_wrap=True)
+        stop.set()
+
+    if sigint:
+        signal.signal(signal.SIGINT, first_ctrl_c)
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        if sigint:
+            signal.signal(signal.SIGINT, previous_int)
 
 
 @contextmanager

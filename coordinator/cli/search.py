@@ -128,7 +128,7 @@ def _run(cfg: RunConfig, resume: bool, display: bool, say: Console, certify_only
             err_console.print(f"[dim]{starting_line(time.monotonic() - t0, tokens)}[/]", soft_wrap=True, highlight=False)
             wait = 4.0
 
-    with refusals(), stop_on_sigterm(stop):
+    with refusals(), stop_on_sigterm(stop, sigint=certify_only is None):
         if view is not None:
             view.__enter__()
         # The live view draws nothing until the end where stdout is no terminal (a log file, a pipe):
