@@ -1,4 +1,5 @@
-"""The run directory of one run: created once, checkpointed after every iteration, restored on --resume.
+"""The run directory of one run: created once, checkpointed at most every checkpoint_seconds (and at
+a catch, a stop, the end), restored on --resume.
 
 Plain data with a hash per part (coordinator/checkpoint.py, docs/run-directory.md); nothing read
 from it is ever executed, and anything in it that is not exactly what was written is refused
