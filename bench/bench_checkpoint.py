@@ -4,8 +4,9 @@ without its redundancy (two generations, a copy of each shared part) and its sig
     python bench/bench_checkpoint.py [--iterations 30] [--dir DIR]
 
 The coordinator checkpoints at most every checkpoint_seconds (1 s by default; 0: after every
-iteration). Every variant is timed in steady state (the replay full: L = 20 batches of M samples of the car's n = 4 gains, a PROPS state), on the same
-disk, side by side in one run, fsyncs included:
+iteration). Every variant is timed in steady state (the replay full: L = 20 batches of M samples
+of the car's n = 4 gains, a PROPS state), on the same disk, side by side in one run, fsyncs
+included:
 
 - old (format 1, re-implemented here only for comparison): the whole state, replay included, as one
   pickle, written atomically (temp, fsync, rename, directory fsync) every iteration;
