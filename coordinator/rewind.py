@@ -86,15 +86,13 @@ class History:
         for it in [i for i in self.closed if i <= closed.it - self.horizon]:
             del self.closed[it]
 
-    def kept(self, fresh=()) -> dict[int, Closed]:
+    def kept(self) -> dict[int, Closed]:
         """The batches a rewind may return to, by iteration: a snapshot, for a checkpoint the writer
-        thread saves later. Those of iterations `fresh` (whose files it may write) with a copy of
-        who delivered each sample: an audit marks recomputed samples in place (audit.recompute)."""
-        out = {it: c for it, c in self.closed.items() if it >= self.floor}
-        for it in fresh:
-            if it in out:
-                out[it] = replace(out[it], source=out[it].source.copy())
-        return out
+        thread saves later, each with a copy of who delivered each sample. An audit marks recomputed
+        samples in place (audit.recompute), and the save may write any kept batch not on disk yet:
+        the window's, or one that left it since the last save (checkpoint_seconds apart) and that a
+        rewind has brought back into it meanwhile."""
+        return {it: replace(c, source=c.source.copy()) for it, c in self.closed.items() if it >= self.floor}
 
     def sources(self) -> dict[int, tuple[np.ndarray, list[str]]]:
         """Who delivered each sample, by iteration (what audit.recompute_window takes)."""

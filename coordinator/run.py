@@ -186,10 +186,7 @@ class Coordinator:
             "elapsed_s": self.elapsed_before + time.monotonic() - self.t0,
             **search.rewinds.saved(),
         })
-        # Who delivered each sample, copied for every kept batch: the writer may run this save after
-        # an audit has marked samples in place (audit.recompute), in the window or, after a rewind
-        # brought it back, in a batch that had left it and is written now with its rewind part.
-        kept = search.rewinds.history.kept(fresh=list(search.rewinds.history.closed))
+        kept = search.rewinds.history.kept()  # (a snapshot: the writer saves later, the history moves on)
         return lambda: self.dir.save(*args, finished=finished, kept=kept)
 
     # ---- the run -------------------------------------------------------------------------------

@@ -185,7 +185,7 @@ def test_a_resumed_run_keeps_the_batches_a_rewind_may_return_to_as_the_run_held_
                                 ("a", "b"), 0.1))
         replay = replay.push(batch)
         state, _ = alg.tell(state, replay)
-        rd.save("r", it + 1, state, replay, run_state(), kept=rw.history.kept(fresh=range(it + 1 - len(replay), it + 1)))
+        rd.save("r", it + 1, state, replay, run_state(), kept=rw.history.kept())
         resumed = RunDir(cfg, task, alg).load("r")
         held = rw.history.kept()
         assert [c.it for c in resumed.kept] == sorted(held), it
